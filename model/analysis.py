@@ -104,12 +104,53 @@ class AnalysisResult:
     loads: tuple[LoadResult, ...]
     bearing_equivalent_damping_n_m_s_rad: float
     bearing_rate_rms_rad_s: float
+    input_moments: InputMoments | None = None
 
     def load(self, component: str) -> LoadResult:
         for item in self.loads:
             if item.component == component:
                 return item
         raise KeyError(f"no output named {component!r}; known: {[x.component for x in self.loads]}")
+
+
+@dataclass(frozen=True)
+class InputMoments:
+    """Each gust input's share of the spectral moments, for reuse at other turbulence levels.
+
+    ``m`` (4, 3, o + 1): the moments m0, m1, m2, m4 (rows) of every output and, in the last
+    column, of the bearing's rotation, produced by each of the u, v, w force inputs alone (the
+    second axis) at the analysed wind state; for uncorrelated inputs the total is their sum
+    (Eq. 5), and each share scales with that input's sigma^2 at fixed U and scales (Eq. 7, 9).
+    ``dm_dc`` (4, 3, o + 1): their derivative with respect to an added bearing damper c
+    (N m s/rad) at the analysed c, from dH/dc = -i w H[:, b] H[b, :] (Sherman-Morrison's first
+    order). Units: output units^2 times s^-k for m_k; per (N m s/rad) for ``dm_dc``."""
+
+    m: Array
+    dm_dc: Array
+
+
+def load_results(structure: Structure, static_outputs: Array, mom: SpectralMoments,
+                 k_design: float) -> tuple[LoadResult, ...]:
+    """Each output's :class:`LoadResult` from its static value (o,) and moments (o,) each."""
+    loads = []
+    rms_all = mom.rms
+    ups, eps, vq = mom.upcrossing_rate_hz, mom.bandwidth_epsilon, mom.vanmarcke_q
+    for i, name in enumerate(structure.output_names):
+        st = float(static_outputs[i])
+        rms = float(rms_all[i])
+        # a static value that is zero by symmetry (rounding noise) counts as zero: design = +k RMS
+        sign = -1.0 if st < -1e-9 * (abs(rms) + 1.0) else 1.0
+        t_only = bool(structure.output_tension_only[i])
+        ratio = st / rms if rms > 0 else math.inf
+        loads.append(LoadResult(
+            component=name, unit=structure.output_units[i], static=st, rms=rms,
+            design=st + sign * k_design * rms,
+            m0=float(mom.m0[i]), m1=float(mom.m1[i]), m2=float(mom.m2[i]), m4=float(mom.m4[i]),
+            upcrossing_rate_hz=float(ups[i]), bandwidth_epsilon=float(eps[i]), vanmarcke_q=float(vq[i]),
+            tension_only=t_only, static_over_rms=ratio,
+            linear_valid=(not t_only) or (st - k_design * rms > 0.0),
+        ))
+    return tuple(loads)
 
 
 def stiffness_at(structure: Structure, speed_m_s: float, tensions_n: Array) -> Array:
@@ -201,7 +242,8 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
             n_modes: int | Literal["all"] | None = None, omega_max_rad_s: float = 200.0,
             omega_min_rad_s: float = 1e-3, grid_points: int = 160, peak_points: int = 25,
             k_design: float = 3.0, spectrum: str = "dryden", coulomb: bool = True,
-            residual_correction: bool = True, describe_modes: int = 16) -> AnalysisResult:
+            residual_correction: bool = True, describe_modes: int = 16,
+            input_moments: bool = False) -> AnalysisResult:
     """Analyse ``structure`` at ``wind``.
 
     ``method``: 'complex' (default; coupled modal by complex modes), 'coupled', 'uncoupled'
@@ -211,6 +253,8 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
     ``k_design``: the design factor (3 in the paper). ``coulomb``: linearise the bearing's
     Coulomb friction (else it is ignored). ``residual_correction``: add the static
     contribution of modes left out (not for 'uncoupled', which follows the paper).
+    ``input_moments``: also return each gust input's share of the moments and its derivative
+    with respect to a bearing damper (:class:`InputMoments`; not for 'uncoupled').
     """
     if method not in METHODS:
         raise AnalysisInputError(f"method {method!r}: expected one of {', '.join(METHODS)}")
@@ -297,29 +341,34 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
     rate = float(math.sqrt(max(mom.m2[out_b], 0.0)))
     modes = with_damping(modes0, damping_at(structure, u0, c_eq)) if c_eq else modes0
 
-    loads = []
-    rms_all = mom.rms
-    for i, name in enumerate(structure.output_names):
-        st = float(static.outputs[i])
-        rms = float(rms_all[i])
-        # a static value that is zero by symmetry (rounding noise) counts as zero: design = +k RMS
-        sign = -1.0 if st < -1e-9 * (abs(rms) + 1.0) else 1.0
-        t_only = bool(structure.output_tension_only[i])
-        ratio = st / rms if rms > 0 else math.inf
-        loads.append(LoadResult(
-            component=name, unit=structure.output_units[i], static=st, rms=rms,
-            design=st + sign * k_design * rms,
-            m0=float(mom.m0[i]), m1=float(mom.m1[i]), m2=float(mom.m2[i]), m4=float(mom.m4[i]),
-            upcrossing_rate_hz=float(mom.upcrossing_rate_hz[i]),
-            bandwidth_epsilon=float(mom.bandwidth_epsilon[i]), vanmarcke_q=float(mom.vanmarcke_q[i]),
-            tension_only=t_only, static_over_rms=ratio,
-            linear_valid=(not t_only) or (st - k_design * rms > 0.0),
-        ))
+    loads = load_results(structure, static.outputs, mom, k_design)
+    shares = None
+    if input_moments:
+        if method == "uncoupled":
+            raise AnalysisInputError("input_moments: not available for the 'uncoupled' method")
+        shares = _input_moments(h, w, c_eq, phi_in, quad, out_b, in_b)
     sel = slice(0, n_out)
     return AnalysisResult(
         wind=wind, method=method, k_design=k_design, static=static, modes=modes,
         n_modes_used=int(n_all if method == "direct" else keep.size), omega_rad_s=w,
         force_spectra=phi_in, output_spectra=spectra[sel], displacement_spectra=spectra[n_out + 1 :],
         moments=SpectralMoments(mom.m0[sel], mom.m1[sel], mom.m2[sel], mom.m4[sel]),
-        loads=tuple(loads), bearing_equivalent_damping_n_m_s_rad=c_eq, bearing_rate_rms_rad_s=rate,
+        loads=loads, bearing_equivalent_damping_n_m_s_rad=c_eq, bearing_rate_rms_rad_s=rate,
+        input_moments=shares,
     )
+
+
+def _input_moments(h: NDArray[np.complex128], w: Array, c_eq: float, phi_in: Array, quad: Array, out_b: int,
+                   in_b: int) -> InputMoments:
+    """Per-input moments of the outputs and the bearing row (see :class:`InputMoments`)."""
+    rows = slice(0, out_b + 1)  # the outputs, then the bearing rotation
+    hh = h[:, rows, :3]  # (n_w, o + 1, 3)
+    # d H / d c = -i w H[:, b] H[b, :] / (1 + i w c H[b, b])^2, the derivative of Sherman-Morrison
+    denom = 1.0 + 1j * w * c_eq * h[:, out_b, in_b]
+    dh = -(1j * w / denom**2)[:, None, None] * h[:, rows, in_b][:, :, None] * h[:, out_b, :3][:, None, :]
+    s_i = (hh.real**2 + hh.imag**2) * phi_in.T[:, None, :]  # (n_w, o + 1, 3): Eq. (5) term by term
+    ds_i = 2.0 * (hh.real * dh.real + hh.imag * dh.imag) * phi_in.T[:, None, :]
+    m = spectral_moments(np.moveaxis(s_i, 0, -1), w, quad)  # fields (o + 1, 3)
+    dm = spectral_moments(np.moveaxis(ds_i, 0, -1), w, quad)
+    stack = lambda sm: np.stack([sm.m0.T, sm.m1.T, sm.m2.T, sm.m4.T])  # noqa: E731 - (4, 3, o + 1)
+    return InputMoments(stack(m), stack(dm))

@@ -20,7 +20,12 @@ from model.errors import ModelError, UnconstrainedError
 
 Array = NDArray[np.float64]
 
-ZERO_TOL = 1e-9
+# A mode is of zero stiffness below this fraction of sum |K_ij phi_i phi_j|. The default model's
+# weathervane mode sits at 5e-11 with the weathercock spring off (the lines' linear geometric
+# stiffness leaves a spurious omega^2 of 0.0015 rad^2/s^2), and at 2.8e-10 at 3 m/s, 1e-9 at 6.2 m/s
+# with it on: 1e-9 took that real 0.18 rad/s mode for a free weathervane up to 6.2 m/s (found by
+# the response table's comparison with the exact rerun); 2e-10 does so only below 2.7 m/s.
+ZERO_TOL = 2e-10
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,9 @@ class SiteConfig(_Strict):
     limits: dict[str, float] | None = Field(None, description="component -> allowable |load| (N, N m)")
     alerts: AlertConfig = AlertConfig()
     scales: Literal["paper", "estimated"] = "paper"
+    response: Literal["table", "exact"] = Field(
+        "table", description="'table' reuses the response across wind states (within 1e-4 of 'exact', which reruns "
+                             "the analysis at every update)")
 
 
 class ZenohConfig(_Strict):

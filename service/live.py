@@ -22,7 +22,7 @@ import zenoh
 from model.wind import SampleBatch
 from service.config import DEFAULT_LIMITS_N, ServiceConfig, SiteConfig
 from service.modelfile import load_model
-from service.pipeline import AlertThresholds, Events, SitePipeline, SiteSettings
+from service.pipeline import AlertThresholds, Events, SitePipeline, SiteSettings, table_key
 from service.protocol import RejectedInput, SonicSample, dumps, parse_wind
 
 log = logging.getLogger("moorwatch.service")
@@ -60,17 +60,25 @@ def open_with_retry(cfg: zenoh.Config, stop: threading.Event, first_wait_s: floa
     return None
 
 
-def site_settings(sc: SiteConfig) -> SiteSettings:
+def site_settings(sc: SiteConfig, structures: dict | None = None) -> SiteSettings:
+    """A site's pipeline settings. ``structures``: a cache of assembled models by model file,
+    so that sites of one model share one structure (and one response table)."""
     from model.analysis import prepare
 
-    structure = prepare(load_model(sc.model))
+    if structures is not None and sc.model in structures:
+        structure = structures[sc.model]
+    else:
+        structure = prepare(load_model(sc.model))
+        if structures is not None:
+            structures[sc.model] = structure
     limits = dict(sc.limits) if sc.limits is not None else (
         {k: v for k, v in DEFAULT_LIMITS_N.items() if k in structure.output_names} if sc.model is None else {})
     a = sc.alerts
     return SiteSettings(sc.id, structure, limits, sc.rate_hz, sc.heading_deg, sc.window_s, sc.cadence_s,
                         sc.exposure_s, thresholds=AlertThresholds(a.overload_warning, a.overload_critical,
                                                                   a.slack_warning, a.slack_critical, a.for_s,
-                                                                  a.clear_s, a.hysteresis), scales=sc.scales)
+                                                                  a.clear_s, a.hysteresis), scales=sc.scales,
+                        response=sc.response)
 
 
 def to_batch(samples: list[SonicSample]) -> SampleBatch:
@@ -258,7 +266,22 @@ class Service:
             p.undeclare()
 
 
+def build_pipelines(cfg: ServiceConfig) -> dict[str, SitePipeline]:
+    """Every configured site's pipeline; sites of one model share its structure and table."""
+    structures: dict = {}
+    tables: dict = {}
+    out = {}
+    for sc in cfg.sites:
+        st = site_settings(sc, structures)
+        key = table_key(st)
+        pipe = SitePipeline(st, tables.get(key))
+        if pipe.table is not None:
+            tables[key] = pipe.table
+        out[sc.id] = pipe
+    return out
+
+
 def build_service(cfg: ServiceConfig, session: zenoh.Session, sinks: list) -> Service:
-    pipelines = {sc.id: SitePipeline(site_settings(sc)) for sc in cfg.sites}
+    pipelines = build_pipelines(cfg)
     return Service(session, pipelines, sinks, cfg.zenoh.prefix, cfg.zenoh.queue_size,
                    json.loads(cfg.model_dump_json()))

@@ -15,9 +15,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from model.alerts import AlertBank, AlertRule, Transition
-from model.analysis import AnalysisResult, analyze
+from model.analysis import LoadResult, analyze
 from model.assembly import Structure
 from model.exceedance import Process, exceedance_probabilities, expected_maximum, point_probability
+from model.table import ResponseTable
 from model.turbulence import PAPER_SCALES_M, WindState
 from model.wind import QualityConfig, SampleBatch, WindEstimate, WindEstimator
 from service.protocol import AlertMessage, ComponentLoad, EstimateMessage, LoadsMessage, none_if_nan
@@ -41,7 +42,12 @@ class SiteSettings:
     """Everything one site's pipeline needs. ``limits``: component -> allowable magnitude
     (N or N m; overload is |load| beyond it); components that are tension-only also get slack
     rules. ``scales``: 'paper' uses the paper's 170/98/53 m integral scales, 'estimated' the
-    estimator's L_u (with the paper's L_v/L_u and L_w/L_u ratios)."""
+    estimator's L_u (with the paper's L_v/L_u and L_w/L_u ratios). ``response``: 'table' reuses
+    the response through :class:`model.table.ResponseTable` (within about 1e-4 of an exact
+    rerun; it runs the exact analysis wherever the table does not apply), 'exact' reruns
+    :func:`model.analysis.analyze` at every update. ``grid_points``, ``peak_points``: the
+    frequency grid of both (twice analyze's default: the boom torque's quadrature error near
+    27 m/s falls from 1.8e-3 to 7e-5 of m0)."""
 
     site: str
     structure: Structure
@@ -54,6 +60,9 @@ class SiteSettings:
     k_design: float = 3.0
     method: str = "complex"
     scales: str = "paper"
+    response: str = "table"
+    grid_points: int = 320
+    peak_points: int = 50
     thresholds: AlertThresholds = field(default_factory=AlertThresholds)
     quality: QualityConfig = field(default_factory=QualityConfig)
 
@@ -91,11 +100,28 @@ def estimate_message(e: WindEstimate) -> EstimateMessage:
         sigma_u_rel_uncertainty=e.sigma_u_rel_uncertainty, sufficient=e.sufficient, flags=list(e.flags))
 
 
+def table_key(s: SiteSettings) -> tuple:
+    """Sites whose keys are equal can share one response table."""
+    return (id(s.structure), s.method, s.k_design, s.grid_points, s.peak_points)
+
+
+def response_table(s: SiteSettings) -> ResponseTable:
+    return ResponseTable(s.structure, s.method, PAPER_SCALES_M, s.k_design, grid_points=s.grid_points,
+                         peak_points=s.peak_points)
+
+
 class SitePipeline:
     """Estimator, response, exceedance and alerts for one site (see the module docstring)."""
 
-    def __init__(self, settings: SiteSettings):
+    def __init__(self, settings: SiteSettings, table: ResponseTable | None = None):
+        """``table``: a response table to share with other sites of the same model, method,
+        scales and design factor (see :func:`response_table`); made here when None."""
         self.settings = s = settings
+        if s.response not in ("table", "exact"):
+            raise ValueError(f"site {s.site!r}: response = {s.response!r}: expected 'table' or 'exact'")
+        self.table = None
+        if s.response == "table" and s.scales == "paper" and s.method != "uncoupled":
+            self.table = table if table is not None else response_table(s)
         self.estimator = WindEstimator(s.site, s.rate_hz, s.heading_deg, s.window_s, s.cadence_s,
                                        quality=s.quality)
         names = list(s.structure.output_names)
@@ -120,7 +146,7 @@ class SitePipeline:
                     self._rule_index.append(len(names) + i)
         self.tension = np.array([tension[n] for n in names])
         self.bank = AlertBank(rules)
-        self.last_result: AnalysisResult | None = None
+        self.last_response: tuple[LoadResult, ...] | None = None
         self.last_loads: LoadsMessage | None = None
         self.last_estimate: EstimateMessage | None = None
 
@@ -164,10 +190,16 @@ class SitePipeline:
     def _loads(self, e: WindEstimate) -> tuple[LoadsMessage, np.ndarray]:
         s = self.settings
         wind = self.wind_state(e)
-        res = analyze(s.structure, wind, s.method, k_design=s.k_design, describe_modes=0)
-        self.last_result = res
-        mean = np.array([ld.static for ld in res.loads])
-        m0, m1, m2 = res.moments.m0, res.moments.m1, res.moments.m2
+        tab = self.table.evaluate(wind) if self.table is not None else None
+        if tab is not None:
+            loads_r, mom = tab.loads, tab.moments
+        else:
+            res = analyze(s.structure, wind, s.method, k_design=s.k_design, describe_modes=0,  # type: ignore[arg-type]
+                          grid_points=s.grid_points, peak_points=s.peak_points)
+            loads_r, mom = res.loads, res.moments
+        self.last_response = loads_r
+        mean = np.array([ld.static for ld in loads_r])
+        m0, m1, m2 = mom.m0, mom.m1, mom.m2
         lim = self.limit_vec
         has = np.isfinite(lim)
         lim0 = np.where(has, lim, 0.0)
@@ -178,7 +210,7 @@ class SitePipeline:
         p_slack = np.where(self.tension, exceedance_probabilities(mean, m0, m1, m2, 0.0, s.exposure_s, False),
                            np.nan)
         comps = []
-        for i, ld in enumerate(res.loads):
+        for i, ld in enumerate(loads_r):
             proc = Process(ld.static, ld.m0, ld.m1, ld.m2)
             now_over = (point_probability(proc, lim[i]) + point_probability(proc, -lim[i], upper=False)
                         if has[i] else None)

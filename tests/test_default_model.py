@@ -101,3 +101,20 @@ def test_slack_lines_are_flagged_outside_the_linear_model(default_structure):
     for ld in storm.loads:
         if ld.tension_only and ld.linear_valid:
             assert ld.static - 3 * ld.rms > 0
+
+
+@pytest.mark.parametrize("speed", [3.0, 6.2, 10.0])
+def test_weathercock_mode_stays_elastic_in_light_wind(default_structure, speed):
+    """With the weathercock spring the first mode is a real oscillation whose omega^2 grows
+    with U^2 (the spring ~ q), not a free weathervane taken for rigid (a 1e-9 zero test did
+    that up to 6.2 m/s)."""
+    from model.analysis import static_solution
+    from model.modes import modes_of
+
+    _, k = static_solution(default_structure, speed)
+    modes = modes_of(default_structure, k, default_structure.c_struct, 0)
+    _, k20 = static_solution(default_structure, 20.0)
+    w20 = modes_of(default_structure, k20, default_structure.c_struct, 0).omega_rad_s[0]
+    assert not modes.rigid[0]
+    # well above the spurious 0.0015 rad^2/s^2 the lines' geometric stiffness adds, and below 20 m/s's
+    assert 4 * 0.0015 < modes.omega_rad_s[0] ** 2 < w20**2

@@ -1,0 +1,114 @@
+"""The response table against the exact rerun: moments, statics and probabilities (issue 5: any
+shortcut stays within 0.5 % of an exact rerun; it measures about 1e-4)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from model.analysis import analyze, prepare
+from model.synthesis import scenario_from_dict
+from model.table import ResponseTable
+from model.turbulence import WindState
+from service.config import load_config
+from service.live import site_settings
+from service.pipeline import SitePipeline
+from service.simulate import scenario_blocks
+from tests.conftest import spec_of
+
+pytestmark = pytest.mark.timeout(300)
+T0 = 1_800_000_000 * 10**9
+
+
+def test_moments_are_the_sum_of_the_inputs_shares(default_structure):
+    res = analyze(default_structure, WindState(17.0, 2.1, 1.3, 0.9), coulomb=False, input_moments=True,
+                  describe_modes=0)
+    m = res.input_moments.m
+    for k, field in enumerate(("m0", "m1", "m2", "m4")):
+        np.testing.assert_allclose(m[k, :, :-1].sum(axis=0), getattr(res.moments, field), rtol=1e-12)
+    # the bearing rotation's m2 is the variance of its rate
+    assert np.sqrt(m[2, :, -1].sum()) == pytest.approx(res.bearing_rate_rms_rad_s, rel=1e-12)
+
+
+def test_damper_derivative_against_a_finite_difference(default_dict):
+    """d m / d c from the table's Sherman-Morrison derivative against two exact analyses with a
+    larger viscous bearing damper (the bearing's viscous damping adds to C exactly like c_eq)."""
+    base = default_dict
+    dc = 5.0
+    base["bearing"]["coulomb_torque_n_m"] = 0.0
+    lo = prepare(spec_of(base))
+    base["bearing"]["viscous_n_m_s_rad"] += dc
+    hi = prepare(spec_of(base))
+    wind = WindState(20.0, 1.5)
+    a = analyze(lo, wind, describe_modes=0, input_moments=True)
+    b = analyze(hi, wind, describe_modes=0)
+    fd = (b.moments.m0 - a.moments.m0) / dc
+    der = a.input_moments.dm_dc[0, :, :-1].sum(axis=0)
+    big = np.abs(fd) > 1e-6 * np.abs(a.moments.m0)
+    np.testing.assert_allclose(der[big], fd[big], rtol=2e-2)
+
+
+@pytest.mark.parametrize("speed", [3.3, 9.1, 20.0, 26.7, 34.0])
+@pytest.mark.parametrize("intensity", [0.03, 0.12, 0.25])
+def test_table_against_the_exact_rerun(default_structure, speed, intensity):
+    table = ResponseTable(default_structure)
+    wind = WindState(speed, intensity * speed, 0.7 * intensity * speed, 0.45 * intensity * speed)
+    got = table.evaluate(wind)
+    assert got is not None
+    ref = analyze(default_structure, wind, describe_modes=0)
+    for g, r in zip(got.loads, ref.loads, strict=True):
+        assert g.rms == pytest.approx(r.rms, rel=1e-3)
+        assert g.static == pytest.approx(r.static, rel=1e-3, abs=1e-3 * max(1.0, r.rms))
+        assert g.upcrossing_rate_hz == pytest.approx(r.upcrossing_rate_hz, rel=1e-3)
+        assert g.m4 == pytest.approx(r.m4, rel=1e-3)
+    # the damper itself comes from the rate variance to first order in c (0.45 % off at 3.3 m/s and
+    # 3 % turbulence, where friction is strongest); what it does to the loads is held to 1e-3 above
+    assert got.bearing_c_eq == pytest.approx(ref.bearing_equivalent_damping_n_m_s_rad, rel=1e-2)
+
+
+def test_heavy_friction_and_other_scales_fall_back(default_dict):
+    default_dict["bearing"]["coulomb_torque_n_m"] = 2000.0
+    table = ResponseTable(prepare(spec_of(default_dict)))
+    assert table.evaluate(WindState(20.0, 1.5)) is None
+    assert table.fallbacks == 1
+    assert ResponseTable(prepare(spec_of(default_dict | {"bearing": {**default_dict["bearing"],
+                                                                     "coulomb_torque_n_m": 0.0}}))
+                         ).evaluate(WindState(20.0, 1.5, length_u_m=300.0)) is None
+
+
+RAMP = scenario_from_dict({"name": "ramp", "segments": [
+    {"duration_s": 150, "speed_m_s": 6.0, "intensity": 0.08},
+    {"duration_s": 450, "speed_m_s": 6.0, "speed_end_m_s": 31.0, "intensity": 0.08, "intensity_end": 0.22},
+    {"duration_s": 150, "speed_m_s": 31.0, "speed_end_m_s": 26.0, "intensity": 0.22}]})
+
+
+def test_pipeline_with_the_table_matches_the_exact_pipeline():
+    """A ramp from calm to past the thresholds: every load's RMS and static within 1e-3, every probability within 0.5 %
+    (relative, where it exceeds 1e-6) of the pipeline that reruns the analysis at each update,
+    and the same alert transitions at the same times."""
+    cfg = load_config(None, sites=[{"id": "s", "window_s": 120.0, "rate_hz": 5.0}])
+    st = site_settings(cfg.sites[0])
+    runs = {}
+    for mode in ("table", "exact"):
+        pipe = SitePipeline(dataclasses.replace(st, response=mode))
+        loads, alerts = [], []
+        for b in scenario_blocks(RAMP, 5.0, 11, T0):
+            ev = pipe.feed(b)
+            loads += ev.loads
+            alerts += [(a.identity, a.to_state, a.time_ns) for a in ev.alerts]
+        runs[mode] = (loads, alerts)
+    (lt, at), (le, ae) = runs["table"], runs["exact"]
+    assert len(lt) == len(le) > 600
+    worst = 0.0
+    for x, y in zip(lt, le, strict=True):
+        assert x.time_ns == y.time_ns
+        for cx, cy in zip(x.components, y.components, strict=True):
+            assert cx.rms == pytest.approx(cy.rms, rel=1e-3)
+            assert cx.static == pytest.approx(cy.static, rel=1e-3, abs=1e-3 * cy.rms)
+            for px, py in ((cx.p_overload, cy.p_overload), (cx.p_slack, cy.p_slack)):
+                if py is not None and py > 1e-6:
+                    worst = max(worst, abs(px / py - 1.0))
+    assert worst < 5e-3
+    assert at == ae
