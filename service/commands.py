@@ -28,10 +28,20 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
+def log_metadata(cfg: ServiceConfig) -> dict[str, dict[str, str]]:
+    """The MCAP metadata records of a run: ``configuration`` (the configuration as JSON) and
+    ``models`` (each site's model file text by its ``model`` entry, '' for the embedded one), so
+    that a replay reruns the same model even where the file is gone."""
+    from service.modelfile import model_text
+
+    models = {sc.model or "": model_text(sc.model) for sc in cfg.sites}
+    return {"configuration": {"json": cfg.model_dump_json()}, "models": models}
+
+
 def _sinks(cfg: ServiceConfig, structures: dict, extra: list | None = None) -> list:
     sinks: list = list(extra or [])
     if cfg.mcap.path:
-        sinks.append(McapSink(cfg.mcap.path, metadata={"configuration": {"json": cfg.model_dump_json()}},
+        sinks.append(McapSink(cfg.mcap.path, metadata=log_metadata(cfg),
                               rotate_bytes=int(cfg.mcap.rotate_mb * 1e6) if cfg.mcap.rotate_mb else None,
                               rotate_s=cfg.mcap.rotate_s))
     if cfg.rerun.mode != "off":
@@ -133,7 +143,7 @@ def demo(out_dir: str = "demo-output", speed: float = 25.0, seed: int = 7, live:
         settings = site_settings(cfg.sites[0])
         rec = rr.RecordingStream("moorwatch-demo")
         rec.save(str(rrd_path))
-        sinks = [memory, McapSink(mcap_path, metadata={"configuration": {"json": cfg.model_dump_json()}}),
+        sinks = [memory, McapSink(mcap_path, metadata=log_metadata(cfg)),
                  RerunSink(rec, {site: settings.structure})]
         service = build_service(cfg, svc_session, sinks)
         time.sleep(0.3)

@@ -13,17 +13,14 @@ import logging
 import queue
 import threading
 import time
-from collections import Counter
-from dataclasses import dataclass
 
-import numpy as np
 import zenoh
 
-from model.wind import SampleBatch
 from service.config import DEFAULT_LIMITS_N, ServiceConfig, SiteConfig
 from service.modelfile import load_model
+from service.monitor import Monitor
 from service.pipeline import AlertThresholds, Events, SitePipeline, SiteSettings, table_key
-from service.protocol import RejectedInput, SonicSample, dumps, parse_wind
+from service.protocol import dumps
 
 log = logging.getLogger("moorwatch.service")
 NS = 1_000_000_000
@@ -81,50 +78,50 @@ def site_settings(sc: SiteConfig, structures: dict | None = None) -> SiteSetting
                         response=sc.response)
 
 
-def to_batch(samples: list[SonicSample]) -> SampleBatch:
-    def col(name, dtype=float, fill=None):
-        vals = [getattr(s, name) for s in samples]
-        if all(v is None for v in vals):
-            return None
-        return np.array([fill if v is None else v for v in vals], dtype=dtype)
+class ZenohOutput:
+    """A sink that publishes estimates, loads and alerts on ``<prefix>/<site>/{estimate,loads,alerts}``.
+    Publishers block rather than drop under congestion (Zenoh's default drops): a slow
+    subscriber then slows the worker, whose input queue counts what it must drop."""
 
-    return SampleBatch(np.array([s.time_ns for s in samples], dtype=np.int64), col("u_m_s"), col("v_m_s"),
-                       col("w_m_s"), col("temperature_k", float, np.nan), col("diagnostic", np.int64, 0),
-                       col("valid", bool, True))
+    def __init__(self, session: zenoh.Session, prefix: str, sites: list[str]):
+        self.pubs = {(site, kind): session.declare_publisher(f"{prefix}/{site}/{kind}",
+                                                             congestion_control=zenoh.CongestionControl.BLOCK)
+                     for site in sites for kind in ("estimate", "loads", "alerts")}
+
+    def samples(self, site, samples, recv_ns) -> None:
+        pass
+
+    def rejected(self, site, reason, detail, time_ns, payload, recv_ns, position=None) -> None:
+        pass
+
+    def events(self, site: str, ev: Events, recv_ns: int) -> None:
+        for e in ev.estimates:
+            self.pubs[(site, "estimate")].put(dumps(e))
+        for ld in ev.loads:
+            self.pubs[(site, "loads")].put(dumps(ld))
+        for a in ev.alerts:
+            self.pubs[(site, "alerts")].put(dumps(a))
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        for p in self.pubs.values():
+            p.undeclare()
 
 
-@dataclass
-class Counts:
-    received: int = 0
-    accepted: int = 0
-    dropped: int = 0
-
-
-class Service:
+class Service(Monitor):
     """See the module docstring. ``pipelines``: site id -> pipeline; ``sinks``: MCAP, Rerun..."""
 
     def __init__(self, session: zenoh.Session, pipelines: dict[str, SitePipeline], sinks: list, prefix: str,
                  queue_size: int = 10_000, config: dict | None = None):
         self.session = session
-        self.pipelines = pipelines
-        self.sinks = sinks
         self.prefix = prefix
-        self.config = config or {}
+        super().__init__(pipelines, [*sinks, ZenohOutput(session, prefix, list(pipelines))], config)
         self.q: queue.Queue = queue.Queue(maxsize=queue_size)
-        self.counts = Counts()
-        self.rejections: Counter[str] = Counter()
-        self.site_counts: dict[str, Counter[str]] = {s: Counter() for s in pipelines}
-        self.last_sample_ns: dict[str, int | None] = {s: None for s in pipelines}
         self._stop = threading.Event()
         self._snapshot: dict[str, bytes] = {}
         self._lock = threading.Lock()
-        self.pubs = {}
-        for site in pipelines:
-            for kind in ("estimate", "loads", "alerts"):
-                # outputs block rather than vanish under congestion (Zenoh's default drops): a slow
-                # subscriber then slows the worker, whose input queue counts what it must drop
-                self.pubs[(site, kind)] = session.declare_publisher(
-                    f"{prefix}/{site}/{kind}", congestion_control=zenoh.CongestionControl.BLOCK)
         self.sub = session.declare_subscriber(f"{prefix}/*/wind", self._on_sample)
         self.queryables = [session.declare_queryable(f"{prefix}/status", self._on_query)]
         for site in pipelines:
@@ -157,72 +154,12 @@ class Service:
             except queue.Empty:
                 key = None
             if key is not None:
-                try:
-                    self.handle(key, payload, recv)
-                except Exception:
-                    log.exception("unexpected error on %s", key)
-                    self._reject("?", "internal_error", "see the service log", None, payload, recv)
+                self.handle_safely(key, payload, recv)
             if time.monotonic() - last_flush >= 1.0:
                 for s in self.sinks:
                     s.flush()
                 self._refresh_snapshot()
                 last_flush = time.monotonic()
-
-    def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
-        """One received message (public for replay and tests)."""
-        self.counts.received += 1
-        parts = key.split("/")
-        site = parts[-2] if len(parts) >= 2 else "?"
-        if site not in self.pipelines:
-            self._reject(site, "unknown_site", f"site {site!r} is not configured; known: {sorted(self.pipelines)}",
-                         None, payload, recv_ns)
-            return
-        try:
-            _, good, bad = parse_wind(payload)
-        except RejectedInput as exc:
-            self._reject(site, exc.reason, exc.detail, None, payload, recv_ns)
-            return
-        for _, detail in bad:
-            self._reject(site, "invalid_sample", detail, None, None, recv_ns)
-        if not good:
-            return
-        self.feed(site, good, recv_ns)
-
-    def feed(self, site: str, good: list[SonicSample], recv_ns: int) -> Events:
-        pipe = self.pipelines[site]
-        ev = pipe.feed(to_batch(good))
-        verdicts = pipe.estimator.verdicts()
-        accepted = [s for s, v in zip(good, verdicts, strict=True) if not v]
-        for s, v in zip(good, verdicts, strict=True):
-            if v:
-                self._reject(site, v, f"sample at {s.time_ns} rejected by the estimator: {v}", s.time_ns, None,
-                             recv_ns)
-        self.counts.accepted += len(accepted)
-        self.site_counts[site]["accepted"] += len(accepted)
-        if accepted:
-            self.last_sample_ns[site] = max(s.time_ns for s in accepted)
-        for sink in self.sinks:
-            sink.samples(site, accepted, recv_ns)
-            sink.events(site, ev, recv_ns)
-        self.publish(site, ev)
-        return ev
-
-    def publish(self, site: str, ev: Events) -> None:
-        for e in ev.estimates:
-            self.pubs[(site, "estimate")].put(dumps(e))
-        for ld in ev.loads:
-            self.pubs[(site, "loads")].put(dumps(ld))
-        for a in ev.alerts:
-            self.pubs[(site, "alerts")].put(dumps(a))
-
-    def _reject(self, site: str, reason: str, detail: str, time_ns: int | None, payload: bytes | None,
-                recv_ns: int) -> None:
-        self.rejections[reason] += 1
-        if site in self.site_counts:
-            self.site_counts[site][f"rejected.{reason}"] += 1
-        log.info("rejected input for %s: %s: %s", site, reason, detail)
-        for sink in self.sinks:
-            sink.rejected(site, reason, detail, time_ns, payload, recv_ns)
 
     def _refresh_snapshot(self) -> None:
         snap = {}
@@ -262,8 +199,6 @@ class Service:
         self.sub.undeclare()
         for qb in self.queryables:
             qb.undeclare()
-        for p in self.pubs.values():
-            p.undeclare()
 
 
 def build_pipelines(cfg: ServiceConfig) -> dict[str, SitePipeline]:

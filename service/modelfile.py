@@ -18,19 +18,25 @@ def default_model_text() -> str:
     return (resources.files("model") / "data" / f"{DEFAULT_MODEL}.toml").read_text(encoding="utf-8")
 
 
+def model_text(path: str | Path | None = None) -> str:
+    """The text of a model file (``None``: the embedded default). Raises :class:`ModelError`."""
+    if path is None:
+        return default_model_text()
+    p = Path(path)
+    try:
+        return p.read_text(encoding="utf-8")
+    except FileNotFoundError as exc:
+        raise ModelError(f"model file {str(p)!r} does not exist") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ModelError(f"model file {str(p)!r} cannot be read: {exc}") from exc
+
+
 def load_model(path: str | Path | None = None) -> ModelSpec:
     """Load and validate a model file (TOML); ``None`` gives the embedded default model.
     Raises :class:`ModelError` naming the file and the problem."""
     if path is None:
         return parse_model_toml(default_model_text(), f"<embedded {DEFAULT_MODEL}>")
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError as exc:
-        raise ModelError(f"model file {str(p)!r} does not exist") from exc
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ModelError(f"model file {str(p)!r} cannot be read: {exc}") from exc
-    return parse_model_toml(text, str(p))
+    return parse_model_toml(model_text(path), str(path))
 
 
 def read_toml(path: str | Path, what: str) -> dict[str, Any]:

@@ -35,7 +35,9 @@ REJECTED_SCHEMA = {
     "title": "moorwatch.Rejected",
     "type": "object",
     "properties": {"site": {"type": "string"}, "reason": {"type": "string"}, "detail": {"type": "string"},
-                   "time_ns": {"type": ["integer", "null"]}, "payload": {"type": ["string", "null"]}},
+                   "time_ns": {"type": ["integer", "null"]}, "payload": {"type": ["string", "null"]},
+                   "position": {"type": "integer", "description": "a sample the estimator rejected: its index "
+                                "among the message's valid samples (its JSON is the payload)"}},
     "required": ["site", "reason", "detail"],
 }
 WIND_RECORD_SCHEMA = {
@@ -49,7 +51,7 @@ WIND_RECORD_SCHEMA = {
 class Sink(Protocol):
     def samples(self, site: str, samples: list[SonicSample], recv_ns: int) -> None: ...
     def rejected(self, site: str, reason: str, detail: str, time_ns: int | None, payload: bytes | None,
-                 recv_ns: int) -> None: ...
+                 recv_ns: int, position: int | None = None) -> None: ...
     def events(self, site: str, ev: Events, recv_ns: int) -> None: ...
     def flush(self) -> None: ...
     def close(self) -> None: ...
@@ -124,10 +126,12 @@ class McapSink:
         self._write(f"/{site}/wind", "moorwatch.WindRecord", WIND_RECORD_SCHEMA, body, recv_ns, samples[0].time_ns)
 
     def rejected(self, site: str, reason: str, detail: str, time_ns: int | None, payload: bytes | None,
-                 recv_ns: int) -> None:
+                 recv_ns: int, position: int | None = None) -> None:
         text = None if payload is None else payload[:2048].decode("utf-8", errors="replace")
-        body = json.dumps({"site": site, "reason": reason, "detail": detail, "time_ns": time_ns,
-                           "payload": text}).encode()
+        rec = {"site": site, "reason": reason, "detail": detail, "time_ns": time_ns, "payload": text}
+        if position is not None:
+            rec["position"] = position
+        body = json.dumps(rec).encode()
         self._write(f"/{site}/rejected", "moorwatch.Rejected", REJECTED_SCHEMA, body, recv_ns,
                     time_ns if time_ns is not None else recv_ns)
 
@@ -181,7 +185,7 @@ class MemorySink:
     def samples(self, site, samples, recv_ns) -> None:
         self.samples_in += [(site, s) for s in samples]
 
-    def rejected(self, site, reason, detail, time_ns, payload, recv_ns) -> None:
+    def rejected(self, site, reason, detail, time_ns, payload, recv_ns, position=None) -> None:
         self.rejections.append((site, reason, detail))
 
     def events(self, site, ev, recv_ns) -> None:
