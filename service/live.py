@@ -201,9 +201,10 @@ class Service(Monitor):
             qb.undeclare()
 
 
-def build_pipelines(cfg: ServiceConfig) -> dict[str, SitePipeline]:
-    """Every configured site's pipeline; sites of one model share its structure and table."""
-    structures: dict = {}
+def build_pipelines(cfg: ServiceConfig, structures: dict | None = None) -> dict[str, SitePipeline]:
+    """Every configured site's pipeline; sites of one model share its structure and table.
+    ``structures``: assembled models by model entry to use instead of reading the files."""
+    structures = dict(structures or {})
     tables: dict = {}
     out = {}
     for sc in cfg.sites:

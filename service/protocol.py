@@ -9,6 +9,7 @@ the sensor's own sample time).
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from typing import Annotated, Any, Literal
@@ -183,7 +184,13 @@ def _explain(exc: ValidationError, prefix: str = "") -> str:
     return "; ".join(parts)
 
 
+@functools.cache
+def _schemas() -> str:
+    return json.dumps({m.__name__: m.model_json_schema() for m in (SonicSample, WindMessage, EstimateMessage,
+                                                                    LoadsMessage, AlertMessage, ComponentLoad)})
+
+
 def schemas() -> dict[str, dict]:
-    """JSON Schemas of every message, by name."""
-    return {m.__name__: m.model_json_schema() for m in (SonicSample, WindMessage, EstimateMessage,
-                                                         LoadsMessage, AlertMessage, ComponentLoad)}
+    """JSON Schemas of every message, by name (generated once: pydantic takes about 1.5 ms each
+    time, which the MCAP sink used to pay on every update)."""
+    return json.loads(_schemas())

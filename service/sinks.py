@@ -48,6 +48,9 @@ WIND_RECORD_SCHEMA = {
 }
 
 
+_SCHEMAS = schemas()
+
+
 class Sink(Protocol):
     def samples(self, site: str, samples: list[SonicSample], recv_ns: int) -> None: ...
     def rejected(self, site: str, reason: str, detail: str, time_ns: int | None, payload: bytes | None,
@@ -136,7 +139,7 @@ class McapSink:
                     time_ns if time_ns is not None else recv_ns)
 
     def events(self, site: str, ev: Events, recv_ns: int) -> None:
-        sch = schemas()
+        sch = _SCHEMAS
         for e in ev.estimates:
             self._write(f"/{site}/estimate", "moorwatch.Estimate", sch["EstimateMessage"],
                         e.model_dump_json().encode(), recv_ns, e.time_ns)

@@ -1,0 +1,304 @@
+"""Replay: recorded wind through exactly the pipeline and sinks of the live service.
+
+:func:`replay` reads one or more logs by a linear scan (constant memory, unfinished logs up to
+their last complete chunk), rebuilds the inputs the service received (``replay.sources``) and
+feeds them to a :class:`service.monitor.Monitor` built from the recorded configuration and
+model texts, or from another configuration (a what-if). The replay is driven by event time
+only; ``speed`` paces it against the wall clock for a live-looking feed. With ``compare`` the
+replayed estimates, loads and alert transitions are checked, message by message, against the
+ones the log recorded (:class:`Comparison`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from model.analysis import prepare
+from model.errors import ModelError
+from model.spec import parse_model_toml
+from replay.reader import Scan, read_metadata
+from replay.sources import FieldMapping, Input, RecordedOutput, RejectInput, foreign_inputs, moorwatch_inputs
+from service.config import ServiceConfig, SiteConfig
+from service.live import build_pipelines
+from service.monitor import Monitor
+from service.pipeline import Events
+
+NS = 1_000_000_000
+
+
+def recorded_config(path: str | Path) -> tuple[ServiceConfig | None, dict[str, str]]:
+    """The configuration and the model texts (by model entry) a moorwatch log recorded."""
+    meta = read_metadata(path)
+    cfg = None
+    if "configuration" in meta:
+        try:
+            cfg = ServiceConfig.model_validate_json(meta["configuration"]["json"])
+        except (ValidationError, KeyError) as exc:
+            raise ModelError(f"log {str(path)!r}: its recorded configuration is not valid: {exc}") from exc
+    return cfg, dict(meta.get("models", {}))
+
+
+def structures_from(models: dict[str, str]) -> dict:
+    """Assembled structures by model entry ('' = the embedded default) from recorded texts."""
+    out = {}
+    for key, text in models.items():
+        out[key or None] = prepare(parse_model_toml(text, f"<recorded model {key or 'embedded'}>"))
+    return out
+
+
+# ---- comparison with the recorded outputs -------------------------------------------------
+def _canon(data: Any) -> Any:
+    return json.loads(json.dumps(data))
+
+
+@dataclass
+class Comparison:
+    """Replayed against recorded outputs, per site and kind, in order (constant memory while
+    the two stay in step). ``matched``, ``mismatched``, ``missing`` (recorded, not replayed)
+    and ``extra`` (replayed, not recorded) count messages; ``examples`` keeps the first few
+    differences."""
+
+    matched: Counter = field(default_factory=Counter)
+    mismatched: Counter = field(default_factory=Counter)
+    missing: Counter = field(default_factory=Counter)
+    extra: Counter = field(default_factory=Counter)
+    examples: list[str] = field(default_factory=list)
+    _rec: dict = field(default_factory=dict)
+    _rep: dict = field(default_factory=dict)
+
+    @property
+    def identical(self) -> bool:
+        return not (sum(self.mismatched.values()) or sum(self.missing.values()) or sum(self.extra.values()))
+
+    def recorded(self, out: RecordedOutput) -> None:
+        self._rec.setdefault((out.site, out.kind), deque()).append(_canon(json.loads(out.data)))
+        self._match(out.site, out.kind)
+
+    def replayed(self, site: str, ev: Events) -> None:
+        for kind, msgs in (("estimate", ev.estimates), ("loads", ev.loads), ("alerts", ev.alerts)):
+            if msgs:
+                q = self._rep.setdefault((site, kind), deque())
+                q.extend(_canon(m.model_dump(mode="json")) for m in msgs)
+                self._match(site, kind)
+
+    def _match(self, site: str, kind: str) -> None:
+        a, b = self._rec.get((site, kind)), self._rep.get((site, kind))
+        while a and b:
+            x, y = a.popleft(), b.popleft()
+            if x == y:
+                self.matched[kind] += 1
+            else:
+                self.mismatched[kind] += 1
+                if len(self.examples) < 5:
+                    diff = sorted(k for k in set(x) | set(y) if x.get(k) != y.get(k))
+                    self.examples.append(f"{site} {kind} at {x.get('time_ns')}: fields {diff} differ")
+
+    def finish(self) -> None:
+        for (_, kind), q in self._rec.items():
+            self.missing[kind] += len(q)
+        for (_, kind), q in self._rep.items():
+            self.extra[kind] += len(q)
+
+    def summary(self) -> dict:
+        return {"identical": self.identical, "matched": dict(self.matched), "mismatched": dict(self.mismatched),
+                "missing": dict(self.missing), "extra": dict(self.extra), "examples": self.examples}
+
+
+class _CompareSink:
+    def __init__(self, comparison: Comparison):
+        self.c = comparison
+
+    def samples(self, site, samples, recv_ns) -> None:
+        pass
+
+    def rejected(self, site, reason, detail, time_ns, payload, recv_ns, position=None) -> None:
+        pass
+
+    def events(self, site, ev, recv_ns) -> None:
+        self.c.replayed(site, ev)
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+# ---- the replay ------------------------------------------------------------------------------
+@dataclass
+class ReplayResult:
+    files: list[str]
+    truncated: dict[str, str]
+    inputs: int
+    samples: int
+    accepted: int
+    rejected: dict[str, int]
+    estimates: int
+    loads: int
+    alerts: int
+    first_ns: int | None
+    last_ns: int | None
+    wall_s: float
+    comparison: dict | None = None
+
+    @property
+    def event_span_s(self) -> float:
+        return 0.0 if self.first_ns is None or self.last_ns is None else (self.last_ns - self.first_ns) / NS
+
+    @property
+    def speed_factor(self) -> float:
+        return self.event_span_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+class _Counter:
+    def __init__(self) -> None:
+        self.estimates = self.loads = self.alerts = 0
+
+    def samples(self, site, samples, recv_ns) -> None:
+        pass
+
+    def rejected(self, site, reason, detail, time_ns, payload, recv_ns, position=None) -> None:
+        pass
+
+    def events(self, site, ev, recv_ns) -> None:
+        self.estimates += len(ev.estimates)
+        self.loads += len(ev.loads)
+        self.alerts += len(ev.alerts)
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def iter_inputs(paths: list[Path], scans: list[Scan], topic: str | None, site: str | None,
+                mapping: FieldMapping | None) -> Iterator[Input]:
+    for p in paths:
+        if topic is not None:
+            scan = Scan(p, topics={topic})
+            scans.append(scan)
+            yield from foreign_inputs(scan, topic, site or "replay", mapping or FieldMapping())
+        else:
+            scan = Scan(p)
+            scans.append(scan)
+            yield from moorwatch_inputs(scan)
+
+
+def _in_range(t: int, start_ns: int | None, end_ns: int | None) -> bool:
+    return (start_ns is None or t >= start_ns) and (end_ns is None or t < end_ns)
+
+
+def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = None, *,
+           sites: list[str] | None = None, start_ns: int | None = None, end_ns: int | None = None,
+           speed: float | None = None, compare: bool = False, topic: str | None = None,
+           mapping: FieldMapping | None = None,
+           progress: Callable[[int, int, int | None], None] | None = None) -> ReplayResult:
+    """Replay ``paths`` in order through the pipeline into ``sinks`` (closed at the end).
+
+    ``config``: None uses the configuration and models recorded in the first log (a foreign
+    log then gets one default site named by ``sites[0]`` or 'replay'). ``sites``: only these.
+    ``start_ns``/``end_ns``: only samples with start <= time < end (event time, ns). ``speed``:
+    None as fast as possible, else event seconds per wall second. ``compare``: check the
+    replay against the recorded outputs (meaningful with the recorded configuration).
+    ``topic``/``mapping``: read a foreign log's JSON messages on ``topic``. ``progress(bytes
+    done, bytes total, last event ns)`` is called as the scan advances."""
+    files = [Path(p) for p in paths]
+    for p in files:
+        if not p.is_file():
+            raise ModelError(f"log {str(p)!r} does not exist")
+    structures: dict = {}
+    if config is None:
+        cfg, models = (None, {}) if topic is not None else recorded_config(files[0])
+        if cfg is None:
+            if topic is None:
+                raise ModelError(f"log {str(files[0])!r} has no recorded configuration: give --config, or "
+                                 "--topic and --fields for a log from another recorder")
+            cfg = ServiceConfig(sites=[SiteConfig(id=(sites or ["replay"])[0])], mcap={"path": None})
+        structures = structures_from(models)
+    else:
+        cfg = config
+    if sites:
+        unknown = sorted(set(sites) - {s.id for s in cfg.sites})
+        if unknown:
+            raise ModelError(f"--site {unknown}: not in the configuration; it has {[s.id for s in cfg.sites]}")
+        cfg = cfg.model_copy(update={"sites": [s for s in cfg.sites if s.id in sites]})
+    pipelines = build_pipelines(cfg, structures)
+    counter = _Counter()
+    comparison = Comparison() if compare else None
+    all_sinks = [*sinks, counter] + ([_CompareSink(comparison)] if comparison else [])
+    monitor = Monitor(pipelines, all_sinks, json.loads(cfg.model_dump_json()))
+    wanted = set(pipelines)
+    scans: list[Scan] = []
+    total = sum(p.stat().st_size for p in files)
+    done_before = 0
+    n_inputs = n_samples = 0
+    first = last = None
+    wall0 = time.perf_counter()
+    pace0: tuple[int, float] | None = None
+    last_report = 0.0
+    try:
+        for item in iter_inputs(files, scans, topic, (sites or [None])[0], mapping):
+            if isinstance(item, RecordedOutput):
+                if comparison is not None and item.site in wanted and _in_range(item.time_ns, start_ns, end_ns):
+                    comparison.recorded(item)
+                continue
+            if item.site not in wanted:
+                if topic is None and sites:
+                    continue  # filtered out on purpose
+            n_inputs += 1
+            if isinstance(item, RejectInput):
+                monitor.counts.received += 1
+                monitor.reject(item.site, item.reason, item.detail, item.time_ns, item.payload, item.recv_ns)
+                continue
+            samples = [s for s in item.samples if _in_range(s.time_ns, start_ns, end_ns)]
+            if not samples:
+                continue
+            t = max(s.time_ns for s in samples)
+            if speed is not None:
+                if pace0 is None:
+                    pace0 = (t, time.perf_counter())
+                ahead = (t - pace0[0]) / NS / speed - (time.perf_counter() - pace0[1])
+                if ahead > 0:
+                    time.sleep(ahead)
+            monitor.counts.received += 1
+            if item.site not in pipelines:
+                monitor.reject(item.site, "unknown_site", f"site {item.site!r} is not configured", None, None,
+                               item.recv_ns)
+                continue
+            monitor.feed(item.site, samples, item.recv_ns)
+            n_samples += len(samples)
+            first = t if first is None else min(first, min(s.time_ns for s in samples))
+            last = t if last is None else max(last, t)
+            if progress is not None and time.perf_counter() - last_report > 0.1:
+                last_report = time.perf_counter()
+                pos = scans[-1].position if scans else 0
+                if len(scans) > 1:
+                    done_before = sum(p.stat().st_size for p in files[: len(scans) - 1])
+                progress(done_before + pos, total, last)
+    finally:
+        monitor.close()
+    if comparison is not None:
+        comparison.finish()
+    if progress is not None:
+        progress(total, total, last)
+    if n_samples == 0:
+        what = f"topic {topic!r}" if topic else "the moorwatch wind channels (/<site>/wind)"
+        seen = sorted(set().union(*(s.topics_seen for s in scans)))
+        why = (f"{sum(s.messages for s in scans)} messages on {what} but no usable sample (rejected: "
+               f"{dict(monitor.rejections)})" if any(s.messages for s in scans) else f"no messages on {what}")
+        raise ModelError(f"log(s) {', '.join(map(str, files))}: nothing usable: {why}; topics in the log: {seen}; "
+                         "for another recorder's log give --topic and --fields (see `moorwatch replay --help`)")
+    return ReplayResult(
+        files=[str(p) for p in files], truncated={str(s.path): s.error or "" for s in scans if s.truncated},
+        inputs=n_inputs, samples=n_samples, accepted=monitor.counts.accepted, rejected=dict(monitor.rejections),
+        estimates=counter.estimates, loads=counter.loads, alerts=counter.alerts, first_ns=first, last_ns=last,
+        wall_s=time.perf_counter() - wall0, comparison=comparison.summary() if comparison else None)

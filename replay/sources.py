@@ -1,0 +1,244 @@
+"""What a log holds, as the inputs the service received: moorwatch logs and foreign logs.
+
+A moorwatch log (written by :class:`service.sinks.McapSink`) keeps, per site, the accepted
+samples of each received message on ``/<site>/wind`` and every rejection on ``/<site>/rejected``;
+a sample the estimator rejected carries its JSON and its position among the message's valid
+samples. :func:`moorwatch_inputs` rebuilds each message's valid samples in their original
+order (so the estimator sees exactly what it saw live) and passes the other rejections
+through. :func:`foreign_inputs` maps JSON messages of another recorder's topic onto samples
+through a :class:`FieldMapping`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+from pydantic import ValidationError
+
+from model.errors import ModelError
+from model.wind import REASONS
+from replay.reader import Record
+from service.protocol import SonicSample
+
+NS = 1_000_000_000
+ESTIMATOR_REASONS = frozenset(REASONS)
+
+
+@dataclass(frozen=True)
+class WindInput:
+    """One received message's valid samples, in the order received; ``recv_ns`` its log time."""
+
+    site: str
+    samples: list[SonicSample]
+    recv_ns: int
+
+
+@dataclass(frozen=True)
+class RejectInput:
+    """A rejection that never reached the estimator (malformed message, invalid sample...)."""
+
+    site: str
+    reason: str
+    detail: str
+    time_ns: int | None
+    payload: bytes | None
+    recv_ns: int
+
+
+@dataclass(frozen=True)
+class RecordedOutput:
+    """An output the recording service published: ``kind`` estimate, loads or alerts."""
+
+    site: str
+    kind: str
+    data: bytes
+    time_ns: int
+
+
+Input = WindInput | RejectInput | RecordedOutput
+
+
+def _site_kind(topic: str) -> tuple[str, str] | None:
+    parts = topic.strip("/").split("/")
+    if len(parts) != 2:
+        return None
+    return parts[0], parts[1]
+
+
+def moorwatch_inputs(records: Iterable[Record]) -> Iterator[Input]:
+    """See the module docstring. Records must come in the order written (a linear scan)."""
+    pending: dict[str, tuple[int, list[tuple[int, SonicSample]]]] = {}
+
+    def flush(site: str, accepted: list[SonicSample] | None = None) -> WindInput | None:
+        recv, rejected = pending.pop(site, (None, []))
+        accepted = accepted or []
+        if not rejected and not accepted:
+            return None
+        n = len(accepted) + len(rejected)
+        out: list[SonicSample | None] = [None] * n
+        for pos, s in rejected:
+            if pos < n:
+                out[pos] = s
+        it = iter(accepted)
+        merged = [s if s is not None else next(it) for s in out]
+        return WindInput(site, merged, recv)
+
+    for rec in records:
+        sk = _site_kind(rec.topic)
+        if sk is None:
+            continue
+        site, kind = sk
+        if kind == "rejected" and rec.schema == "moorwatch.Rejected":
+            d = rec.json()
+            pos = d.get("position")
+            if d.get("reason") in ESTIMATOR_REASONS and pos is not None and d.get("payload"):
+                group = pending.get(site)
+                if group is not None and (group[0] != rec.log_time or any(p == pos for p, _ in group[1])):
+                    done = flush(site)
+                    if done:
+                        yield done
+                    group = None
+                if group is None:
+                    group = pending.setdefault(site, (rec.log_time, []))
+                group[1].append((int(pos), SonicSample.model_validate_json(d["payload"])))
+                continue
+            payload = d.get("payload")
+            yield RejectInput(site, d.get("reason", "?"), d.get("detail", ""), d.get("time_ns"),
+                              None if payload is None else payload.encode(), rec.log_time)
+        elif kind == "wind" and rec.schema == "moorwatch.WindRecord":
+            d = rec.json()
+            samples = [SonicSample.model_validate(s) for s in d["samples"]]
+            group = pending.get(site)
+            if group is not None and group[0] != rec.log_time:
+                done = flush(site)
+                if done:
+                    yield done
+            done = flush(site, samples) if site in pending else WindInput(site, samples, rec.log_time)
+            if done:
+                yield done
+        elif kind in ("estimate", "loads", "alerts"):
+            if site in pending:  # every sample of that message was rejected
+                done = flush(site)
+                if done:
+                    yield done
+            yield RecordedOutput(site, kind, rec.data, rec.publish_time)
+    for site in list(pending):
+        done = flush(site)
+        if done:
+            yield done
+
+
+# ---- foreign logs -------------------------------------------------------------------------
+FIELDS = ("u", "v", "w", "time", "temperature")
+
+
+@dataclass(frozen=True)
+class FieldMapping:
+    """Where a foreign JSON message keeps each quantity: dotted paths such as ``header.stamp``.
+    ``u``, ``v``, ``w``: wind components (m/s, sensor frame, z up); ``time``: the sample time,
+    an integer in ``time_unit`` (ns, us, ms, s), a float in seconds, or an object with
+    ``sec``/``secs`` and ``nsec``/``nsecs`` or ``nanosec``; ``temperature``: optional (K)."""
+
+    u: str = "u"
+    v: str = "v"
+    w: str = "w"
+    time: str = "time"
+    temperature: str | None = None
+    time_unit: str = "auto"
+
+    @classmethod
+    def parse(cls, text: str | None, time_unit: str = "auto") -> FieldMapping:
+        """From ``u=Ux,v=Uy,w=Uz,time=header.stamp`` (the names not given keep their defaults)."""
+        if time_unit not in ("auto", "ns", "us", "ms", "s"):
+            raise ModelError(f"--time-unit {time_unit!r}: expected auto, ns, us, ms or s")
+        vals: dict[str, Any] = {}
+        for part in (text or "").split(","):
+            if not part.strip():
+                continue
+            key, sep, path = part.partition("=")
+            key = key.strip()
+            if not sep or key not in FIELDS or not path.strip():
+                raise ModelError(f"--fields {text!r}: item {part!r}: expected NAME=PATH with NAME one of "
+                                 f"{', '.join(FIELDS)}, for example u=Ux,v=Uy,w=Uz,time=header.stamp")
+            vals[key] = path.strip()
+        return cls(**vals, time_unit=time_unit)
+
+
+def _get(obj: Any, path: str) -> Any:
+    for part in path.split("."):
+        if isinstance(obj, dict) and part in obj:
+            obj = obj[part]
+        elif isinstance(obj, list) and part.isdigit() and int(part) < len(obj):
+            obj = obj[int(part)]
+        else:
+            raise KeyError(path)
+    return obj
+
+
+_UNITS = {"ns": 1, "us": 1_000, "ms": 1_000_000, "s": NS}
+
+
+def time_ns_of(value: Any, unit: str = "auto") -> int:
+    """A time stamp (see :class:`FieldMapping`) in integer ns since the Unix epoch."""
+    if isinstance(value, dict):
+        sec = value.get("sec", value.get("secs"))
+        nsec = value.get("nsec", value.get("nsecs", value.get("nanosec", 0)))
+        if not isinstance(sec, int) or not isinstance(nsec, int):
+            raise ValueError(f"time stamp {value!r}: expected integer sec/secs and nsec/nsecs/nanosec")
+        return sec * NS + nsec
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"time {value!r}: expected a number or a {{sec, nsec}} object")
+    if not math.isfinite(value):
+        raise ValueError(f"time {value!r}: expected a finite number")
+    if unit == "auto":
+        if isinstance(value, float) or abs(value) < 1e11:
+            unit = "s"  # seconds, as floats usually are (until year 5138)
+        elif abs(value) < 1e14:
+            unit = "ms"
+        elif abs(value) < 1e17:
+            unit = "us"
+        else:
+            unit = "ns"
+    if isinstance(value, float):
+        return round(value * _UNITS[unit])
+    return value * _UNITS[unit]
+
+
+def foreign_inputs(records: Iterable[Record], topic: str, site: str, mapping: FieldMapping) -> Iterator[Input]:
+    """Each JSON message on ``topic`` as one sample, or a batch where the mapped fields are
+    arrays; a message that does not fit the mapping becomes an ``invalid_sample`` rejection
+    naming the field."""
+    for rec in records:
+        if rec.topic != topic:
+            continue
+        try:
+            data = rec.json()
+        except ValueError as exc:
+            yield RejectInput(site, "malformed_json", f"{topic}: not JSON: {exc}", None, rec.data[:2048],
+                              rec.log_time)
+            continue
+        try:
+            vals = {k: _get(data, getattr(mapping, k)) for k in ("u", "v", "w", "time")}
+            if mapping.temperature:
+                vals["temperature"] = _get(data, mapping.temperature)
+        except KeyError as exc:
+            yield RejectInput(site, "invalid_sample", f"{topic}: field {exc.args[0]!r} missing (mapping "
+                              f"u={mapping.u},v={mapping.v},w={mapping.w},time={mapping.time})", None,
+                              rec.data[:2048], rec.log_time)
+            continue
+        n = len(vals["u"]) if isinstance(vals["u"], list) else None
+        rows = ([{k: v[i] for k, v in vals.items()} for i in range(n)]
+                if n is not None and all(isinstance(v, list) and len(v) == n for v in vals.values()) else [vals])
+        good = []
+        for row in rows:
+            try:
+                good.append(SonicSample(time_ns=time_ns_of(row["time"], mapping.time_unit), u_m_s=row["u"],
+                                        v_m_s=row["v"], w_m_s=row["w"], temperature_k=row.get("temperature")))
+            except (ValueError, TypeError, ValidationError) as exc:
+                yield RejectInput(site, "invalid_sample", f"{topic}: {exc}".replace("\n", " ")[:500], None,
+                                  rec.data[:2048], rec.log_time)
+        if good:
+            yield WindInput(site, good, rec.log_time)
