@@ -12,6 +12,7 @@ ones the log recorded (:class:`Comparison`).
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterator
@@ -71,6 +72,7 @@ class Comparison:
     missing: Counter = field(default_factory=Counter)
     extra: Counter = field(default_factory=Counter)
     examples: list[str] = field(default_factory=list)
+    max_rel_diff: float = 0.0
     _rec: dict = field(default_factory=dict)
     _rep: dict = field(default_factory=dict)
 
@@ -97,9 +99,12 @@ class Comparison:
                 self.matched[kind] += 1
             else:
                 self.mismatched[kind] += 1
+                rel = _max_rel_diff(x, y)
+                self.max_rel_diff = max(self.max_rel_diff, rel)
                 if len(self.examples) < 5:
                     diff = sorted(k for k in set(x) | set(y) if x.get(k) != y.get(k))
-                    self.examples.append(f"{site} {kind} at {x.get('time_ns')}: fields {diff} differ")
+                    self.examples.append(f"{site} {kind} at {x.get('time_ns')}: fields {diff} differ "
+                                         f"(largest relative difference {rel:.3g})")
 
     def finish(self) -> None:
         for (_, kind), q in self._rec.items():
@@ -109,7 +114,26 @@ class Comparison:
 
     def summary(self) -> dict:
         return {"identical": self.identical, "matched": dict(self.matched), "mismatched": dict(self.mismatched),
-                "missing": dict(self.missing), "extra": dict(self.extra), "examples": self.examples}
+                "missing": dict(self.missing), "extra": dict(self.extra), "examples": self.examples,
+                "max_rel_diff": self.max_rel_diff}
+
+
+def _max_rel_diff(x: Any, y: Any) -> float:
+    """The largest relative difference between the numbers of two JSON values of one shape
+    (inf where the shapes or the non-numbers differ)."""
+    if isinstance(x, dict) and isinstance(y, dict):
+        if x.keys() != y.keys():
+            return math.inf
+        return max((_max_rel_diff(x[k], y[k]) for k in x), default=0.0)
+    if isinstance(x, list) and isinstance(y, list):
+        if len(x) != len(y):
+            return math.inf
+        return max((_max_rel_diff(a, b) for a, b in zip(x, y, strict=True)), default=0.0)
+    if isinstance(x, int | float) and isinstance(y, int | float) and not isinstance(x, bool):
+        if x == y:
+            return 0.0
+        return abs(x - y) / max(abs(x), abs(y))
+    return 0.0 if x == y else math.inf
 
 
 class _CompareSink:

@@ -106,6 +106,35 @@ def build_parser() -> argparse.ArgumentParser:
     rc = sub.add_parser("recover", help="copy a cut-off MCAP log into a complete file")
     rc.add_argument("file")
     rc.add_argument("--out")
+
+    rp = sub.add_parser("replay", help="recorded wind through the same pipeline and sinks as serve",
+                        description="Replay MCAP logs through the live pipeline. With the configuration recorded in "
+                                    "the log it reproduces the recorded outputs exactly (--compare checks it); with "
+                                    "--config another one it gives the what-if outputs.")
+    rp.add_argument("logs", nargs="+", metavar="LOG.mcap")
+    rp.add_argument("--config", help="a service configuration (TOML); default the one recorded in the log")
+    rp.add_argument("--site", action="append", help="only this site (repeatable); names a foreign log's site")
+    rp.add_argument("--start", help="event time to start at: ISO 8601 (UTC) or seconds since the epoch")
+    rp.add_argument("--end", help="event time to end before")
+    rp.add_argument("--speed", default="max", help="'max' (default) or event seconds per wall second")
+    rp.add_argument("--out", metavar="FILE.mcap", help="write the replay's log here")
+    rp.add_argument("--rerun", nargs="+", metavar="MODE", help="spawn | connect [URL] | save FILE | off")
+    rp.add_argument("--publish", action="store_true", help="put the recorded samples back onto Zenoh instead")
+    rp.add_argument("--endpoint", action="append", help="Zenoh endpoint for --publish (tcp/127.0.0.1:7447)")
+    rp.add_argument("--prefix", default="moorwatch", help="key prefix for --publish")
+    rp.add_argument("--compare", action="store_true",
+                    help="check the outputs against those recorded in the log; exit 1 if they differ")
+    rp.add_argument("--topic", help="a foreign log: the topic of its JSON wind messages")
+    rp.add_argument("--fields", help="a foreign log's field paths, e.g. u=Ux,v=Uy,w=Uz,time=header.stamp")
+    rp.add_argument("--time-unit", default="auto", help="a foreign log's integer times: auto, ns, us, ms or s")
+
+    cp = sub.add_parser("compare", help="two logs side by side (a run and its what-if replay)")
+    cp.add_argument("a")
+    cp.add_argument("b")
+
+    rr_ = sub.add_parser("report", help="a log's wind, alerts and probabilities: PNG plots and an HTML page")
+    rr_.add_argument("log", nargs="+", metavar="LOG.mcap")
+    rr_.add_argument("--out", help="folder (default <log>-report beside the log)")
     return ap
 
 
@@ -181,6 +210,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "demo":
             commands.demo(args.out, args.speed)
             return 0
+        if args.command in ("replay", "compare", "report"):
+            from replay import commands as rc
+
+            return {"replay": rc.run_replay, "compare": rc.run_compare, "report": rc.run_report}[args.command](args)
         if args.command == "recover":
             n, dst = commands.recover(args.file, args.out)
             print(f"recovered {n} messages into {dst}")

@@ -1,0 +1,200 @@
+"""The `moorwatch replay`, `compare` and `report` commands."""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+from model.errors import ModelError
+from replay.run import recorded_config, replay
+from replay.sources import FieldMapping, WindInput
+
+NS = 1_000_000_000
+
+
+def parse_time(text: str | None) -> int | None:
+    """'2026-12-12T03:00:00Z' (ISO 8601, UTC when no zone is given) or seconds since the Unix
+    epoch -> ns; None stays None."""
+    if text is None:
+        return None
+    try:
+        return round(float(text) * NS)
+    except ValueError:
+        pass
+    try:
+        d = datetime.fromisoformat(text.replace("Z", "+00:00"))
+    except ValueError:
+        raise ModelError(f"time {text!r}: expected ISO 8601 (2026-12-12T03:00:00Z) or seconds since the epoch") \
+            from None
+    if d.tzinfo is None:
+        d = d.replace(tzinfo=UTC)
+    return round(d.timestamp() * NS)
+
+
+def _progress_bar():
+    from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
+
+    bar = Progress(TextColumn("replay"), BarColumn(), TaskProgressColumn(), TextColumn("{task.fields[rate]}"),
+                   TextColumn("event {task.fields[event]}"), TimeRemainingColumn(), transient=False,
+                   disable=not sys.stderr.isatty())
+    task = bar.add_task("replay", total=1, rate="", event="-")
+    t0 = time.perf_counter()
+    first: list[int] = []
+
+    def update(done: int, total: int, last_ns: int | None) -> None:
+        if last_ns is not None and not first:
+            first.append(last_ns)
+        span = (last_ns - first[0]) / NS if last_ns is not None and first else 0.0
+        wall = max(time.perf_counter() - t0, 1e-9)
+        when = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(last_ns / NS)) if last_ns else "-"
+        bar.update(task, completed=done, total=max(total, 1), rate=f"{span / wall:,.0f}x real time", event=when)
+
+    return bar, update
+
+
+def _metadata(cfg, models: dict[str, str], sources: list[str]) -> dict[str, dict[str, str]]:
+    from service.modelfile import model_text
+
+    texts = {}
+    for sc in cfg.sites:
+        key = sc.model or ""
+        texts[key] = models[key] if key in models else model_text(sc.model)
+    return {"configuration": {"json": cfg.model_dump_json()}, "models": texts,
+            "replay": {"sources": json.dumps(sources)}}
+
+
+def run_replay(args) -> int:
+    from service.config import load_config
+    from service.sinks import McapSink
+
+    files = [str(f) for f in args.logs]
+    mapping = FieldMapping.parse(args.fields, args.time_unit) if (args.fields or args.topic) else None
+    cfg = load_config(args.config) if args.config else None
+    start, end = parse_time(args.start), parse_time(args.end)
+    speed = None if args.speed == "max" else float(args.speed)
+    if speed is not None and not speed > 0:
+        raise ModelError(f"--speed {args.speed!r}: expected 'max' or a factor > 0")
+    if args.publish:
+        return _publish(files, args, mapping, start, end, speed)
+    rec_cfg, models = (None, {}) if args.topic else recorded_config(files[0])
+    eff = cfg or rec_cfg
+    sinks: list = []
+    if args.out:
+        if eff is None:
+            from service.config import ServiceConfig, SiteConfig
+
+            eff = ServiceConfig(sites=[SiteConfig(id=args.site[0] if args.site else "replay")])
+        sinks.append(McapSink(args.out, metadata=_metadata(eff, models, files)))
+    if args.rerun:
+        import rerun as rr
+
+        from service.cli import _rerun_override
+        from service.live import site_settings
+        from service.rerun_sink import RerunSink
+
+        ov = _rerun_override(args.rerun)
+        if ov["mode"] != "off":
+            rec = rr.RecordingStream("moorwatch-replay")
+            {"spawn": lambda: rec.spawn(), "connect": lambda: rec.connect_grpc(ov.get("url")) if ov.get("url")
+             else rec.connect_grpc(), "save": lambda: rec.save(ov["path"])}[ov["mode"]]()
+            structures = {}
+            if eff is not None:
+                from replay.run import structures_from
+
+                cache = structures_from(models)
+                structures = {sc.id: site_settings(sc, cache).structure for sc in eff.sites}
+            sinks.append(RerunSink(rec, structures))
+    bar, update = _progress_bar()
+    with bar:
+        res = replay(files, sinks, cfg, sites=args.site, start_ns=start, end_ns=end, speed=speed,
+                     compare=args.compare, topic=args.topic, mapping=mapping, progress=update)
+    _print_result(res, args.out)
+    if args.compare and res.comparison and not res.comparison["identical"]:
+        return 1
+    return 0
+
+
+def _print_result(res, out: str | None) -> None:
+    span = res.event_span_s
+    print(f"replayed {len(res.files)} file(s): {res.samples} samples over {span:.0f} s of event time in "
+          f"{res.wall_s:.1f} s ({res.speed_factor:,.0f}x real time)")
+    print(f"accepted {res.accepted}, rejected {sum(res.rejected.values())} {res.rejected or ''}; "
+          f"{res.estimates} estimates, {res.loads} loads, {res.alerts} alert transitions")
+    for f, why in res.truncated.items():
+        print(f"{f}: the log was not finished (its writer died): read up to its last complete chunk ({why})")
+    if res.comparison is not None:
+        c = res.comparison
+        verdict = "identical to the recorded outputs" if c["identical"] else "DIFFERENT from the recorded outputs"
+        print(f"comparison: {verdict}: matched {c['matched']}, mismatched {c['mismatched']}, "
+              f"missing {c['missing']}, extra {c['extra']}")
+        for ex in c["examples"]:
+            print(f"  {ex}")
+    if out:
+        print(f"wrote {out}")
+
+
+def _publish(files, args, mapping, start, end, speed) -> int:
+    """Put the recorded samples back onto Zenoh as a live feed, at ``speed``."""
+    import zenoh
+
+    from replay.reader import Scan
+    from replay.run import iter_inputs
+    from service.commands import _stop_on_signals
+    from service.live import open_with_retry, zenoh_config
+
+    stop = _stop_on_signals() if threading.current_thread() is threading.main_thread() else threading.Event()
+    session = open_with_retry(zenoh_config("client", args.endpoint or ["tcp/127.0.0.1:7447"]), stop)
+    if session is None:
+        return 0
+    n = 0
+    try:
+        pubs: dict[str, zenoh.Publisher] = {}
+        scans: list[Scan] = []
+        pace0 = None
+        for item in iter_inputs([Path(f) for f in files], scans, args.topic, (args.site or [None])[0], mapping):
+            if stop.is_set():
+                break
+            if not isinstance(item, WindInput) or (args.site and item.site not in args.site):
+                continue
+            samples = [s for s in item.samples if (start is None or s.time_ns >= start) and
+                       (end is None or s.time_ns < end)]
+            if not samples:
+                continue
+            t = max(s.time_ns for s in samples)
+            if speed is not None:
+                pace0 = pace0 or (t, time.perf_counter())
+                ahead = (t - pace0[0]) / NS / speed - (time.perf_counter() - pace0[1])
+                if ahead > 0:
+                    stop.wait(ahead)
+            if item.site not in pubs:
+                pubs[item.site] = session.declare_publisher(f"{args.prefix}/{item.site}/wind",
+                                                            congestion_control=zenoh.CongestionControl.BLOCK)
+            body = {"v": 1, "samples": [s.model_dump(exclude_none=True) for s in samples]}
+            pubs[item.site].put(json.dumps(body).encode())
+            n += 1
+        for p in pubs.values():
+            p.undeclare()
+    finally:
+        session.close()
+    print(f"published {n} messages to {args.prefix}/<site>/wind")
+    return 0
+
+
+def run_compare(args) -> int:
+    from replay.report import compare_logs
+
+    text, _ = compare_logs(args.a, args.b)
+    print(text)
+    return 0
+
+
+def run_report(args) -> int:
+    from replay.report import write_report
+
+    out = write_report(args.log, args.out)
+    print(f"wrote {out / 'report.html'} and its plots in {out}")
+    return 0
