@@ -274,19 +274,23 @@ def _plots(stats: LogStats, out: Path) -> list[Path]:
 
     files = []
     for s in stats.sites.values():
+        if not (s.estimates or s.loads):
+            continue  # a site seen only in rejections (an unknown site) has nothing to plot
         th = stats.thresholds_for(s.site)
+        hours = s.duration_s > 7200
+        div, xlabel = (3600, "hours since the first sample") if hours else (60, "minutes since the first sample")
         fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
         t, u = s.bins.series("U")
-        a1.plot(t / 3600, u, label="U")
+        a1.plot(t / div, u, label="U")
         for name in ("sigma_u", "sigma_v", "sigma_w"):
             tt, v = s.bins.series(name)
-            a1.plot(tt / 3600, v, label=name)
+            a1.plot(tt / div, v, label=name)
         a1.set_ylabel("m/s")
         a1.legend(loc="upper right", fontsize=8)
         tt, ti = s.bins.series("TI")
-        a2.plot(tt / 3600, ti, color="C4")
+        a2.plot(tt / div, ti, color="C4")
         a2.set_ylabel("turbulence intensity")
-        a2.set_xlabel("hours since the first sample")
+        a2.set_xlabel(xlabel)
         fig.suptitle(f"{s.site}: wind and turbulence")
         files.append(_save(fig, out / f"{s.site}-wind.png"))
 
@@ -296,20 +300,20 @@ def _plots(stats: LogStats, out: Path) -> list[Path]:
         for c in comps:
             tt, v = s.bins.series(f"rms/{c}")
             if v.size:
-                a1.plot(tt / 3600, v, label=c)
+                a1.plot(tt / div, v, label=c)
         a1.set_ylabel("RMS (N, N m)")
         a1.set_yscale("log")
         a1.legend(loc="upper right", fontsize=7, ncol=3)
         for (c, kind) in sorted(s.highest):
             tt, v = s.bins.series(f"p_{kind}/{c}", "max")
             if v.size:
-                a2.plot(tt / 3600, np.maximum(v, 1e-12), label=f"{kind} {c}", ls="-" if kind == "overload" else "--")
+                a2.plot(tt / div, np.maximum(v, 1e-12), label=f"{kind} {c}", ls="-" if kind == "overload" else "--")
         for key in ("overload_warning", "overload_critical", "slack_warning", "slack_critical"):
             a2.axhline(th[key], color="grey", lw=0.6, ls=":")
         a2.set_yscale("log")
         a2.set_ylim(1e-8, 1.5)
         a2.set_ylabel("probability within the exposure")
-        a2.set_xlabel("hours since the first sample")
+        a2.set_xlabel(xlabel)
         a2.legend(loc="lower right", fontsize=7, ncol=3)
         fig.suptitle(f"{s.site}: load RMS and probabilities")
         files.append(_save(fig, out / f"{s.site}-loads.png"))

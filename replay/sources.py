@@ -11,6 +11,7 @@ through a :class:`FieldMapping`.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -83,52 +84,62 @@ def moorwatch_inputs(records: Iterable[Record]) -> Iterator[Input]:
             if pos < n:
                 out[pos] = s
         it = iter(accepted)
-        merged = [s if s is not None else next(it) for s in out]
-        return WindInput(site, merged, recv)
+        merged = [s if s is not None else next(it, None) for s in out]
+        return WindInput(site, [s for s in merged if s is not None], recv)
 
     for rec in records:
         sk = _site_kind(rec.topic)
         if sk is None:
             continue
         site, kind = sk
-        if kind == "rejected" and rec.schema == "moorwatch.Rejected":
-            d = rec.json()
-            pos = d.get("position")
-            if d.get("reason") in ESTIMATOR_REASONS and pos is not None and d.get("payload"):
-                group = pending.get(site)
-                if group is not None and (group[0] != rec.log_time or any(p == pos for p, _ in group[1])):
-                    done = flush(site)
-                    if done:
-                        yield done
-                    group = None
-                if group is None:
-                    group = pending.setdefault(site, (rec.log_time, []))
-                group[1].append((int(pos), SonicSample.model_validate_json(d["payload"])))
-                continue
-            payload = d.get("payload")
-            yield RejectInput(site, d.get("reason", "?"), d.get("detail", ""), d.get("time_ns"),
-                              None if payload is None else payload.encode(), rec.log_time)
-        elif kind == "wind" and rec.schema == "moorwatch.WindRecord":
-            d = rec.json()
-            samples = [SonicSample.model_validate(s) for s in d["samples"]]
-            group = pending.get(site)
-            if group is not None and group[0] != rec.log_time:
-                done = flush(site)
-                if done:
-                    yield done
-            done = flush(site, samples) if site in pending else WindInput(site, samples, rec.log_time)
-            if done:
-                yield done
-        elif kind in ("estimate", "loads", "alerts"):
-            if site in pending:  # every sample of that message was rejected
-                done = flush(site)
-                if done:
-                    yield done
-            yield RecordedOutput(site, kind, rec.data, rec.publish_time)
+        try:
+            items = list(_one(rec, site, kind, pending, flush))
+        except (ValueError, KeyError, TypeError, ValidationError) as exc:
+            detail = f"{rec.topic} record at log time {rec.log_time} cannot be read: {exc}".replace("\n", " ")
+            items = [RejectInput(site, "unreadable_record", detail[:500], None, rec.data[:2048], rec.log_time)]
+        yield from items
     for site in list(pending):
         done = flush(site)
         if done:
             yield done
+
+
+def _one(rec: Record, site: str, kind: str, pending: dict, flush) -> Iterator[Input]:
+    """The inputs one record completes (see :func:`moorwatch_inputs`)."""
+    if kind == "rejected" and rec.schema == "moorwatch.Rejected":
+        d = rec.json()
+        pos = d.get("position")
+        if d.get("reason") in ESTIMATOR_REASONS and pos is not None and d.get("payload"):
+            group = pending.get(site)
+            if group is not None and (group[0] != rec.log_time or any(p == pos for p, _ in group[1])):
+                done = flush(site)
+                if done:
+                    yield done
+                group = None
+            if group is None:
+                group = pending.setdefault(site, (rec.log_time, []))
+            group[1].append((int(pos), SonicSample.model_validate(json.loads(d["payload"]))))
+            return
+        payload = d.get("payload")
+        yield RejectInput(site, d.get("reason", "?"), d.get("detail", ""), d.get("time_ns"),
+                          None if payload is None else payload.encode(), rec.log_time)
+    elif kind == "wind" and rec.schema == "moorwatch.WindRecord":
+        d = rec.json()
+        samples = [SonicSample.model_validate(s) for s in d["samples"]]
+        group = pending.get(site)
+        if group is not None and group[0] != rec.log_time:
+            done = flush(site)
+            if done:
+                yield done
+        done = flush(site, samples) if site in pending else WindInput(site, samples, rec.log_time)
+        if done:
+            yield done
+    elif kind in ("estimate", "loads", "alerts"):
+        if site in pending:  # every sample of that message was rejected
+            done = flush(site)
+            if done:
+                yield done
+        yield RecordedOutput(site, kind, rec.data, rec.publish_time)
 
 
 # ---- foreign logs -------------------------------------------------------------------------

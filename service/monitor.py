@@ -8,6 +8,7 @@ from Zenoh; replay (``replay.run``) feeds it from MCAP logs. Never raises on bad
 
 from __future__ import annotations
 
+import json
 import logging
 from collections import Counter
 from dataclasses import dataclass
@@ -90,8 +91,9 @@ class Monitor:
         accepted = [s for s, v in zip(good, verdicts, strict=True) if not v]
         for i, (s, v) in enumerate(zip(good, verdicts, strict=True)):
             if v:
+                # json.dumps keeps NaN and infinities (as NaN, Infinity) where pydantic would write null
                 self.reject(site, v, f"sample at {s.time_ns} rejected by the estimator: {v}", s.time_ns,
-                            s.model_dump_json(exclude_none=True).encode(), recv_ns, position=i)
+                            json.dumps(s.model_dump(exclude_none=True)).encode(), recv_ns, position=i)
         self.counts.accepted += len(accepted)
         self.site_counts[site]["accepted"] += len(accepted)
         if accepted:

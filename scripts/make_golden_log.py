@@ -1,0 +1,82 @@
+"""Regenerate the golden log tests/data/golden.mcap (run: `.venv/bin/python scripts/make_golden_log.py`).
+
+Twelve minutes of one site's sonic at 10 Hz through the service's own core (service.monitor,
+the same code as `moorwatch serve`, without the network), with fixed receive times so the file
+is reproducible: a calm start, a ramp to 28 m/s that fires overload and slack alerts, and back
+down so that they clear. Faults in the stream: spikes, a NaN burst, a malformed message, an
+invalid sample and a message for an unknown site, so every path of the log is exercised.
+Regenerate it (and commit it) whenever a change to the pipeline changes its outputs on purpose;
+tests/test_replay.py then checks that replaying it reproduces what it recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np
+
+from model.synthesis import add_spikes, nan_bursts, scenario_from_dict
+from service.commands import log_metadata
+from service.config import load_config
+from service.live import build_pipelines
+from service.monitor import Monitor
+from service.simulate import batch_payload, scenario_blocks
+from service.sinks import McapSink
+
+GOLDEN = Path(__file__).resolve().parents[1] / "tests" / "data" / "golden.mcap"
+SCENARIO = scenario_from_dict({"name": "golden", "segments": [
+    {"duration_s": 120, "speed_m_s": 8.0, "intensity": 0.10},
+    {"duration_s": 180, "speed_m_s": 8.0, "speed_end_m_s": 28.0, "intensity": 0.10, "intensity_end": 0.18},
+    {"duration_s": 120, "speed_m_s": 28.0, "intensity": 0.18},
+    {"duration_s": 120, "speed_m_s": 28.0, "speed_end_m_s": 8.0, "intensity": 0.18, "intensity_end": 0.10},
+    {"duration_s": 180, "speed_m_s": 8.0, "intensity": 0.10}]})
+SITE = "golden"
+T0 = 1_800_000_000 * 10**9  # 2027-01-15T08:00:00Z
+RATE_HZ = 10.0
+
+
+def config():
+    return load_config(None, sites=[{"id": SITE, "rate_hz": RATE_HZ, "window_s": 120.0,
+                                     "alerts": {"clear_s": 30.0}}], mcap={"path": None})
+
+
+def write(path: Path) -> dict:
+    cfg = config()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sink = McapSink(path, metadata=log_metadata(cfg), flush_s=1e9)
+    mon = Monitor(build_pipelines(cfg), [sink], json.loads(cfg.model_dump_json()))
+    rng = np.random.default_rng(2027)
+    key = f"moorwatch/{SITE}/wind"
+    recv = T0 + 250_000_000  # received a quarter of a second after each block's start
+    for i, b in enumerate(scenario_blocks(SCENARIO, RATE_HZ, 2027, T0)):
+        b, _ = add_spikes(b, 0.004, 9.0, rng)
+        if i == 200:
+            b = nan_bursts(b, 1, 4, rng)
+        payload = batch_payload(b)
+        if i == 150:  # one bad sample in an otherwise good message
+            body = json.loads(payload)
+            body["samples"][2]["u_m_s"] = "fast"
+            payload = json.dumps(body).encode()
+        mon.handle(key, payload, recv + i * 10**9)
+        if i == 300:
+            mon.handle(key, b'{"samples": [', recv + i * 10**9 + 1000)
+            mon.handle("moorwatch/elsewhere/wind", batch_payload(b), recv + i * 10**9 + 2000)
+    mon.close()
+    return {"accepted": mon.counts.accepted, "rejected": dict(mon.rejections)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=GOLDEN)
+    args = ap.parse_args()
+    counts = write(args.out)
+    print(f"wrote {args.out} ({args.out.stat().st_size} bytes): {counts}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,276 @@
+"""Replay: the golden log, a fresh service log, a cut-off log, a foreign log, what-if runs and
+--publish, all through the real pipeline, real MCAP files and (where named) real Zenoh."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from model.errors import ModelError
+from model.synthesis import Scenario, Segment, add_spikes
+from replay.reader import Scan
+from replay.run import replay
+from replay.sources import FieldMapping, time_ns_of
+from service.cli import main
+from service.commands import log_metadata, recover
+from service.config import load_config
+from service.live import build_service, zenoh_config
+from service.modelfile import default_model_text
+from service.monitor import to_batch
+from service.pipeline import SitePipeline
+from service.simulate import batch_payload, scenario_blocks
+from service.sinks import McapSink, MemorySink
+from tests.test_live import free_port
+from tests.test_robustness import _feed, _serve, _wait_accepted
+
+pytestmark = pytest.mark.timeout(240)
+GOLDEN = Path(__file__).parent / "data" / "golden.mcap"
+T0 = 1_800_000_000 * 10**9
+
+
+def recorded(path: Path, kind: str) -> list[dict]:
+    with open(path, "rb") as f:
+        return [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages() if ch.topic.endswith(f"/{kind}")]
+
+
+def transitions(alerts) -> list[tuple]:
+    return [(a["identity"], a["from_state"], a["to_state"], a["time_ns"]) if isinstance(a, dict) else
+            (a.identity, a.from_state, a.to_state, a.time_ns) for a in alerts]
+
+
+def test_golden_log_replays_to_its_recorded_outputs():
+    """Every estimate, load and alert transition the golden log recorded comes back: the same
+    count, the same times and the same alert transitions; the numbers bit for bit on the
+    machine that wrote it (scripts/make_golden_log.py), and within 1e-9 anywhere (another
+    CPU's SIMD and BLAS kernels may round the last bit differently)."""
+    mem = MemorySink()
+    res = replay([GOLDEN], [mem], compare=True)
+    c = res.comparison
+    assert not any(c["missing"].values()) and not any(c["extra"].values())
+    assert c["matched"]["estimate"] + c["mismatched"].get("estimate", 0) == len(recorded(GOLDEN, "estimate"))
+    assert c["max_rel_diff"] <= 1e-9, c["examples"]
+    assert transitions(mem.alerts) == transitions(recorded(GOLDEN, "alerts"))
+    assert [e.time_ns for e in mem.estimates] == [e["time_ns"] for e in recorded(GOLDEN, "estimate")]
+    # the rejections come back with the same reasons (7123 accepted when it was written)
+    assert res.accepted == 7123
+    assert res.rejected == {"invalid_sample": 1, "spike": 72, "non_finite": 4, "malformed_json": 1,
+                            "unknown_site": 1}
+
+
+SC = Scenario("replay", (Segment(200.0, 14.0, 24.0, 0.12, 0.18), Segment(100.0, 24.0, None, 0.18)))
+
+
+def _record_live(tmp_path: Path, cfg_kw: dict | None = None) -> tuple[Path, MemorySink]:
+    """A real service behind a real router records a log of a stream with faults."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    path = tmp_path / "live.mcap"
+    cfg = load_config(None, sites=[{"id": "site-a", "window_s": 60.0, **(cfg_kw or {})}],
+                      zenoh={"endpoints": [endpoint]}, mcap={"path": str(path)})
+    mem = MemorySink()
+    rng = np.random.default_rng(5)
+    with zenoh.open(zenoh_config("router", listen=[endpoint])), \
+            zenoh.open(zenoh_config("client", [endpoint])) as svc, \
+            zenoh.open(zenoh_config("client", [endpoint])) as tx:
+        service = build_service(cfg, svc, [mem, McapSink(path, metadata=log_metadata(cfg))])
+        time.sleep(0.5)
+        pub = tx.declare_publisher("moorwatch/site-a/wind", congestion_control=zenoh.CongestionControl.BLOCK)
+        for i, b in enumerate(scenario_blocks(SC, 20.0, 9, T0)):
+            b, _ = add_spikes(b, 0.005, 9.0, rng)
+            pub.put(batch_payload(b))
+            if i % 50 == 3:
+                pub.put(b"not json")
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and service.counts.received < 306:
+            time.sleep(0.1)
+        service.wait_idle()
+        pub.undeclare()
+        service.close()
+    return path, mem
+
+
+def test_a_fresh_service_log_replays_identically_and_what_ifs_differ(tmp_path):
+    path, live = _record_live(tmp_path)
+    assert live.loads and live.alerts
+    mem = MemorySink()
+    res = replay([path], [mem], compare=True)
+    assert res.comparison["identical"], res.comparison
+    assert [x.model_dump() for x in mem.loads] == [x.model_dump() for x in live.loads]
+    assert transitions(mem.alerts) == transitions(live.alerts)
+    assert res.rejected.get("malformed_json") == 6 and res.rejected.get("spike", 0) > 0
+
+    # what-if 1: lower limits on the lines: the same loads, higher overload probabilities
+    cfg = load_config(None, sites=[{"id": "site-a", "window_s": 60.0, "limits": {
+        "line_1": 20_000.0, "line_2": 20_000.0, "line_3": 20_000.0, "line_4": 20_000.0}}], mcap={"path": None})
+    out = tmp_path / "whatif.mcap"
+    res2 = replay([path], [McapSink(out, metadata=log_metadata(cfg))], cfg)
+    assert res2.loads == res.loads
+    a, b = recorded(path, "loads"), recorded(out, "loads")
+    pa = max(c["p_overload"] for m in a for c in m["components"] if c["component"] == "line_2")
+    pb = max(c["p_overload"] for m in b for c in m["components"] if c["component"] == "line_2")
+    assert pb > pa
+    assert [m["components"][3]["rms"] for m in a] == [m["components"][3]["rms"] for m in b]
+    from replay.report import compare_logs
+
+    text, data = compare_logs(path, out)
+    assert "line_2/overload" in text
+    row = data["site-a"]["components"]["line_2/overload"]
+    assert row["a"] == pytest.approx(pa) and row["b"] == pytest.approx(pb)
+
+    # what-if 2: a model with ten times the bearing's viscous damping: other RMS values
+    text_model = default_model_text().replace("viscous_n_m_s_rad = 1105.5499051134984",
+                                              "viscous_n_m_s_rad = 11055.499051134984")
+    assert text_model != default_model_text()
+    model = tmp_path / "damped.toml"
+    model.write_text(text_model)
+    cfg3 = load_config(None, sites=[{"id": "site-a", "window_s": 60.0, "model": str(model)}], mcap={"path": None})
+    mem3 = MemorySink()
+    replay([path], [mem3], cfg3)
+    i = [c.component for c in mem.loads[0].components].index("boom_torque")
+    assert len(mem3.loads) == len(mem.loads)
+    assert np.mean([x.components[i].rms for x in mem3.loads]) < np.mean([x.components[i].rms for x in mem.loads])
+
+
+def test_a_log_cut_off_by_sigkill_replays_to_its_last_complete_chunk(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with zenoh.open(zenoh_config("router", listen=[endpoint])):
+        proc, mcap = _serve(tmp_path, endpoint)
+        try:
+            sent = _feed(endpoint, scenario_blocks(SC, 20.0, 3, T0), 5.0)
+            _wait_accepted(endpoint, 20 * sent - 50)
+            time.sleep(2.0)
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(timeout=10)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    with pytest.raises(Exception):  # noqa: B017 - the point: the ordinary reader cannot open it
+        with open(mcap, "rb") as f:
+            list(make_reader(f).iter_messages())
+    mem = MemorySink()
+    res = replay([mcap], [mem], compare=True)
+    assert str(mcap) in res.truncated
+    n, copy = recover(str(mcap), None)
+    wind = recorded(copy, "wind")
+    assert res.accepted == sum(len(m["samples"]) for m in wind) > 0
+    c = res.comparison
+    assert not any(c["mismatched"].values()) and not any(c["missing"].values())
+    assert sum(c["extra"].values()) <= 3  # outputs of the last message whose chunk was lost
+
+
+def _foreign_log(path: Path, blocks, bad: int = 3) -> int:
+    """A separate small writer: ROS-like JSON on /anemometer, nested stamps, other field names."""
+    n = 0
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="ros2ish", library="a test's own writer")
+        sid = w.register_schema("acme/Sonic", "jsonschema", b'{"type": "object"}')
+        ch = w.register_channel("/anemometer", "json", sid)
+        other = w.register_channel("/gps", "json", sid)
+        for b in blocks:
+            for i in range(len(b)):
+                t = int(b.time_ns[i])
+                msg = {"header": {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}, "frame_id": "sonic"},
+                       "Ux": float(b.u_m_s[i]), "Uy": float(b.v_m_s[i]), "Uz": float(b.w_m_s[i])}
+                w.add_message(ch, log_time=t + 5_000_000, data=json.dumps(msg).encode(), publish_time=t)
+                n += 1
+            w.add_message(other, log_time=int(b.time_ns[0]), data=b'{"lat": 1}', publish_time=int(b.time_ns[0]))
+        for k in range(bad):
+            w.add_message(ch, log_time=T0 + k, data=b'{"header": {}, "Ux": 1}', publish_time=T0 + k)
+        w.finish()
+    return n
+
+
+def test_a_foreign_log_replays_with_the_field_mapping(tmp_path):
+    blocks = scenario_blocks(Scenario("f", (Segment(240.0, 12.0, None, 0.1),)), 20.0, 4, T0)
+    path = tmp_path / "foreign.mcap"
+    n = _foreign_log(path, blocks)
+    cfg = load_config(None, sites=[{"id": "mast-1", "window_s": 60.0}], mcap={"path": None})
+    mapping = FieldMapping.parse("u=Ux,v=Uy,w=Uz,time=header.stamp")
+    mem = MemorySink()
+    res = replay([path], [mem], cfg, topic="/anemometer", mapping=mapping, sites=["mast-1"])
+    assert res.accepted == n
+    assert res.rejected == {"invalid_sample": 3}
+    # the same samples straight into the pure pipeline give the same estimates
+    from service.live import build_pipelines
+
+    pipe: SitePipeline = build_pipelines(cfg)["mast-1"]
+    direct = []
+    for b in blocks:
+        for i in range(len(b)):
+            from service.protocol import SonicSample
+
+            s = SonicSample(time_ns=int(b.time_ns[i]), u_m_s=float(b.u_m_s[i]), v_m_s=float(b.v_m_s[i]),
+                            w_m_s=float(b.w_m_s[i]))
+            direct += pipe.feed(to_batch([s])).estimates
+    assert [e.model_dump() for e in mem.estimates] == [e.model_dump() for e in direct]
+    assert mem.loads
+
+    # and from the command line, with a clear error when the topic holds nothing
+    assert main(["replay", str(path), "--topic", "/anemometer", "--fields", "u=Ux,v=Uy,w=Uz,time=header.stamp",
+                 "--site", "replay"]) == 0
+    with pytest.raises(ModelError, match=r"nothing usable.*'/wind'.*topics in the log: \['/anemometer', '/gps'\]"):
+        replay([path], [], cfg, topic="/wind", mapping=mapping)
+    with pytest.raises(ModelError, match="no usable sample"):
+        replay([path], [], cfg, topic="/gps", mapping=mapping)
+
+
+def test_field_mapping_and_time_stamps_are_checked():
+    with pytest.raises(ModelError, match="item 'speed=Ux'"):
+        FieldMapping.parse("speed=Ux")
+    assert time_ns_of({"sec": 3, "nsec": 5}) == 3 * 10**9 + 5
+    assert time_ns_of(1_800_000_000.5) == 1_800_000_000_500_000_000
+    assert time_ns_of(1_800_000_000_000) == 1_800_000_000 * 10**9  # ms
+    assert time_ns_of(1_800_000_000 * 10**9) == 1_800_000_000 * 10**9
+    with pytest.raises(ValueError, match="expected a number"):
+        time_ns_of("yesterday")
+
+
+def test_replay_errors_name_the_problem(tmp_path):
+    with pytest.raises(ModelError, match="does not exist"):
+        replay([tmp_path / "nope.mcap"], [])
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"this is not an mcap file at all")
+    with pytest.raises(ModelError, match="not an MCAP file"):
+        replay([junk], [])
+    bare = tmp_path / "bare.mcap"
+    _foreign_log(bare, [], bad=1)
+    with pytest.raises(ModelError, match="no recorded configuration"):
+        replay([bare], [])
+    assert main(["replay", str(bare)]) == 2
+
+
+def test_publish_puts_the_recorded_samples_back_on_zenoh():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = load_config(None, sites=[{"id": "golden", "rate_hz": 10.0, "window_s": 120.0,
+                                    "alerts": {"clear_s": 30.0}}], zenoh={"endpoints": [endpoint]})
+    mem = MemorySink()
+    with zenoh.open(zenoh_config("router", listen=[endpoint])), \
+            zenoh.open(zenoh_config("client", [endpoint])) as svc:
+        service = build_service(cfg, svc, [mem])
+        time.sleep(0.3)
+        assert main(["replay", str(GOLDEN), "--publish", "--endpoint", endpoint]) == 0
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and service.counts.accepted + sum(service.rejections.values()) < 7199:
+            time.sleep(0.1)
+        service.wait_idle()
+        service.close()
+    # every sample the recording service saw, and the same verdicts on them
+    assert service.counts.accepted == 7123
+    assert dict(service.rejections) == {"spike": 72, "non_finite": 4}
+    assert transitions(mem.alerts) == transitions(recorded(GOLDEN, "alerts"))
+
+
+def test_the_scan_reads_every_message_in_order():
+    scan = Scan(GOLDEN)
+    times = [r.log_time for r in scan]
+    assert not scan.truncated and scan.messages == len(times)
+    assert times == sorted(times)
+    assert "configuration" in scan.metadata and "models" in scan.metadata

@@ -1,0 +1,77 @@
+"""`moorwatch report` on the demo's own log: its numbers against the log, read independently,
+and every plot and the page produced."""
+
+from __future__ import annotations
+
+import json
+
+import matplotlib.image as mpimg
+import pytest
+from mcap.reader import make_reader
+
+from replay.report import _Bins, write_report
+from service.commands import demo
+
+pytestmark = pytest.mark.timeout(300)
+NS = 1_000_000_000
+
+
+@pytest.fixture(scope="module")
+def demo_log(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    summary = demo(str(out), speed=150.0, live=False)
+    return out / "moorwatch-demo.mcap", summary
+
+
+def test_the_report_of_the_demo_log_matches_the_log(demo_log, tmp_path):
+    path, summary = demo_log
+    dest = write_report(path, tmp_path / "report")
+    rep = json.loads((dest / "report.json").read_text())["sites"]["demo-site"]
+
+    msgs: dict[str, list] = {}
+    with open(path, "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages():
+            msgs.setdefault(ch.topic.split("/")[-1], []).append(json.loads(m.data))
+    times = [s["time_ns"] for w in msgs["wind"] for s in w["samples"]]
+    assert rep["accepted"] == len(times) > 0
+    assert rep["duration_s"] == pytest.approx((max(times) - min(times)) / NS)
+    est = msgs["estimate"]
+    assert rep["estimates"] == len(est)
+    assert rep["mean_availability"] == pytest.approx(sum(e["availability"] for e in est) / len(est))
+    assert sum(rep["wind_speed_histogram"]["counts"]) == sum(1 for e in est if e["sufficient"])
+    fired = sum(1 for a in msgs["alerts"] if a["from_state"] == "pending" and a["to_state"] == "firing")
+    assert rep["alerts_fired"] == fired == summary["fired"] > 0
+    assert rep["alerts_cleared"] == summary["cleared"] > 0
+    loads = msgs["loads"]
+    th = rep["thresholds"]
+    for comp in ("line_1", "line_2", "nose_axial", "boom_torque"):
+        ps = [(m["time_ns"], c["p_overload"]) for m in loads for c in m["components"] if c["component"] == comp]
+        assert rep["highest"][f"{comp}/overload"]["p"] == pytest.approx(max(p for _, p in ps))
+        above = sum(min((t1 - t0) / NS, 60.0) for (t0, _), (t1, p) in zip(ps[:-1], ps[1:], strict=True)
+                    if p >= th["overload_warning"])
+        assert rep["time_above_s"].get(f"{comp}/overload/warning", 0.0) == pytest.approx(above)
+    # each episode lasts from its start to its end
+    for ep in rep["episodes"]:
+        if ep["ended_ns"]:
+            assert ep["duration_s"] == pytest.approx((ep["ended_ns"] - ep["started_ns"]) / NS)
+
+    pngs = sorted(p.name for p in dest.glob("*.png"))
+    assert pngs == ["demo-site-loads.png", "demo-site-probability-vs-wind.png", "demo-site-wind.png"]
+    for p in dest.glob("*.png"):
+        img = mpimg.imread(p)
+        assert img.shape[0] > 300 and img.shape[1] > 500
+        assert img[..., :3].std() > 0.05  # not a blank canvas
+    page = (dest / "report.html").read_text()
+    assert page.count("<img") == 3 and page.count("data:image/png;base64,") == 3
+    assert "demo-site" in page and "Alert episodes" in page
+
+
+def test_time_series_bins_stay_bounded():
+    b = _Bins(max_bins=100)
+    for i in range(100_000):
+        b.add(i * 10 * NS, {"U": float(i % 7)}, {"p": float(i)})
+    assert len(b.sums) <= 100 and len(b.maxs) <= 100
+    t, v = b.series("p", "max")
+    assert v[-1] == 99_999.0
+    _, u = b.series("U")
+    assert u.mean() == pytest.approx(3.0, rel=0.01)
