@@ -79,8 +79,17 @@ def phase(name: str, log: str, out: str | None) -> dict:
         r = replay([log], sinks)
         res = {"samples": r.samples, "loads": r.loads, "alerts": r.alerts}
     res["wall_s"] = time.perf_counter() - t0
-    res["maxrss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    res["maxrss_mb"] = peak_rss_mb()
     return res
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory: VmHWM (getrusage's ru_maxrss is inherited across
+    fork and exec on Linux, so a child started by a big parent would report the parent's)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def run_phase(name: str, log: Path, out: Path | None = None) -> dict:
@@ -150,10 +159,10 @@ def main() -> None:
             t0 = time.perf_counter()
             gen = generate(log, args.hours)
             t_gen = time.perf_counter() - t0
-        print(f"log: {args.hours:g} h at 20 Hz, {gen['samples'] or '?'} samples, {gen['bytes'] / 1e6:.1f} MB "
-              f"(generated in {t_gen:.0f} s)")
         rows = [("raw read+decode", run_phase("raw", log)), ("replay", run_phase("replay", log)),
                 ("replay --out", run_phase("replay", log, Path(tmp) / "out.mcap"))]
+        print(f"log: {args.hours:g} h at 20 Hz, {rows[0][1]['samples']} samples, {gen['bytes'] / 1e6:.1f} MB "
+              f"(generated in {t_gen:.0f} s)")
         print(f"{'':18s} {'wall s':>8s} {'x real time':>12s} {'vs raw':>7s} {'peak RSS MB':>12s} "
               f"{'samples':>9s} {'loads':>7s} {'alerts':>7s}")
         raw = rows[0][1]["wall_s"]
