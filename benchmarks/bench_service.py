@@ -1,12 +1,14 @@
 """Benchmark: how many 20 Hz sites one service process sustains, and its latency.
 
-For each number of sites: a router, the service (one process, every estimate reruns the modal
-response) and one publisher per site on loopback. The first 30 s of each site's record go as
-fast as possible (to fill the estimator windows), then one-second blocks are sent in real time
-for ``--seconds``. Latency: from sending the block whose first sample makes an update due to
-receiving that update's loads message. "Sustained" means nothing dropped and the worker keeps up
-(its queue ends the run empty and every update's loads arrive). The baseline is raw Zenoh in the
-same run: the same blocks from the same publishers to one plain subscriber.
+For each number of sites: a router, the service as it is deployed (`moorwatch serve` in its own
+process, writing its MCAP log) and one publisher per site on loopback, in this process. The
+first 30 s of each site's record go as fast as possible (to fill the estimator windows), then
+one-second blocks are sent in real time for ``--seconds``, every site's block at the top of
+each second (a burst: the worst case for the last site). Latency: from sending the block whose
+first sample makes an update due to receiving that update's loads message. "Sustained" means
+nothing dropped and the worker keeps up (its queue, by its status queryable, ends the run
+empty, and every update's loads arrive). The baseline is raw Zenoh in the same run: the same
+blocks from the same publishers to one plain subscriber.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_service.py [--sites 25,50,100,200] [--seconds 20]
 """
@@ -16,8 +18,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import socket
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -29,10 +34,10 @@ import zenoh
 
 from model.synthesis import SensorPose, sonic_record, split
 from model.turbulence import WindState
-from service.config import load_config
-from service.live import build_service, zenoh_config
+from service.live import zenoh_config
 from service.simulate import batch_payload
 
+ROOT = Path(__file__).resolve().parents[1]
 RATE = 20.0
 T0 = 1_800_000_000 * 10**9
 
@@ -50,6 +55,36 @@ def records(n_sites: int, seconds: int) -> dict[str, list[bytes]]:
         b, _ = sonic_record(WindState(10.0 + 0.05 * i, 1.0), 270.0, RATE, 30 + seconds + 2, rng, SensorPose(0.0), T0)
         out[f"s{i:03d}"] = [batch_payload(x) for x in split(b)]
     return out
+
+
+def start_service(tmp: Path, sites: list[str], endpoint: str) -> subprocess.Popen:
+    """`moorwatch serve` in its own process, logging to MCAP under ``tmp``."""
+    import tomli_w
+
+    cfg = {"sites": [{"id": s, "window_s": 30.0} for s in sites], "zenoh": {"endpoints": [endpoint]},
+           "mcap": {"path": str(tmp / "bench.mcap")}}
+    path = tmp / "bench.toml"
+    path.write_text(tomli_w.dumps(cfg))
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--config", str(path)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
+    line = proc.stdout.readline()
+    if "serving" not in line:
+        raise RuntimeError(f"the service did not start: {line}")
+    return proc
+
+
+def wait_status(session, ok, timeout_s: float = 120.0) -> dict:
+    """The service's status (``<prefix>/status``) once ``ok(status)`` holds."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        for reply in session.get("moorwatch/status", timeout=5.0):
+            if reply.ok:
+                st = json.loads(reply.ok.payload.to_bytes())
+                if ok(st):
+                    return st
+        time.sleep(0.5)
+    raise RuntimeError("the service's status did not reach the expected state")
 
 
 def pct(xs: list[float], p: float) -> float:
@@ -85,44 +120,47 @@ def run(n_sites: int, seconds: int, baseline: bool) -> dict:
             lat.append(now - t)
         received[0] += 1
 
-    cfg = load_config(None, sites=[{"id": s, "window_s": 30.0} for s in sites], zenoh={"endpoints": [endpoint]})
     with zenoh.open(zenoh_config("router", listen=[endpoint])), \
-            zenoh.open(zenoh_config("client", [endpoint])) as svc, \
             zenoh.open(zenoh_config("client", [endpoint])) as tx, \
-            zenoh.open(zenoh_config("client", [endpoint])) as rx:
-        service = None if baseline else build_service(cfg, svc, [])
-        sub = rx.declare_subscriber("moorwatch/*/wind" if baseline else "moorwatch/*/loads",
-                                    on_raw if baseline else on_loads)
-        pubs = {s: tx.declare_publisher(f"moorwatch/{s}/wind", congestion_control=zenoh.CongestionControl.BLOCK)
-                for s in sites}
-        time.sleep(0.5)
-        for k in range(30):  # fill the windows
-            for s in sites:
-                sent_at[(s, k)] = time.monotonic()
-                pubs[s].put(recs[s][k])
-        if service is not None:
-            while not service.q.empty():
-                time.sleep(0.05)
-        time.sleep(1.0)
-        lat.clear()
-        received[0] = 0
-        start = time.monotonic()
-        for j in range(seconds):
-            k = 30 + j
-            due = start + j
-            while time.monotonic() < due:
-                time.sleep(0.002)
-            for s in sites:
-                sent_at[(s, k)] = time.monotonic()
-                pubs[s].put(recs[s][k])
-        time.sleep(2.0)
-        backlog = service.q.qsize() if service is not None else 0
-        dropped = service.counts.dropped if service is not None else 0
-        sub.undeclare()
-        for p in pubs.values():
-            p.undeclare()
-        if service is not None:
-            service.close()
+            zenoh.open(zenoh_config("client", [endpoint])) as rx, \
+            tempfile.TemporaryDirectory() as tmp:
+        proc = None if baseline else start_service(Path(tmp), sites, endpoint)
+        try:
+            sub = rx.declare_subscriber("moorwatch/*/wind" if baseline else "moorwatch/*/loads",
+                                        on_raw if baseline else on_loads)
+            pubs = {s: tx.declare_publisher(f"moorwatch/{s}/wind",
+                                            congestion_control=zenoh.CongestionControl.BLOCK) for s in sites}
+            time.sleep(1.0)
+            for k in range(30):  # fill the windows
+                for s in sites:
+                    sent_at[(s, k)] = time.monotonic()
+                    pubs[s].put(recs[s][k])
+            if proc is not None:
+                wait_status(rx, lambda st: st["counts"]["received"] >= 30 * n_sites and st["counts"]["backlog"] == 0)
+            time.sleep(1.0)
+            lat.clear()
+            received[0] = 0
+            start = time.monotonic()
+            for j in range(seconds):
+                k = 30 + j
+                due = start + j
+                while time.monotonic() < due:
+                    time.sleep(0.002)
+                for s in sites:
+                    sent_at[(s, k)] = time.monotonic()
+                    pubs[s].put(recs[s][k])
+            time.sleep(2.0)
+            backlog = dropped = 0
+            if proc is not None:
+                st = wait_status(rx, lambda st: True)
+                backlog, dropped = st["counts"]["backlog"], st["counts"]["dropped"]
+            sub.undeclare()
+            for p in pubs.values():
+                p.undeclare()
+        finally:
+            if proc is not None:
+                proc.send_signal(signal.SIGTERM)
+                proc.wait(timeout=60)
     expected = n_sites * seconds
     return {"sites": n_sites, "received": received[0], "expected": expected, "backlog": backlog,
             "dropped": dropped, "p50_ms": 1e3 * pct(lat, 50), "p99_ms": 1e3 * pct(lat, 99),

@@ -164,7 +164,8 @@ class Service(Monitor):
     def _refresh_snapshot(self) -> None:
         snap = {}
         total = {"health": "ok", "counts": {"received": self.counts.received, "accepted": self.counts.accepted,
-                                            "dropped": self.counts.dropped, "rejected": dict(self.rejections)},
+                                            "dropped": self.counts.dropped, "rejected": dict(self.rejections),
+                                            "backlog": self.q.qsize()},
                  "sites": sorted(self.pipelines), "configuration": self.config}
         snap[f"{self.prefix}/status"] = json.dumps(total).encode()
         for site, pipe in self.pipelines.items():
