@@ -3,8 +3,9 @@
 For each number of sites: a router, the service as it is deployed (`moorwatch serve` in its own
 process, writing its MCAP log) and one publisher per site on loopback, in this process. The
 first 30 s of each site's record go as fast as possible (to fill the estimator windows), then
-one-second blocks are sent in real time for ``--seconds``, every site's block at the top of
-each second (a burst: the worst case for the last site). Latency: from sending the block whose
+one-second blocks are sent in real time for ``--seconds``: with ``burst`` arrivals every
+site's block at the top of each second (the worst case for the last site), with ``staggered``
+ones each site at its own phase within the second (free-running loggers). Latency: from sending the block whose
 first sample makes an update due to receiving that update's loads message. "Sustained" means
 nothing dropped and the worker keeps up (its queue, by its status queryable, ends the run
 empty, and every update's loads arrive). The baseline is raw Zenoh in the same run: the same
@@ -91,7 +92,7 @@ def pct(xs: list[float], p: float) -> float:
     return float(np.percentile(xs, p)) if xs else float("nan")
 
 
-def run(n_sites: int, seconds: int, baseline: bool) -> dict:
+def run(n_sites: int, seconds: int, baseline: bool, stagger: bool = False) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     recs = records(n_sites, seconds)
     sites = sorted(recs)
@@ -143,10 +144,12 @@ def run(n_sites: int, seconds: int, baseline: bool) -> dict:
             start = time.monotonic()
             for j in range(seconds):
                 k = 30 + j
-                due = start + j
-                while time.monotonic() < due:
-                    time.sleep(0.002)
-                for s in sites:
+                for i, s in enumerate(sites):
+                    # burst: every block at the top of the second; staggered: each site at its own
+                    # phase within the second, as free-running loggers would send
+                    due = start + j + (i / n_sites if stagger else 0.0)
+                    while time.monotonic() < due:
+                        time.sleep(0.0005)
                     sent_at[(s, k)] = time.monotonic()
                     pubs[s].put(recs[s][k])
             time.sleep(2.0)
@@ -171,16 +174,19 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sites", default="25,50,100,200")
     ap.add_argument("--seconds", type=int, default=20)
+    ap.add_argument("--arrivals", default="burst,staggered", help="burst, staggered or both (comma-separated)")
     args = ap.parse_args()
     counts = [int(x) for x in args.sites.split(",")]
-    print(f"{'':10} {'sites':>6} {'updates':>9} {'of':>7} {'backlog':>8} {'dropped':>8} {'p50 ms':>8} "
-          f"{'p99 ms':>8}  sustained")
-    for n in counts:
-        for baseline in (True, False):
-            r = run(n, args.seconds, baseline)
-            name = "raw zenoh" if baseline else "moorwatch"
-            print(f"{name:10} {r['sites']:6d} {r['received']:9d} {r['expected']:7d} {r['backlog']:8d} "
-                  f"{r['dropped']:8d} {r['p50_ms']:8.1f} {r['p99_ms']:8.1f}  {r['sustained']}", flush=True)
+    print(f"{'':10} {'arrivals':>9} {'sites':>6} {'updates':>9} {'of':>7} {'backlog':>8} {'dropped':>8} "
+          f"{'p50 ms':>8} {'p99 ms':>8}  sustained")
+    for arrivals in args.arrivals.split(","):
+        for n in counts:
+            for baseline in (True, False):
+                r = run(n, args.seconds, baseline, arrivals == "staggered")
+                name = "raw zenoh" if baseline else "moorwatch"
+                print(f"{name:10} {arrivals:>9} {r['sites']:6d} {r['received']:9d} {r['expected']:7d} "
+                      f"{r['backlog']:8d} {r['dropped']:8d} {r['p50_ms']:8.1f} {r['p99_ms']:8.1f}  {r['sustained']}",
+                      flush=True)
 
 
 

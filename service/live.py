@@ -20,7 +20,6 @@ from service.config import DEFAULT_LIMITS_N, ServiceConfig, SiteConfig
 from service.modelfile import load_model
 from service.monitor import Monitor
 from service.pipeline import AlertThresholds, Events, SitePipeline, SiteSettings, table_key
-from service.protocol import dumps
 
 log = logging.getLogger("moorwatch.service")
 NS = 1_000_000_000
@@ -96,11 +95,11 @@ class ZenohOutput:
 
     def events(self, site: str, ev: Events, recv_ns: int) -> None:
         for e in ev.estimates:
-            self.pubs[(site, "estimate")].put(dumps(e))
+            self.pubs[(site, "estimate")].put(ev.encoded(e))
         for ld in ev.loads:
-            self.pubs[(site, "loads")].put(dumps(ld))
+            self.pubs[(site, "loads")].put(ev.encoded(ld))
         for a in ev.alerts:
-            self.pubs[(site, "alerts")].put(dumps(a))
+            self.pubs[(site, "alerts")].put(ev.encoded(a))
 
     def flush(self) -> None:
         pass

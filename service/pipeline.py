@@ -13,11 +13,12 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.special
 
 from model.alerts import AlertBank, AlertRule, Transition
 from model.analysis import LoadResult, analyze
 from model.assembly import Structure
-from model.exceedance import Process, exceedance_probabilities, expected_maximum, point_probability
+from model.exceedance import EULER_GAMMA, exceedance_probabilities
 from model.table import ResponseTable
 from model.turbulence import PAPER_SCALES_M, WindState
 from model.wind import QualityConfig, SampleBatch, WindEstimate, WindEstimator
@@ -74,11 +75,20 @@ class Events:
     estimates: list[EstimateMessage] = field(default_factory=list)
     loads: list[LoadsMessage] = field(default_factory=list)
     alerts: list[AlertMessage] = field(default_factory=list)
+    _json: dict[int, bytes] = field(default_factory=dict, repr=False, compare=False)
 
     def extend(self, other: Events) -> None:
         self.estimates += other.estimates
         self.loads += other.loads
         self.alerts += other.alerts
+
+    def encoded(self, msg: EstimateMessage | LoadsMessage | AlertMessage) -> bytes:
+        """A message's JSON, encoded once for every sink that sends it (MCAP, Zenoh)."""
+        key = id(msg)
+        out = self._json.get(key)
+        if out is None:
+            out = self._json[key] = msg.model_dump_json().encode()
+        return out
 
 
 def alert_message(site: str, tr: Transition, current: bool = False) -> AlertMessage:
@@ -108,6 +118,27 @@ def table_key(s: SiteSettings) -> tuple:
 def response_table(s: SiteSettings) -> ResponseTable:
     return ResponseTable(s.structure, s.method, PAPER_SCALES_M, s.k_design, grid_points=s.grid_points,
                          peak_points=s.peak_points)
+
+
+def point_and_peak(mean: np.ndarray, m0: np.ndarray, m2: np.ndarray, limit: np.ndarray,
+                   exposure_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per component (arrays (o,)): the point-in-time probability of |load| beyond ``limit``,
+    1 - Phi(r_up) + Phi(-r_down) (:func:`model.exceedance.point_probability` both ways), that of
+    tension below zero, Phi(-mean/sigma), and Davenport's expected maximum over the exposure,
+    mean + g sigma (:func:`model.exceedance.expected_maximum`), all vectorised."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sigma = np.sqrt(m0)
+        live = m0 > 0
+        up = np.where(live, (limit - mean) / sigma, np.where(limit > mean, np.inf, -np.inf))
+        dn = np.where(live, (mean + limit) / sigma, np.where(-limit < mean, np.inf, -np.inf))
+        zero = np.where(live, mean / sigma, np.where(mean > 0, np.inf, -np.inf))
+        over = scipy.special.ndtr(-up) + scipy.special.ndtr(-dn)
+        slack = scipy.special.ndtr(-zero)
+        n = np.where(live, np.sqrt(m2 / m0) / (2.0 * math.pi), 0.0) * exposure_s
+        big = n > math.e
+        g = np.sqrt(2.0 * np.log(np.where(big, n, math.e)))
+        peak = np.where(big, g + EULER_GAMMA / g, 1.0)  # Davenport's peak factor (else mean + sigma)
+    return over, slack, mean + peak * sigma
 
 
 class SitePipeline:
@@ -203,29 +234,31 @@ class SitePipeline:
         lim = self.limit_vec
         has = np.isfinite(lim)
         lim0 = np.where(has, lim, 0.0)
-        # overload: |load| beyond the limit, either way (upper and lower crossings, union bound)
-        p_up = exceedance_probabilities(mean, m0, m1, m2, lim0, s.exposure_s, True)
-        p_dn = exceedance_probabilities(mean, m0, m1, m2, -lim0, s.exposure_s, False)
-        p_over = np.where(has, np.minimum(p_up + p_dn, 1.0), np.nan)
-        p_slack = np.where(self.tension, exceedance_probabilities(mean, m0, m1, m2, 0.0, s.exposure_s, False),
-                           np.nan)
+        n = mean.size
+        # one call for the three barriers of every component: |load| beyond the limit (upper and
+        # lower crossings, union bound) and, for lines, tension below zero
+        levels = np.concatenate([lim0, -lim0, np.zeros(n)])
+        upper = np.concatenate([np.ones(n, bool), np.zeros(2 * n, bool)])
+        p3 = exceedance_probabilities(np.tile(mean, 3), np.tile(m0, 3), np.tile(m1, 3), np.tile(m2, 3), levels,
+                                      s.exposure_s, upper).reshape(3, n)
+        p_over = np.where(has, np.minimum(p3[0] + p3[1], 1.0), np.nan)
+        p_slack = np.where(self.tension, p3[2], np.nan)
+        now_over, now_slack, emax = point_and_peak(mean, m0, m2, lim0, s.exposure_s)
         comps = []
         for i, ld in enumerate(loads_r):
-            proc = Process(ld.static, ld.m0, ld.m1, ld.m2)
-            now_over = (point_probability(proc, lim[i]) + point_probability(proc, -lim[i], upper=False)
-                        if has[i] else None)
-            now_slack = point_probability(proc, 0.0, upper=False) if self.tension[i] else None
-            comps.append(ComponentLoad(
+            # built by this code from checked numbers: no validation needed (model_construct)
+            comps.append(ComponentLoad.model_construct(
                 component=ld.component, unit=ld.unit, static=ld.static, rms=ld.rms, design=ld.design,
                 upcrossing_rate_hz=ld.upcrossing_rate_hz, limit=float(lim[i]) if has[i] else None,
                 p_overload=float(p_over[i]) if has[i] else None,
                 p_slack=float(p_slack[i]) if self.tension[i] else None,
-                p_overload_now=now_over, p_slack_now=now_slack,
-                expected_max=expected_maximum(proc, s.exposure_s), linear_valid=ld.linear_valid))
+                p_overload_now=float(now_over[i]) if has[i] else None,
+                p_slack_now=float(now_slack[i]) if self.tension[i] else None,
+                expected_max=float(emax[i]), linear_valid=ld.linear_valid))
         sv = wind.sigmas_m_s
-        msg = LoadsMessage(site=s.site, time_ns=e.time_ns, exposure_s=s.exposure_s, wind_m_s=wind.mean_speed_m_s,
-                           sigma_u_m_s=sv[0], sigma_v_m_s=sv[1], sigma_w_m_s=sv[2], method=s.method,
-                           components=comps)
+        msg = LoadsMessage.model_construct(
+            v=1, site=s.site, time_ns=e.time_ns, exposure_s=s.exposure_s, wind_m_s=wind.mean_speed_m_s,
+            sigma_u_m_s=sv[0], sigma_v_m_s=sv[1], sigma_w_m_s=sv[2], method=s.method, components=comps)
         # one probability per (component, kind): overloads first, then slack, as _rule_index expects
         probs = np.concatenate([np.nan_to_num(p_over, nan=0.0), np.nan_to_num(p_slack, nan=0.0)])
         return msg, probs

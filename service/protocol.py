@@ -14,7 +14,7 @@ import json
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 VERSION = 1
 MAX_MESSAGE_BYTES = 1_000_000
@@ -145,6 +145,9 @@ class RejectedInput(Exception):
         self.detail = detail
 
 
+SAMPLES = TypeAdapter(list[SonicSample])
+
+
 def parse_wind(payload: bytes) -> tuple[WindMessage, list[SonicSample], list[tuple[int, str]]]:
     """Decode a wind message. Returns the envelope, the valid samples and, for each invalid
     sample, (index, detail). Raises :class:`RejectedInput` for a message that is unusable as a
@@ -161,6 +164,10 @@ def parse_wind(payload: bytes) -> tuple[WindMessage, list[SonicSample], list[tup
         env = WindMessage.model_validate(data)
     except ValidationError as exc:
         raise RejectedInput("invalid_message", _explain(exc)) from exc
+    try:  # one call for the whole block; sample by sample only to say which one is wrong
+        return env, SAMPLES.validate_python(env.samples), []
+    except ValidationError:
+        pass
     good: list[SonicSample] = []
     bad: list[tuple[int, str]] = []
     for i, raw in enumerate(env.samples):

@@ -15,7 +15,7 @@ from typing import Any, Protocol
 from mcap.writer import CompressionType, Writer
 
 from service.pipeline import Events
-from service.protocol import AlertMessage, EstimateMessage, LoadsMessage, SonicSample, schemas
+from service.protocol import SAMPLES, AlertMessage, EstimateMessage, LoadsMessage, SonicSample, schemas
 
 NS = 1_000_000_000
 
@@ -125,7 +125,9 @@ class McapSink:
     def samples(self, site: str, samples: list[SonicSample], recv_ns: int) -> None:
         if not samples:
             return
-        body = json.dumps({"site": site, "samples": [s.model_dump(exclude_none=True) for s in samples]}).encode()
+        # the samples are finite (the estimator accepted them): pydantic's JSON is exact
+        body = b'{"site": ' + json.dumps(site).encode() + b', "samples": ' + SAMPLES.dump_json(
+            samples, exclude_none=True) + b"}"
         self._write(f"/{site}/wind", "moorwatch.WindRecord", WIND_RECORD_SCHEMA, body, recv_ns, samples[0].time_ns)
 
     def rejected(self, site: str, reason: str, detail: str, time_ns: int | None, payload: bytes | None,
@@ -141,14 +143,12 @@ class McapSink:
     def events(self, site: str, ev: Events, recv_ns: int) -> None:
         sch = _SCHEMAS
         for e in ev.estimates:
-            self._write(f"/{site}/estimate", "moorwatch.Estimate", sch["EstimateMessage"],
-                        e.model_dump_json().encode(), recv_ns, e.time_ns)
+            self._write(f"/{site}/estimate", "moorwatch.Estimate", sch["EstimateMessage"], ev.encoded(e), recv_ns,
+                        e.time_ns)
         for ld in ev.loads:
-            self._write(f"/{site}/loads", "moorwatch.Loads", sch["LoadsMessage"], ld.model_dump_json().encode(),
-                        recv_ns, ld.time_ns)
+            self._write(f"/{site}/loads", "moorwatch.Loads", sch["LoadsMessage"], ev.encoded(ld), recv_ns, ld.time_ns)
         for a in ev.alerts:
-            self._write(f"/{site}/alerts", "moorwatch.Alert", sch["AlertMessage"], a.model_dump_json().encode(),
-                        recv_ns, a.time_ns)
+            self._write(f"/{site}/alerts", "moorwatch.Alert", sch["AlertMessage"], ev.encoded(a), recv_ns, a.time_ns)
             self._write(f"/{site}/log", "foxglove.Log", FOXGLOVE_LOG_SCHEMA, json.dumps(foxglove_log(a)).encode(),
                         recv_ns, a.time_ns)
 

@@ -143,3 +143,22 @@ def test_crossing_rates_of_the_default_models_loads_match_monte_carlo(default_st
             level = r * p.sigma
             ups = np.count_nonzero((x[:, :-1] < level) & (x[:, 1:] >= level)) / (reps * n * dt)
             assert ups == pytest.approx(crossing_rate_hz(p, level), rel=0.10), (name, r)
+
+
+@settings(max_examples=200, deadline=None)
+@given(mean=st.floats(-5e4, 5e4), sigma=st.floats(0.0, 2e4), rate=st.floats(1e-3, 5.0),
+       limit=st.floats(1.0, 1e5), exposure=st.floats(1.0, 7200.0))
+def test_vectorised_point_probabilities_and_peaks_equal_the_scalar_ones(mean, sigma, rate, limit, exposure):
+    """The pipeline's vectorised point-in-time probabilities and expected maxima against the
+    scalar point_probability and expected_maximum, one component at a time."""
+    from model.exceedance import expected_maximum, point_probability
+    from service.pipeline import point_and_peak
+
+    m0 = sigma**2
+    m2 = (2 * math.pi * rate) ** 2 * m0
+    p = Process(mean, m0, 0.0, m2)
+    over, slack, peak = point_and_peak(np.array([mean]), np.array([m0]), np.array([m2]), np.array([limit]), exposure)
+    assert over[0] == pytest.approx(point_probability(p, limit) + point_probability(p, -limit, upper=False),
+                                    rel=1e-12, abs=1e-300)
+    assert slack[0] == pytest.approx(point_probability(p, 0.0, upper=False), rel=1e-12, abs=1e-300)
+    assert peak[0] == pytest.approx(expected_maximum(p, exposure), rel=1e-12, abs=1e-9)
