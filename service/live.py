@@ -116,10 +116,12 @@ class Service(Monitor):
                  queue_size: int = 10_000, config: dict | None = None):
         self.session = session
         self.prefix = prefix
-        super().__init__(pipelines, [*sinks, ZenohOutput(session, prefix, list(pipelines))], config)
+        super().__init__(pipelines, sinks, config, immediate=[ZenohOutput(session, prefix, list(pipelines))],
+                         defer=True)
         self.q: queue.Queue = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
         self._snapshot: dict[str, bytes] = {}
+        self._alerts_cache: dict[str, tuple[int, list, bytes, float]] = {}
         self._lock = threading.Lock()
         self.sub = session.declare_subscriber(f"{prefix}/*/wind", self._on_sample)
         self.queryables = [session.declare_queryable(f"{prefix}/status", self._on_query)]
@@ -154,11 +156,15 @@ class Service(Monitor):
                 key = None
             if key is not None:
                 self.handle_safely(key, payload, recv)
-            if time.monotonic() - last_flush >= 1.0:
-                for s in self.sinks:
-                    s.flush()
+            now = time.monotonic()
+            # outputs first: the logs are written once the burst is through (at most 0.25 s late)
+            if self.pending and (self.q.empty() or now - self.pending_since > 0.25):
+                self.drain()
+            if now - last_flush >= 1.0:
+                self.flush()
                 self._refresh_snapshot()
                 last_flush = time.monotonic()
+        self.drain()
 
     def _refresh_snapshot(self) -> None:
         snap = {}
@@ -168,13 +174,19 @@ class Service(Monitor):
                  "sites": sorted(self.pipelines), "configuration": self.config}
         snap[f"{self.prefix}/status"] = json.dumps(total).encode()
         for site, pipe in self.pipelines.items():
-            alerts = [a.model_dump() for a in pipe.current_alerts()]
+            cached = self._alerts_cache.get(site)
+            if cached is None or cached[0] != pipe.alerts_version or time.monotonic() - cached[3] > 10.0:
+                # rebuilt when an alert state changed, and every 10 s for the peaks: 36 rules x 200
+                # sites each second was an eighth of the worker's time
+                alerts = [a.model_dump() for a in pipe.current_alerts()]
+                cached = (pipe.alerts_version, alerts, json.dumps(alerts).encode(), time.monotonic())
+                self._alerts_cache[site] = cached
             est = pipe.last_estimate
             body = {"site": site, "health": "ok" if est is not None and est.sufficient else "no_data",
                     "last_sample_ns": self.last_sample_ns[site], "counts": dict(self.site_counts[site]),
-                    "estimator_rejections": dict(pipe.estimator.rejections), "alerts": alerts}
+                    "estimator_rejections": dict(pipe.estimator.rejections), "alerts": cached[1]}
             snap[f"{self.prefix}/{site}/status"] = json.dumps(body).encode()
-            snap[f"{self.prefix}/{site}/alerts"] = json.dumps(alerts).encode()
+            snap[f"{self.prefix}/{site}/alerts"] = cached[2]
         with self._lock:
             self._snapshot = snap
 
@@ -182,9 +194,9 @@ class Service(Monitor):
         """Block until the queue is drained (tests)."""
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            if self.q.unfinished_tasks == 0 or self.q.empty():
+            if self.q.empty() and not self.pending:
                 time.sleep(0.05)
-                if self.q.empty():
+                if self.q.empty() and not self.pending:
                     return True
             time.sleep(0.02)
         return False

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from collections import Counter
 from dataclasses import dataclass
 
@@ -44,9 +45,19 @@ class Counts:
 class Monitor:
     """Pipelines and sinks (see the module docstring). ``config``: shown by status queries."""
 
-    def __init__(self, pipelines: dict[str, SitePipeline], sinks: list, config: dict | None = None):
+    def __init__(self, pipelines: dict[str, SitePipeline], sinks: list, config: dict | None = None,
+                 immediate: list | None = None, defer: bool = False):
+        """``immediate``: sinks written at once (the Zenoh outputs); ``sinks``: the others (logs,
+        dashboards), written at once too unless ``defer``, in which case their calls wait, in
+        order, for :meth:`drain` (the live service drains whenever its input queue is empty, so
+        that under a burst of inputs the outputs go out first and the logs follow)."""
         self.pipelines = pipelines
-        self.sinks = sinks
+        self.immediate = list(immediate or [])
+        self.sinks = [*sinks, *self.immediate]
+        self._logs = list(sinks)
+        self.defer = defer
+        self._pending: list = []
+        self.pending_since = 0.0  # time.monotonic() of the oldest deferred call
         self.config = config or {}
         self.counts = Counts()
         self.rejections: Counter[str] = Counter()
@@ -98,10 +109,35 @@ class Monitor:
         self.site_counts[site]["accepted"] += len(accepted)
         if accepted:
             self.last_sample_ns[site] = max(s.time_ns for s in accepted)
-        for sink in self.sinks:
+        for sink in self.immediate:
+            sink.events(site, ev, recv_ns)
+        if self.defer:
+            self._defer(self._write_feed, (site, accepted, ev, recv_ns))
+        else:
+            self._write_feed(site, accepted, ev, recv_ns)
+        return ev
+
+    def _write_feed(self, site: str, accepted: list[SonicSample], ev: Events, recv_ns: int) -> None:
+        for sink in self._logs:
             sink.samples(site, accepted, recv_ns)
             sink.events(site, ev, recv_ns)
-        return ev
+
+    def _defer(self, fn, args: tuple) -> None:
+        if not self._pending:
+            self.pending_since = time.monotonic()
+        self._pending.append((fn, args))
+
+    def drain(self) -> int:
+        """Write every deferred sink call, in order; returns how many."""
+        n = len(self._pending)
+        pending, self._pending = self._pending, []
+        for fn, args in pending:
+            fn(*args)
+        return n
+
+    @property
+    def pending(self) -> int:
+        return len(self._pending)
 
     def reject(self, site: str, reason: str, detail: str, time_ns: int | None, payload: bytes | None,
                recv_ns: int, position: int | None = None) -> None:
@@ -109,13 +145,21 @@ class Monitor:
         if site in self.site_counts:
             self.site_counts[site][f"rejected.{reason}"] += 1
         log.info("rejected input for %s: %s: %s", site, reason, detail)
+        if self.defer:
+            self._defer(self._write_reject, (site, reason, detail, time_ns, payload, recv_ns, position))
+        else:
+            self._write_reject(site, reason, detail, time_ns, payload, recv_ns, position)
+
+    def _write_reject(self, site, reason, detail, time_ns, payload, recv_ns, position) -> None:
         for sink in self.sinks:
             sink.rejected(site, reason, detail, time_ns, payload, recv_ns, position)
 
     def flush(self) -> None:
+        self.drain()
         for s in self.sinks:
             s.flush()
 
     def close(self) -> None:
+        self.drain()
         for s in self.sinks:
             s.close()

@@ -178,6 +178,7 @@ class SitePipeline:
         self.tension = np.array([tension[n] for n in names])
         self.bank = AlertBank(rules)
         self.last_response: tuple[LoadResult, ...] | None = None
+        self.alerts_version = 0  # counts the updates that changed an alert state (for status caches)
         self.last_loads: LoadsMessage | None = None
         self.last_estimate: EstimateMessage | None = None
 
@@ -191,6 +192,12 @@ class SitePipeline:
 
     # ---- per estimate --------------------------------------------------------------------
     def _handle(self, estimates: list[WindEstimate]) -> Events:
+        ev = self._handle_estimates(estimates)
+        if ev.alerts:
+            self.alerts_version += 1
+        return ev
+
+    def _handle_estimates(self, estimates: list[WindEstimate]) -> Events:
         ev = Events()
         for e in estimates:
             msg = estimate_message(e)
