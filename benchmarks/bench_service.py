@@ -132,12 +132,13 @@ def run(n_sites: int, seconds: int, baseline: bool, stagger: bool = False) -> di
             pubs = {s: tx.declare_publisher(f"moorwatch/{s}/wind",
                                             congestion_control=zenoh.CongestionControl.BLOCK) for s in sites}
             time.sleep(1.0)
-            for k in range(30):  # fill the windows
+            for k in range(30):  # fill the windows, in steps the service's queue can hold
                 for s in sites:
                     sent_at[(s, k)] = time.monotonic()
                     pubs[s].put(recs[s][k])
-            if proc is not None:
-                wait_status(rx, lambda st: st["counts"]["received"] >= 30 * n_sites and st["counts"]["backlog"] == 0)
+                if proc is not None and k % 5 == 4:
+                    wait_status(rx, lambda st, k=k: st["counts"]["received"] + st["counts"]["dropped"]
+                                >= (k + 1) * n_sites and st["counts"]["backlog"] == 0)
             time.sleep(1.0)
             lat.clear()
             received[0] = 0

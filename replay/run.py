@@ -278,6 +278,9 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
             if item.site not in wanted:
                 if topic is None and sites:
                     continue  # filtered out on purpose
+            if isinstance(item, RejectInput) and not _in_range(
+                    item.time_ns if item.time_ns is not None else item.recv_ns, start_ns, end_ns):
+                continue  # a rejection without an event time is placed by its log time
             n_inputs += 1
             if isinstance(item, RejectInput):
                 monitor.counts.received += 1

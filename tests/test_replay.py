@@ -274,3 +274,24 @@ def test_the_scan_reads_every_message_in_order():
     assert not scan.truncated and scan.messages == len(times)
     assert times == sorted(times)
     assert "configuration" in scan.metadata and "models" in scan.metadata
+
+
+def test_replay_to_rerun_with_a_time_range(tmp_path):
+    """`replay --rerun save FILE --start --end`: the .rrd holds the dashboard's entities, and only
+    the chosen stretch of event time was replayed."""
+    from rerun.chunk import RrdReader
+
+    rrd = tmp_path / "replay.rrd"
+    start, end = T0 + 100 * 10**9, T0 + 250 * 10**9
+    assert main(["replay", str(GOLDEN), "--rerun", "save", str(rrd), "--start", "1800000100",
+                 "--end", "2027-01-15T08:04:10Z", "--out", str(tmp_path / "part.mcap")]) == 0
+    entities = {ch.entity_path for ch in RrdReader(str(rrd)).stream()}
+    assert {"/golden/wind/U_m_s", "/golden/alerts", "/golden/model/structure"} <= entities
+    est = recorded(tmp_path / "part.mcap", "estimate")
+    assert est and all(start <= e["time_ns"] <= end + 10**9 for e in est)
+    wind = recorded(tmp_path / "part.mcap", "wind")
+    assert all(start <= s["time_ns"] < end for w in wind for s in w["samples"])
+    rej = recorded(tmp_path / "part.mcap", "rejected")
+    # the bad JSON and the unknown site came at 300 s: outside the range, and left out
+    reasons = {r["reason"] for r in rej}
+    assert {"non_finite", "invalid_sample"} <= reasons <= {"spike", "non_finite", "invalid_sample"}
