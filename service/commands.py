@@ -177,6 +177,8 @@ def demo(out_dir: str = "demo-output", speed: float = 25.0, seed: int = 7, live:
         console.print(f"  highest P({kind}) of {comp} within {cfg.sites[0].exposure_s:.0f} s: {p:.3g}")
     console.print(f"MCAP log: {mcap_path} (open it in Foxglove)")
     console.print(f"Rerun recording: {rrd_path} (view it with `.venv/bin/rerun {rrd_path}`)")
+    console.print(f"Replay it through the same pipeline: `.venv/bin/moorwatch replay {mcap_path} --compare`; "
+                  f"a report: `.venv/bin/moorwatch report {mcap_path}`")
     return summary
 
 

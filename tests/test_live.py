@@ -109,11 +109,18 @@ def test_bad_messages_are_counted_and_good_samples_survive(router):
         mixed = {"v": 1, "samples": [*good[:20], {"time_ns": t0 + 5, "u_m_s": "fast", "v_m_s": 0, "w_m_s": 0},
                                      {"time_ns": t0 + 7, "u_m_s": float("nan"), "v_m_s": 0, "w_m_s": 0},
                                      *good[20:]]}
+        # BLOCK: Zenoh's default congestion control drops a put behind the 2 MB one when the
+        # machine is busy, which is the transport's choice, not the service's
+        pub = sender.declare_publisher("moorwatch/site-a/wind", congestion_control=zenoh.CongestionControl.BLOCK)
         for payload in (b"{not json", b'{"v": 1, "samples": [], "extra": 1}', json.dumps(mixed).encode(),
                         b'{"v": 2, "samples": [{"time_ns": 1}]}', b"x" * 2_000_000):
-            sender.put("moorwatch/site-a/wind", payload)
-        sender.put("moorwatch/site-zz/wind", json.dumps({"v": 1, "samples": good[:1]}).encode())
+            pub.put(payload)
+        sender.put("moorwatch/site-zz/wind", json.dumps({"v": 1, "samples": good[:1]}).encode(),
+                   congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(1.0)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and service.counts.received < 6:
+            time.sleep(0.05)
         service.wait_idle()
         reply = list(sender.get("moorwatch/site-a/status", timeout=5.0))
         time.sleep(1.2)
