@@ -160,7 +160,8 @@ class Service(Monitor):
             # outputs first: the logs are written once the burst is through (at most 0.25 s late)
             if self.pending and (self.q.empty() or now - self.pending_since > 0.25):
                 self.drain()
-            if now - last_flush >= 1.0:
+            # housekeeping once a second, between bursts (or when a second overdue)
+            if now - last_flush >= 1.0 and (self.q.empty() or now - last_flush >= 2.0):
                 self.flush()
                 self._refresh_snapshot()
                 last_flush = time.monotonic()
