@@ -121,7 +121,7 @@ class Service(Monitor):
         self.q: queue.Queue = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
         self._snapshot: dict[str, bytes] = {}
-        self._alerts_cache: dict[str, tuple[int, list, bytes, float]] = {}
+        self._alerts_cache: dict[str, tuple[int, bytes, float]] = {}  # version, JSON, when
         self._lock = threading.Lock()
         self.sub = session.declare_subscriber(f"{prefix}/*/wind", self._on_sample)
         self.queryables = [session.declare_queryable(f"{prefix}/status", self._on_query)]
@@ -176,18 +176,19 @@ class Service(Monitor):
         snap[f"{self.prefix}/status"] = json.dumps(total).encode()
         for site, pipe in self.pipelines.items():
             cached = self._alerts_cache.get(site)
-            if cached is None or cached[0] != pipe.alerts_version or time.monotonic() - cached[3] > 10.0:
+            if cached is None or cached[0] != pipe.alerts_version or time.monotonic() - cached[2] > 10.0:
                 # rebuilt when an alert state changed, and every 10 s for the peaks: 36 rules x 200
                 # sites each second was an eighth of the worker's time
                 alerts = [a.model_dump() for a in pipe.current_alerts()]
-                cached = (pipe.alerts_version, alerts, json.dumps(alerts).encode(), time.monotonic())
+                cached = (pipe.alerts_version, json.dumps(alerts).encode(), time.monotonic())
                 self._alerts_cache[site] = cached
             est = pipe.last_estimate
             body = {"site": site, "health": "ok" if est is not None and est.sufficient else "no_data",
                     "last_sample_ns": self.last_sample_ns[site], "counts": dict(self.site_counts[site]),
-                    "estimator_rejections": dict(pipe.estimator.rejections), "alerts": cached[1]}
-            snap[f"{self.prefix}/{site}/status"] = json.dumps(body).encode()
-            snap[f"{self.prefix}/{site}/alerts"] = cached[2]
+                    "estimator_rejections": dict(pipe.estimator.rejections)}
+            # the alerts' JSON spliced in as it is cached, not encoded again each second
+            snap[f"{self.prefix}/{site}/status"] = json.dumps(body).encode()[:-1] + b', "alerts": ' + cached[1] + b"}"
+            snap[f"{self.prefix}/{site}/alerts"] = cached[1]
         with self._lock:
             self._snapshot = snap
 
