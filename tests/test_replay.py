@@ -295,3 +295,43 @@ def test_replay_to_rerun_with_a_time_range(tmp_path):
     # the bad JSON and the unknown site came at 300 s: outside the range, and left out
     reasons = {r["reason"] for r in rej}
     assert {"non_finite", "invalid_sample"} <= reasons <= {"spike", "non_finite", "invalid_sample"}
+
+
+def test_a_damaged_record_is_counted_and_the_rest_replays(tmp_path):
+    """A moorwatch-shaped log with one unreadable wind record among good ones: the replay counts
+    it as 'unreadable_record' (naming the topic and the log time) and takes every other sample."""
+    cfg = load_config(None, sites=[{"id": "s", "window_s": 60.0}], mcap={"path": None})
+    path = tmp_path / "damaged.mcap"
+    sink = McapSink(path, metadata=log_metadata(cfg))
+    blocks = scenario_blocks(Scenario("d", (Segment(120.0, 12.0, None, 0.1),)), 20.0, 8, T0)
+    from service.protocol import SonicSample
+
+    n = 0
+    for i, b in enumerate(blocks):
+        if i == 40:
+            sink._write("/s/wind", "moorwatch.WindRecord", {}, b'{"site": "s", "samples": [{"time_ns": ',
+                        T0 + i * 10**9, T0 + i * 10**9)
+            continue
+        samples = [SonicSample(time_ns=int(t), u_m_s=float(u), v_m_s=float(v), w_m_s=float(w))
+                   for t, u, v, w in zip(b.time_ns, b.u_m_s, b.v_m_s, b.w_m_s, strict=True)]
+        sink.samples("s", samples, T0 + i * 10**9)
+        n += len(samples)
+    sink.close()
+    mem = MemorySink()
+    res = replay([path], [mem])
+    assert res.rejected.get("unreadable_record") == 1
+    assert res.accepted + sum(v for k, v in res.rejected.items() if k != "unreadable_record") == n
+    detail = next(d for _, r, d in mem.rejections if r == "unreadable_record")
+    assert "/s/wind" in detail and str(T0 + 40 * 10**9) in detail
+    assert mem.estimates
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--site", "nowhere"], "--site ['nowhere']: not in the configuration"),
+    (["--start", "last tuesday"], "time 'last tuesday': expected ISO 8601"),
+    (["--speed", "-3"], "--speed '-3': expected 'max' or a factor > 0"),
+    (["--topic", "/x", "--fields", "u=Ux,wind=W"], "item 'wind=W'"),
+])
+def test_bad_replay_arguments_are_named(args, message, capsys):
+    assert main(["replay", str(GOLDEN), *args]) == 2
+    assert message in capsys.readouterr().err
