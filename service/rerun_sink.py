@@ -55,8 +55,14 @@ def hull_outline(structure: Structure, n: int = 48) -> list[np.ndarray]:
 
 
 class RerunSink:
-    def __init__(self, rec: rr.RecordingStream, structures: dict[str, Structure]):
+    """The dashboard. Time series are buffered and sent as columns on :meth:`flush` (the live
+    service flushes every second) or every ``max_rows`` values; alerts and rejections go at once."""
+
+    def __init__(self, rec: rr.RecordingStream, structures: dict[str, Structure], max_rows: int = 20_000):
         self.rec = rec
+        self.max_rows = max_rows
+        self._cols: dict[str, tuple[list[int], list[float]]] = {}
+        self._rows = 0
         rec.send_blueprint(blueprint(sorted(structures)))
         for site, st in structures.items():
             rec.log(f"/{site}/model/structure", rr.LineStrips3D(model_strips(st), colors=[[80, 160, 255]]), static=True)
@@ -71,23 +77,29 @@ class RerunSink:
         self.rec.set_time("event_time", timestamp=(time_ns or recv_ns) / NS)
         self.rec.log(f"/{site}/rejected", rr.TextLog(f"{reason}: {detail}", level=rr.TextLogLevel.DEBUG))
 
+    def _scalar(self, entity: str, time_ns: int, value: float) -> None:
+        col = self._cols.get(entity)
+        if col is None:
+            col = self._cols[entity] = ([], [])
+        col[0].append(time_ns)
+        col[1].append(value)
+        self._rows += 1
+
     def events(self, site: str, ev: Events, recv_ns: int) -> None:
         rec = self.rec
         for e in ev.estimates:
-            rec.set_time("event_time", timestamp=e.time_ns / NS)
             for name, val in (("U_m_s", e.mean_speed_m_s), ("TI", e.turbulence_intensity),
                               ("sigma_u_m_s", e.sigma_u_m_s), ("sigma_v_m_s", e.sigma_v_m_s),
                               ("sigma_w_m_s", e.sigma_w_m_s), ("availability", e.availability)):
                 if val is not None:
-                    rec.log(f"/{site}/wind/{name}", rr.Scalars(val))
+                    self._scalar(f"/{site}/wind/{name}", e.time_ns, val)
         for ld in ev.loads:
-            rec.set_time("event_time", timestamp=ld.time_ns / NS)
             for c in ld.components:
-                rec.log(f"/{site}/rms/{c.component}", rr.Scalars(c.rms))
+                self._scalar(f"/{site}/rms/{c.component}", ld.time_ns, c.rms)
                 if c.p_overload is not None:
-                    rec.log(f"/{site}/probability/overload/{c.component}", rr.Scalars(c.p_overload))
+                    self._scalar(f"/{site}/probability/overload/{c.component}", ld.time_ns, c.p_overload)
                 if c.p_slack is not None:
-                    rec.log(f"/{site}/probability/slack/{c.component}", rr.Scalars(c.p_slack))
+                    self._scalar(f"/{site}/probability/slack/{c.component}", ld.time_ns, c.p_slack)
         for a in ev.alerts:
             rec.set_time("event_time", timestamp=a.time_ns / NS)
             level = rr.TextLogLevel.ERROR if (a.to_state == "firing" and a.severity == "critical") else (
@@ -95,11 +107,25 @@ class RerunSink:
             p = "-" if a.probability is None else f"{a.probability:.3g}"
             rec.log(f"/{site}/alerts", rr.TextLog(f"{a.identity}: {a.from_state} -> {a.to_state} (p = {p})",
                                                   level=level))
+        if self._rows >= self.max_rows:
+            self._send()
+
+    def _send(self) -> None:
+        """The buffered time series as columns: one send_columns per entity (hundreds of times
+        faster than a log call per row, which cost a replay 1.5 ms per update)."""
+        for entity, (times, values) in self._cols.items():
+            if times:
+                self.rec.send_columns(entity, indexes=[rr.TimeColumn("event_time", timestamp=np.array(times) / NS)],
+                                      columns=rr.Scalars.columns(scalars=np.array(values, float)))
+        self._cols.clear()
+        self._rows = 0
 
     def flush(self) -> None:
+        self._send()
         self.rec.flush()
 
     def close(self) -> None:
         """Flush and end the sinks, so that a saved .rrd gets its footer."""
+        self._send()
         self.rec.flush()
         self.rec.disconnect()
