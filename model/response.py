@@ -57,12 +57,17 @@ def direct_frf(k: Array, m: Array, c: Array, p: Array, q: Array, omega_rad_s: Ar
     that the dynamic stiffness's conditioning costs."""
     w = np.asarray(omega_rad_s, float)
     out = np.empty((w.size, q.shape[0], p.shape[1]), complex)
-    # symmetric diagonal scaling S D S by 1/sqrt(K_ii): stiff and soft DOFs side by side
+    # symmetric diagonal scaling S D S by about 1/sqrt(K_ii): stiff and soft DOFs side by side.
+    # Powers of two, so that the scaled matrices are exactly the given ones scaled: refinement
+    # then converges to the solution of the problem as given, not of a rounded copy
     d = np.diag(k)
-    sc = np.where(d > 0, 1.0 / np.sqrt(np.where(d > 0, d, 1.0)), 1.0)
-    kc, mc, cc = (np.asarray(sc[:, None] * a * sc[None, :], complex) for a in (k, m, c))
+    sc = np.where(d > 0, np.exp2(np.round(-0.5 * np.log2(np.where(d > 0, d, 1.0)))), 1.0)
+    ks, ms, cs = (sc[:, None] * a * sc[None, :] for a in (k, m, c))
+    kc, mc, cc = (np.asarray(a, complex) for a in (ks, ms, cs))
     p = sc[:, None] * p
     q = q * sc[None, :]
+    if refine:
+        kl, ml, cl = (a.astype(np.longdouble) for a in (ks, ms, cs))
     for s in range(0, w.size, chunk):
         ww = w[s : s + chunk]
         dyn = kc[None] - (ww**2)[:, None, None] * mc[None] + 1j * ww[:, None, None] * cc[None]
@@ -70,7 +75,12 @@ def direct_frf(k: Array, m: Array, c: Array, p: Array, q: Array, omega_rad_s: Ar
         lu = [scipy.linalg.lu_factor(d, check_finite=False) for d in dyn]
         u = np.stack([scipy.linalg.lu_solve(f, r, check_finite=False) for f, r in zip(lu, rhs, strict=True)])
         if refine:
-            dyn_l = dyn.astype(np.clongdouble)
+            # the dynamic stiffness formed again in extended precision from the exact scaled
+            # matrices (the double one is rounded: a residual against it would converge to its
+            # solution, 5e-9 off on the default model's lateral paths)
+            wl = ww.astype(np.longdouble)
+            dyn_l = (kl[None] - (wl**2)[:, None, None] * ml[None]).astype(np.clongdouble) + \
+                1j * (wl[:, None, None] * cl[None])
             rhs_l = rhs.astype(np.clongdouble)
         for _ in range(refine):
             # mixed-precision refinement: the residual in extended precision, the correction in

@@ -85,12 +85,11 @@ def test_coupled_modal_with_all_modes_equals_direct_solve(system):
 def test_analysis_rms_coupled_all_modes_equals_direct(default_structure):
     direct = analyze(default_structure, WIND, "direct", describe_modes=0)
     coupled = analyze(default_structure, WIND, "coupled", n_modes="all", describe_modes=0)
-    # The issue asks 1e-8. The calibrated boom's lateral EI sits at its bound (2.9e10 N m^2), so
-    # the stiffest mode is at 162,000 rad/s against 0.55 rad/s: eigenvectors summed over every
-    # mode carry eps * lambda_max / gap, and the lateral loads agree to 2.5e-8 (the direct solve
-    # is converged: more refinement steps change it by < 1e-11). Measured, not hoped: 3e-8.
+    # The issue asks 1e-8: 1.8e-9 on the boom torque, 1.6e-9 on the forward lines. (Session 1 had
+    # 2.5e-8 and blamed the eigenvectors; it was the direct solve, whose refinement took its
+    # residual against the rounded dynamic stiffness: see the extended-precision test below.)
     for a, b in zip(direct.loads, coupled.loads, strict=True):
-        assert b.rms == pytest.approx(a.rms, rel=3e-8, abs=1e-9)
+        assert b.rms == pytest.approx(a.rms, rel=1e-8, abs=1e-9)
         assert b.static == a.static
     # the friction root c = sqrt(2/pi) T_c / sigma(c) amplifies sigma's 1e-9 difference ~20x
     assert coupled.bearing_equivalent_damping_n_m_s_rad == pytest.approx(
@@ -143,3 +142,45 @@ def test_quadrature_weights_equal_scipy_simpson():
         f = np.exp(-w) * (1 + np.sin(3 * w))
         want = scipy.integrate.simpson(f, x=w) + f[0] * w[0]
         assert quadrature_weights(w) @ f == pytest.approx(want, rel=1e-12)
+
+
+def _extended_solve(a, b):
+    """Gaussian elimination with partial pivoting in numpy's extended precision (clongdouble),
+    batched over the first axis: an independent reference for the direct solve."""
+    a = a.astype(np.clongdouble).copy()
+    b = b.astype(np.clongdouble).copy()
+    nw, n, _ = a.shape
+    idx = np.arange(nw)
+    for j in range(n):
+        piv = j + np.argmax(np.abs(a[:, j:, j]), axis=1)
+        rows = a[idx, piv].copy()
+        a[idx, piv] = a[:, j]
+        a[:, j] = rows
+        rb = b[idx, piv].copy()
+        b[idx, piv] = b[:, j]
+        b[:, j] = rb
+        f = a[:, j + 1:, j] / a[:, j, j][:, None]
+        a[:, j + 1:, j:] -= f[:, :, None] * a[:, j, None, j:]
+        b[:, j + 1:] -= f[:, :, None] * b[:, j, None, :]
+    x = np.zeros_like(b)
+    for j in range(n - 1, -1, -1):
+        x[:, j] = (b[:, j] - np.einsum("wk,wki->wi", a[:, j, j + 1:], x[:, j + 1:])) / a[:, j, j][:, None]
+    return x
+
+
+@pytest.mark.skipif(np.finfo(np.longdouble).eps > 1e-18, reason="no extended precision on this platform")
+def test_direct_solve_against_an_extended_precision_elimination(system):
+    """The default model's dynamic stiffness has a condition number of about 2e7 near the
+    lateral modes: a double solve is off by about 2e-9 there. The refined direct solve must
+    agree with an elimination done wholly in extended precision on the unscaled matrices."""
+    s, k, c, modes, p, _ = system
+    q = s.output_rows
+    w = np.array([0.85, 1.11, 3.43, 14.3])
+    h = rsp.direct_frf(k, s.m, c, p, q, w)
+    lk, lm, lc = (x.astype(np.longdouble) for x in (k, s.m, c))
+    lw = w.astype(np.longdouble)
+    dyn = (lk[None] - (lw**2)[:, None, None] * lm[None]).astype(np.clongdouble) + 1j * (lw[:, None, None] * lc[None])
+    ref = np.einsum("ok,wki->woi", q.astype(np.longdouble), _extended_solve(dyn, np.broadcast_to(
+        p.astype(np.longdouble), (w.size, *p.shape)))).astype(complex)
+    scale = np.abs(ref).max(axis=1, keepdims=True)  # per frequency and input
+    assert np.max(np.abs(h - ref) / scale) < 1e-11
