@@ -330,6 +330,23 @@ def _plots(stats: LogStats, out: Path) -> list[Path]:
         ax.legend(fontsize=7, ncol=2)
         ax.set_title(f"{s.site}: probability of overload and slack against wind speed")
         files.append(_save(fig, out / f"{s.site}-probability-vs-wind.png"))
+
+        # the alert timeline: one row per rule that fired, a bar per episode (red critical)
+        eps = sorted(s.episodes, key=lambda e: (e["identity"], e["started_ns"]))
+        names = sorted({e["identity"] for e in eps})
+        fig, ax = plt.subplots(figsize=(10, max(2.5, 0.28 * len(names) + 1.2)))
+        t0 = s.first_ns or 0
+        for row, name in enumerate(names):
+            for e in (x for x in eps if x["identity"] == name):
+                start = (e["started_ns"] - t0) / NS / div
+                ax.broken_barh([(start, e["duration_s"] / div)], (row - 0.4, 0.8),
+                               color="C3" if e["severity"] == "critical" else "C1")
+        ax.set_yticks(range(len(names)), [n.split("/", 1)[-1] for n in names], fontsize=7)
+        ax.set_xlim(0, max(s.duration_s / div, 1e-9))
+        ax.set_xlabel(xlabel)
+        ax.set_title(f"{s.site}: alert episodes (orange warning, red critical)"
+                     + ("" if names else ": none fired"))
+        files.append(_save(fig, out / f"{s.site}-alerts.png"))
     return files
 
 

@@ -56,13 +56,14 @@ def test_the_report_of_the_demo_log_matches_the_log(demo_log, tmp_path):
             assert ep["duration_s"] == pytest.approx((ep["ended_ns"] - ep["started_ns"]) / NS)
 
     pngs = sorted(p.name for p in dest.glob("*.png"))
-    assert pngs == ["demo-site-loads.png", "demo-site-probability-vs-wind.png", "demo-site-wind.png"]
+    assert pngs == ["demo-site-alerts.png", "demo-site-loads.png", "demo-site-probability-vs-wind.png",
+                    "demo-site-wind.png"]
     for p in dest.glob("*.png"):
         img = mpimg.imread(p)
         assert img.shape[0] > 300 and img.shape[1] > 500
         assert img[..., :3].std() > 0.05  # not a blank canvas
     page = (dest / "report.html").read_text()
-    assert page.count("<img") == 3 and page.count("data:image/png;base64,") == 3
+    assert page.count("<img") == 4 and page.count("data:image/png;base64,") == 4
     assert "demo-site" in page and "Alert episodes" in page
 
 
