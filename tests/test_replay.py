@@ -335,3 +335,26 @@ def test_a_damaged_record_is_counted_and_the_rest_replays(tmp_path):
 def test_bad_replay_arguments_are_named(args, message, capsys):
     assert main(["replay", str(GOLDEN), *args]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_log_replays_with_its_recorded_model_after_the_file_is_gone(tmp_path):
+    """The log carries each site's model text: replaying months later, without the model file,
+    gives the same outputs."""
+    from service.live import build_pipelines
+    from service.monitor import Monitor
+
+    model = tmp_path / "stiff_bearing.toml"
+    model.write_text(default_model_text().replace("viscous_n_m_s_rad = 1105.5499051134984",
+                                                  "viscous_n_m_s_rad = 2211.0998102269968"))
+    cfg = load_config(None, sites=[{"id": "m", "window_s": 60.0, "model": str(model)}], mcap={"path": None})
+    path = tmp_path / "custom.mcap"
+    live = MemorySink()
+    mon = Monitor(build_pipelines(cfg), [live, McapSink(path, metadata=log_metadata(cfg))])
+    for i, b in enumerate(scenario_blocks(Scenario("c", (Segment(150.0, 18.0, None, 0.15),)), 20.0, 6, T0)):
+        mon.handle("moorwatch/m/wind", batch_payload(b), T0 + i * 10**9)
+    mon.close()
+    model.unlink()
+    mem = MemorySink()
+    res = replay([path], [mem], compare=True)
+    assert res.comparison["identical"] and mem.loads
+    assert [x.model_dump() for x in mem.loads] == [x.model_dump() for x in live.loads]
