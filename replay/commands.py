@@ -67,10 +67,28 @@ def _metadata(cfg, models: dict[str, str], sources: list[str]) -> dict[str, dict
             "replay": {"sources": json.dumps(sources)}}
 
 
+def split_rerun_words(words: list[str] | None, logs: list[str]) -> tuple[list[str] | None, list[str]]:
+    """`--rerun` takes one to two words and is greedy: `--rerun spawn LOG.mcap` hands the log to
+    it. Give back to the logs whatever its mode does not take (connect's URL is optional: a word
+    ending in .mcap is a log)."""
+    if not words:
+        return words, logs
+    mode, rest = words[0], list(words[1:])
+    takes = {"spawn": 0, "off": 0, "save": 1}.get(mode)
+    if takes is None and mode == "connect":
+        takes = 1 if rest and not rest[0].endswith(".mcap") else 0
+    if takes is None:
+        return words, logs
+    return [mode, *rest[:takes]], [*rest[takes:], *logs]
+
+
 def run_replay(args) -> int:
     from service.config import load_config
     from service.sinks import McapSink
 
+    args.rerun, args.logs = split_rerun_words(args.rerun, list(args.logs))
+    if not args.logs:
+        raise ModelError("replay: expected at least one LOG.mcap")
     files = [str(f) for f in args.logs]
     mapping = FieldMapping.parse(args.fields, args.time_unit) if (args.fields or args.topic) else None
     cfg = load_config(args.config) if args.config else None

@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Replay MCAP logs through the live pipeline. With the configuration recorded in "
                                     "the log it reproduces the recorded outputs exactly (--compare checks it); with "
                                     "--config another one it gives the what-if outputs.")
-    rp.add_argument("logs", nargs="+", metavar="LOG.mcap")
+    rp.add_argument("logs", nargs="*", metavar="LOG.mcap")
     rp.add_argument("--config", help="a service configuration (TOML); default the one recorded in the log")
     rp.add_argument("--site", action="append", help="only this site (repeatable); names a foreign log's site")
     rp.add_argument("--start", help="event time to start at: ISO 8601 (UTC) or seconds since the epoch")

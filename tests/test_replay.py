@@ -358,3 +358,14 @@ def test_a_log_replays_with_its_recorded_model_after_the_file_is_gone(tmp_path):
     res = replay([path], [mem], compare=True)
     assert res.comparison["identical"] and mem.loads
     assert [x.model_dump() for x in mem.loads] == [x.model_dump() for x in live.loads]
+
+
+def test_rerun_words_do_not_swallow_the_logs():
+    from replay.commands import split_rerun_words
+
+    assert split_rerun_words(["spawn", "a.mcap"], []) == (["spawn"], ["a.mcap"])
+    assert split_rerun_words(["save", "x.rrd", "a.mcap", "b.mcap"], []) == (["save", "x.rrd"], ["a.mcap", "b.mcap"])
+    assert split_rerun_words(["connect", "a.mcap"], []) == (["connect"], ["a.mcap"])
+    assert split_rerun_words(["connect", "rerun+http://h:9876/proxy"], ["a.mcap"]) == (
+        ["connect", "rerun+http://h:9876/proxy"], ["a.mcap"])
+    assert main(["replay"]) == 2
