@@ -162,7 +162,11 @@ class Service(Monitor):
                 self.drain()
             # housekeeping once a second, between bursts (or when a second overdue)
             if now - last_flush >= 1.0 and (self.q.empty() or now - last_flush >= 2.0):
-                self.flush()
+                try:
+                    self.flush()
+                except Exception:  # as in drain: counted, logged, and the service runs on
+                    self.sink_errors += 1
+                    log.exception("a sink failed to flush; the service runs on")
                 self._refresh_snapshot()
                 last_flush = time.monotonic()
         self.drain()
@@ -171,7 +175,7 @@ class Service(Monitor):
         snap = {}
         total = {"health": "ok", "counts": {"received": self.counts.received, "accepted": self.counts.accepted,
                                             "dropped": self.counts.dropped, "rejected": dict(self.rejections),
-                                            "backlog": self.q.qsize()},
+                                            "backlog": self.q.qsize(), "sink_errors": self.sink_errors},
                  "sites": sorted(self.pipelines), "configuration": self.config}
         snap[f"{self.prefix}/status"] = json.dumps(total).encode()
         for site, pipe in self.pipelines.items():

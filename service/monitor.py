@@ -63,6 +63,7 @@ class Monitor:
         self.rejections: Counter[str] = Counter()
         self.site_counts: dict[str, Counter[str]] = {s: Counter() for s in pipelines}
         self.last_sample_ns: dict[str, int | None] = {s: None for s in pipelines}
+        self.sink_errors = 0
 
     def handle_safely(self, key: str, payload: bytes, recv_ns: int) -> None:
         """:meth:`handle`, with an unexpected error logged and counted instead of raised."""
@@ -119,8 +120,21 @@ class Monitor:
 
     def _write_feed(self, site: str, accepted: list[SonicSample], ev: Events, recv_ns: int) -> None:
         for sink in self._logs:
-            sink.samples(site, accepted, recv_ns)
-            sink.events(site, ev, recv_ns)
+            self._each(sink, "samples", site, accepted, recv_ns)
+            self._each(sink, "events", site, ev, recv_ns)
+
+    def _each(self, sink, method: str, *args) -> None:
+        """One sink's write; a failing sink (disk full, viewer gone) is counted and logged, and
+        the other sinks and the service go on. In replay (no deferral) it raises: a replay whose
+        output cannot be written should stop and say why."""
+        if not self.defer:
+            getattr(sink, method)(*args)
+            return
+        try:
+            getattr(sink, method)(*args)
+        except Exception:
+            self.sink_errors += 1
+            log.exception("sink %s failed in %s; the service runs on", type(sink).__name__, method)
 
     def _defer(self, fn, args: tuple) -> None:
         if not self._pending:
@@ -132,7 +146,11 @@ class Monitor:
         n = len(self._pending)
         pending, self._pending = self._pending, []
         for fn, args in pending:
-            fn(*args)
+            try:
+                fn(*args)
+            except Exception:  # a failing log (disk full, viewer gone) must not stop the service
+                self.sink_errors += 1
+                log.exception("a sink failed; the service runs on")
         return n
 
     @property
@@ -152,7 +170,7 @@ class Monitor:
 
     def _write_reject(self, site, reason, detail, time_ns, payload, recv_ns, position) -> None:
         for sink in self.sinks:
-            sink.rejected(site, reason, detail, time_ns, payload, recv_ns, position)
+            self._each(sink, "rejected", site, reason, detail, time_ns, payload, recv_ns, position)
 
     def flush(self) -> None:
         self.drain()

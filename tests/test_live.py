@@ -155,3 +155,33 @@ def test_service_starts_before_its_router():
         assert result.get("session") is not None
         result["session"].close()
     stop.set()
+
+
+class _BrokenSink(MemorySink):
+    """A log that fails on every write (a full disk, say)."""
+
+    def events(self, site, ev, recv_ns) -> None:
+        raise OSError("No space left on device")
+
+
+def test_a_failing_sink_is_counted_and_the_service_runs_on(router):
+    endpoint, _ = router
+    cfg = load_config(None, sites=[{"id": "site-a", "window_s": 30.0}], zenoh={"endpoints": [endpoint]})
+    mem = MemorySink()
+    blocks = scenario_blocks(SHORT, 20.0, 4, 1_800_000_000 * 10**9)[:60]
+    with client(endpoint) as svc_session, client(endpoint) as sim, client(endpoint) as watcher:
+        service = build_service(cfg, svc_session, [_BrokenSink(), mem])
+        loads, sub = collect(watcher, "moorwatch/site-a/loads")
+        time.sleep(0.5)
+        publish_blocks(sim, "moorwatch/site-a/wind", blocks, None)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and service.counts.received < len(blocks):
+            time.sleep(0.05)
+        service.wait_idle()
+        time.sleep(0.5)
+        sub.undeclare()
+        service.close()
+    assert service.counts.accepted == 20 * len(blocks)
+    assert service.sink_errors >= len(blocks) - 1  # every deferred write to it failed, counted
+    assert len(mem.samples_in) == 20 * len(blocks) and mem.loads  # the other sinks got everything
+    assert len(loads) == len(mem.loads)  # and the outputs still went out
