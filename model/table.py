@@ -85,7 +85,6 @@ class ResponseTable:
         self.grid = (grid_points, peak_points)
         self._log_step = math.log1p(rel_step)
         self._nodes: dict[int, _Node] = {}
-        self.evaluations = 0
         self.fallbacks = 0
 
     @property
@@ -141,7 +140,6 @@ class ResponseTable:
                 return None
         mk = tot[:, :-1] + c * dtot[:, :-1]
         mom = SpectralMoments(mk[0], mk[1], mk[2], mk[3])
-        self.evaluations += 1
         return TableLoads(wind, static, mom, load_results(self.structure, static, mom, self.k_design), c, (j, j + 1))
 
     def _friction_damper(self, r0: float, r1: float) -> float | None:

@@ -160,7 +160,7 @@ def _publish(files, args, mapping, start, end, speed) -> int:
     import zenoh
 
     from replay.reader import Scan
-    from replay.run import iter_inputs
+    from replay.run import Pacer, in_range, iter_inputs
     from service.commands import _stop_on_signals
     from service.live import open_with_retry, zenoh_config
 
@@ -172,22 +172,19 @@ def _publish(files, args, mapping, start, end, speed) -> int:
     try:
         pubs: dict[str, zenoh.Publisher] = {}
         scans: list[Scan] = []
-        pace0 = None
+        pacer = Pacer(speed)
         for item in iter_inputs([Path(f) for f in files], scans, args.topic, (args.site or [None])[0], mapping):
             if stop.is_set():
                 break
             if not isinstance(item, WindInput) or (args.site and item.site not in args.site):
                 continue
-            samples = [s for s in item.samples if (start is None or s.time_ns >= start) and
-                       (end is None or s.time_ns < end)]
+            samples = [s for s in item.samples if in_range(s.time_ns, start, end)]
             if not samples:
                 continue
             t = max(s.time_ns for s in samples)
-            if speed is not None:
-                pace0 = pace0 or (t, time.perf_counter())
-                ahead = (t - pace0[0]) / NS / speed - (time.perf_counter() - pace0[1])
-                if ahead > 0:
-                    stop.wait(ahead)
+            ahead = pacer.wait(t)
+            if ahead > 0:
+                stop.wait(ahead)
             if item.site not in pubs:
                 pubs[item.site] = session.declare_publisher(f"{args.prefix}/{item.site}/wind",
                                                             congestion_control=zenoh.CongestionControl.BLOCK)

@@ -31,6 +31,7 @@ from service.config import ServiceConfig, SiteConfig
 from service.live import build_pipelines
 from service.monitor import Monitor
 from service.pipeline import Events
+from service.sinks import NullSink
 
 NS = 1_000_000_000
 
@@ -56,10 +57,6 @@ def structures_from(models: dict[str, str]) -> dict:
 
 
 # ---- comparison with the recorded outputs -------------------------------------------------
-def _canon(data: Any) -> Any:
-    return json.loads(json.dumps(data))
-
-
 @dataclass
 class Comparison:
     """Replayed against recorded outputs, per site and kind, in order (constant memory while
@@ -81,14 +78,14 @@ class Comparison:
         return not (sum(self.mismatched.values()) or sum(self.missing.values()) or sum(self.extra.values()))
 
     def recorded(self, out: RecordedOutput) -> None:
-        self._rec.setdefault((out.site, out.kind), deque()).append(_canon(json.loads(out.data)))
+        self._rec.setdefault((out.site, out.kind), deque()).append(json.loads(out.data))
         self._match(out.site, out.kind)
 
     def replayed(self, site: str, ev: Events) -> None:
         for kind, msgs in (("estimate", ev.estimates), ("loads", ev.loads), ("alerts", ev.alerts)):
             if msgs:
                 q = self._rep.setdefault((site, kind), deque())
-                q.extend(_canon(m.model_dump(mode="json")) for m in msgs)
+                q.extend(json.loads(ev.encoded(m)) for m in msgs)  # the JSON a log gets
                 self._match(site, kind)
 
     def _match(self, site: str, kind: str) -> None:
@@ -136,24 +133,12 @@ def _max_rel_diff(x: Any, y: Any) -> float:
     return 0.0 if x == y else math.inf
 
 
-class _CompareSink:
+class _CompareSink(NullSink):
     def __init__(self, comparison: Comparison):
         self.c = comparison
 
-    def samples(self, site, samples, recv_ns) -> None:
-        pass
-
-    def rejected(self, site, reason, detail, time_ns, payload, recv_ns, position=None) -> None:
-        pass
-
     def events(self, site, ev, recv_ns) -> None:
         self.c.replayed(site, ev)
-
-    def flush(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
 
 
 # ---- the replay ------------------------------------------------------------------------------
@@ -182,26 +167,14 @@ class ReplayResult:
         return self.event_span_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
-class _Counter:
+class _Counter(NullSink):
     def __init__(self) -> None:
         self.estimates = self.loads = self.alerts = 0
-
-    def samples(self, site, samples, recv_ns) -> None:
-        pass
-
-    def rejected(self, site, reason, detail, time_ns, payload, recv_ns, position=None) -> None:
-        pass
 
     def events(self, site, ev, recv_ns) -> None:
         self.estimates += len(ev.estimates)
         self.loads += len(ev.loads)
         self.alerts += len(ev.alerts)
-
-    def flush(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
 
 
 def iter_inputs(paths: list[Path], scans: list[Scan], topic: str | None, site: str | None,
@@ -217,8 +190,25 @@ def iter_inputs(paths: list[Path], scans: list[Scan], topic: str | None, site: s
             yield from moorwatch_inputs(scan)
 
 
-def _in_range(t: int, start_ns: int | None, end_ns: int | None) -> bool:
+def in_range(t: int, start_ns: int | None, end_ns: int | None) -> bool:
+    """start <= t < end, either bound optional (ns)."""
     return (start_ns is None or t >= start_ns) and (end_ns is None or t < end_ns)
+
+
+class Pacer:
+    """Paces a replay against the wall clock: ``speed`` event seconds per wall second (None: as
+    fast as possible). :meth:`wait` returns how long to wait before the input at event time t."""
+
+    def __init__(self, speed: float | None):
+        self.speed = speed
+        self._origin: tuple[int, float] | None = None
+
+    def wait(self, t_ns: int) -> float:
+        if self.speed is None:
+            return 0.0
+        if self._origin is None:
+            self._origin = (t_ns, time.perf_counter())
+        return max(0.0, (t_ns - self._origin[0]) / NS / self.speed - (time.perf_counter() - self._origin[1]))
 
 
 def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = None, *,
@@ -267,18 +257,18 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
     n_inputs = n_samples = 0
     first = last = None
     wall0 = time.perf_counter()
-    pace0: tuple[int, float] | None = None
+    pacer = Pacer(speed)
     last_report = 0.0
     try:
         for item in iter_inputs(files, scans, topic, (sites or [None])[0], mapping):
             if isinstance(item, RecordedOutput):
-                if comparison is not None and item.site in wanted and _in_range(item.time_ns, start_ns, end_ns):
+                if comparison is not None and item.site in wanted and in_range(item.time_ns, start_ns, end_ns):
                     comparison.recorded(item)
                 continue
             if item.site not in wanted:
                 if topic is None and sites:
                     continue  # filtered out on purpose
-            if isinstance(item, RejectInput) and not _in_range(
+            if isinstance(item, RejectInput) and not in_range(
                     item.time_ns if item.time_ns is not None else item.recv_ns, start_ns, end_ns):
                 continue  # a rejection without an event time is placed by its log time
             n_inputs += 1
@@ -286,16 +276,13 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
                 monitor.counts.received += 1
                 monitor.reject(item.site, item.reason, item.detail, item.time_ns, item.payload, item.recv_ns)
                 continue
-            samples = [s for s in item.samples if _in_range(s.time_ns, start_ns, end_ns)]
+            samples = [s for s in item.samples if in_range(s.time_ns, start_ns, end_ns)]
             if not samples:
                 continue
             t = max(s.time_ns for s in samples)
-            if speed is not None:
-                if pace0 is None:
-                    pace0 = (t, time.perf_counter())
-                ahead = (t - pace0[0]) / NS / speed - (time.perf_counter() - pace0[1])
-                if ahead > 0:
-                    time.sleep(ahead)
+            ahead = pacer.wait(t)
+            if ahead > 0:
+                time.sleep(ahead)
             monitor.counts.received += 1
             if item.site not in pipelines:
                 monitor.reject(item.site, "unknown_site", f"site {item.site!r} is not configured", None, None,

@@ -20,6 +20,7 @@ from service.config import DEFAULT_LIMITS_N, ServiceConfig, SiteConfig
 from service.modelfile import load_model
 from service.monitor import Monitor
 from service.pipeline import AlertThresholds, Events, SitePipeline, SiteSettings, table_key
+from service.sinks import NullSink
 
 log = logging.getLogger("moorwatch.service")
 NS = 1_000_000_000
@@ -69,15 +70,12 @@ def site_settings(sc: SiteConfig, structures: dict | None = None) -> SiteSetting
             structures[sc.model] = structure
     limits = dict(sc.limits) if sc.limits is not None else (
         {k: v for k, v in DEFAULT_LIMITS_N.items() if k in structure.output_names} if sc.model is None else {})
-    a = sc.alerts
     return SiteSettings(sc.id, structure, limits, sc.rate_hz, sc.heading_deg, sc.window_s, sc.cadence_s,
-                        sc.exposure_s, thresholds=AlertThresholds(a.overload_warning, a.overload_critical,
-                                                                  a.slack_warning, a.slack_critical, a.for_s,
-                                                                  a.clear_s, a.hysteresis), scales=sc.scales,
+                        sc.exposure_s, thresholds=AlertThresholds(**sc.alerts.model_dump()), scales=sc.scales,
                         response=sc.response)
 
 
-class ZenohOutput:
+class ZenohOutput(NullSink):
     """A sink that publishes estimates, loads and alerts on ``<prefix>/<site>/{estimate,loads,alerts}``.
     Publishers block rather than drop under congestion (Zenoh's default drops): a slow
     subscriber then slows the worker, whose input queue counts what it must drop."""
@@ -87,12 +85,6 @@ class ZenohOutput:
                                                              congestion_control=zenoh.CongestionControl.BLOCK)
                      for site in sites for kind in ("estimate", "loads", "alerts")}
 
-    def samples(self, site, samples, recv_ns) -> None:
-        pass
-
-    def rejected(self, site, reason, detail, time_ns, payload, recv_ns, position=None) -> None:
-        pass
-
     def events(self, site: str, ev: Events, recv_ns: int) -> None:
         for e in ev.estimates:
             self.pubs[(site, "estimate")].put(ev.encoded(e))
@@ -100,9 +92,6 @@ class ZenohOutput:
             self.pubs[(site, "loads")].put(ev.encoded(ld))
         for a in ev.alerts:
             self.pubs[(site, "alerts")].put(ev.encoded(a))
-
-    def flush(self) -> None:
-        pass
 
     def close(self) -> None:
         for p in self.pubs.values():
@@ -162,11 +151,7 @@ class Service(Monitor):
                 self.drain()
             # housekeeping once a second, between bursts (or when a second overdue)
             if now - last_flush >= 1.0 and (self.q.empty() or now - last_flush >= 2.0):
-                try:
-                    self.flush()
-                except Exception:  # as in drain: counted, logged, and the service runs on
-                    self.sink_errors += 1
-                    log.exception("a sink failed to flush; the service runs on")
+                self.flush()
                 self._refresh_snapshot()
                 last_flush = time.monotonic()
         self.drain()

@@ -146,11 +146,7 @@ class Monitor:
         n = len(self._pending)
         pending, self._pending = self._pending, []
         for fn, args in pending:
-            try:
-                fn(*args)
-            except Exception:  # a failing log (disk full, viewer gone) must not stop the service
-                self.sink_errors += 1
-                log.exception("a sink failed; the service runs on")
+            fn(*args)  # each sink's write is isolated in _each
         return n
 
     @property
@@ -175,7 +171,7 @@ class Monitor:
     def flush(self) -> None:
         self.drain()
         for s in self.sinks:
-            s.flush()
+            self._each(s, "flush")
 
     def close(self) -> None:
         self.drain()

@@ -60,6 +60,26 @@ class Sink(Protocol):
     def close(self) -> None: ...
 
 
+class NullSink:
+    """A sink that writes nothing: the base of sinks that take only some of the calls."""
+
+    def samples(self, site: str, samples: list[SonicSample], recv_ns: int) -> None:
+        pass
+
+    def rejected(self, site: str, reason: str, detail: str, time_ns: int | None, payload: bytes | None,
+                 recv_ns: int, position: int | None = None) -> None:
+        pass
+
+    def events(self, site: str, ev: Events, recv_ns: int) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 class McapSink:
     """An MCAP log: per site the channels ``/<site>/wind`` (accepted raw samples),
     ``/<site>/rejected`` (rejected inputs with reason), ``/<site>/estimate``, ``/<site>/loads``,
