@@ -16,6 +16,7 @@ Time: integer nanoseconds since the Unix epoch, the sensor's own sample time (ev
 from __future__ import annotations
 
 import math
+import zlib
 from collections import Counter
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -252,7 +253,10 @@ class WindEstimator:
     B covers [B - window, B) and is published once a sample at or after B + lateness arrives
     (or :meth:`advance` passes it); a sample for an interval already published is rejected as
     'late'. The raw samples of the window are kept in a ring buffer for the integral scales,
-    recomputed every ``scale_every_s``.
+    recomputed at the first update and then once in every ``scale_every_s`` of event time, at
+    an offset within that period set by the site's name (a CRC-32 of it, in whole cadences), so
+    that the sites of a service that started together do not all recompute in the same update
+    (200 sites with 600 s windows would put about 100 ms of extra work into one update a minute).
 
     Checks, in order, each with its rejection reason: non_finite, out_of_range,
     sensor_invalid (the validity flag), diagnostic (non-zero vendor word), temperature, late,
@@ -281,6 +285,8 @@ class WindEstimator:
         self.cadence_ns = round(cadence_s * NS)
         self.n_bins = round(ratio)
         self.scale_every_ns = round(scale_every_s * NS)
+        periods = max(1, self.scale_every_ns // self.cadence_ns)
+        self.scale_phase_ns = (zlib.crc32(site.encode()) % periods) * self.cadence_ns
         self.quality = q = quality or QualityConfig()
         self.spike_bins = max(1, round(q.spike_window_s * NS / self.cadence_ns))
         self._bins = _Bins(self.n_bins + self.spike_bins + 4)
@@ -623,7 +629,8 @@ class WindEstimator:
         su, sv = math.sqrt(max(var[0], 0.0)), math.sqrt(max(var[1], 0.0))
         sw = None if self._horizontal_only else math.sqrt(max(var[2], 0.0))
         tilt = math.degrees(math.atan2(mz, math.hypot(mx, my)))
-        if self._scale_at is None or end_ns - self._scale_at >= self.scale_every_ns:
+        every, phase = self.scale_every_ns, self.scale_phase_ns
+        if self._scale_at is None or (end_ns - phase) // every != (self._scale_at - phase) // every:
             self._scale = integral_scale(*self._window_raw(start_ns, end_ns), r, speed, self.rate_hz,
                                          self.window_ns / NS)
             self._scale_at = end_ns

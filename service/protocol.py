@@ -33,7 +33,7 @@ class SonicSample(_Msg):
     word (0 = good) and validity flag. NaN and infinities are allowed on the wire: the estimator
     rejects them and counts them as 'non_finite'."""
 
-    time_ns: int = Field(ge=0)
+    time_ns: int = Field(ge=0, le=2**63 - 1)  # int64 nanoseconds
     u_m_s: Finite
     v_m_s: Finite
     w_m_s: Finite
@@ -148,10 +148,35 @@ class RejectedInput(Exception):
 SAMPLES = TypeAdapter(list[SonicSample])
 
 
-def parse_wind(payload: bytes) -> tuple[WindMessage, list[SonicSample], list[tuple[int, str]]]:
-    """Decode a wind message. Returns the envelope, the valid samples and, for each invalid
-    sample, (index, detail). Raises :class:`RejectedInput` for a message that is unusable as a
-    whole (too large, not JSON, wrong envelope)."""
+class _WindBlock(_Msg):
+    """The usual wind message, samples typed, for the one-pass fast path of :func:`parse_wind`."""
+
+    v: Literal[1] = VERSION
+    sensor: str | None = None
+    samples: list[SonicSample] = Field(min_length=1, max_length=MAX_SAMPLES)
+
+
+def parse_wind(payload: bytes) -> tuple[str | None, list[SonicSample], list[tuple[int, str]]]:
+    """Decode a wind message. Returns the sensor name (or None), the valid samples and, for
+    each invalid sample, (index, detail). Raises :class:`RejectedInput` for a message that is
+    unusable as a whole (too large, not JSON, wrong envelope).
+
+    A well-formed block is parsed and validated in one pass (pydantic's JSON parser); anything
+    else takes the general path (:func:`parse_wind_general`), which gives the same result for
+    it and finds out which sample is wrong and why (tests/test_protocol.py checks the two
+    against each other on generated messages)."""
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise RejectedInput("oversized", f"message of {len(payload)} bytes, expected at most {MAX_MESSAGE_BYTES}")
+    try:
+        block = _WindBlock.model_validate_json(payload)
+    except ValidationError:
+        return parse_wind_general(payload)
+    return block.sensor, block.samples, []
+
+
+def parse_wind_general(payload: bytes) -> tuple[str | None, list[SonicSample], list[tuple[int, str]]]:
+    """:func:`parse_wind` for any message: Python's JSON decoder, the single-sample shorthand,
+    the envelope, then the samples (all at once, or one by one to say which is wrong)."""
     if len(payload) > MAX_MESSAGE_BYTES:
         raise RejectedInput("oversized", f"message of {len(payload)} bytes, expected at most {MAX_MESSAGE_BYTES}")
     try:
@@ -165,7 +190,7 @@ def parse_wind(payload: bytes) -> tuple[WindMessage, list[SonicSample], list[tup
     except ValidationError as exc:
         raise RejectedInput("invalid_message", _explain(exc)) from exc
     try:  # one call for the whole block; sample by sample only to say which one is wrong
-        return env, SAMPLES.validate_python(env.samples), []
+        return env.sensor, SAMPLES.validate_python(env.samples), []
     except ValidationError:
         pass
     good: list[SonicSample] = []
@@ -175,7 +200,7 @@ def parse_wind(payload: bytes) -> tuple[WindMessage, list[SonicSample], list[tup
             good.append(SonicSample.model_validate(raw))
         except ValidationError as exc:
             bad.append((i, _explain(exc, f"samples[{i}]")))
-    return env, good, bad
+    return env.sensor, good, bad
 
 
 def _explain(exc: ValidationError, prefix: str = "") -> str:

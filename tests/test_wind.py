@@ -194,3 +194,25 @@ def test_bad_configuration_names_the_field():
     with pytest.raises(AnalysisInputError, match="u_m_s"):
         SampleBatch.of([1, 2], [1.0], [1.0, 2.0], [0.0, 0.0])
     assert math.isfinite(WindEstimator("s", 20.0).rate_hz)
+
+
+def test_scale_recomputation_is_phased_by_site():
+    """Integral scales are recomputed at the first update and then once a period at an offset
+    set by the site's name: sites started together do not all recompute in one update."""
+    wind = WindState(10.0, 1.0, 0.8, 0.5, 20.0, 12.0, 6.0)  # short scales: every window's ACF crosses zero
+    rng = np.random.default_rng(8)
+    batch, _ = syn.sonic_record(wind, 0.0, RATE, 300.0, rng, syn.SensorPose(0.0))
+    changes = {}
+    for site in ("alpha", "bravo"):
+        est = WindEstimator(site, RATE, 0.0, window_s=60.0, scale_every_s=60.0)
+        out = [e for blk in syn.split(batch) for e in est.feed(blk)]
+        every, phase = est.scale_every_ns, est.scale_phase_ns
+        assert 0 <= phase < every and phase % est.cadence_ns == 0
+        with_scale = [e for e in out if e.length_scale_u_m is not None]
+        assert len(with_scale) > 0.7 * len(out)
+        pairs = list(zip(with_scale[:-1], with_scale[1:], strict=True))
+        at = [b.time_ns for a, b in pairs if b.length_scale_u_m != a.length_scale_u_m]
+        expected = [b.time_ns for a, b in pairs if (b.time_ns - phase) // every != (a.time_ns - phase) // every]
+        assert at == expected and len(at) >= 3
+        changes[site] = at
+    assert changes["alpha"][0] % (60 * 10**9) != changes["bravo"][0] % (60 * 10**9)

@@ -1,0 +1,86 @@
+"""The wind message parser: the one-pass fast path gives exactly what the general path gives."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from service.protocol import RejectedInput, parse_wind, parse_wind_general
+
+NUMBERS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**20, 10**20),
+                    st.sampled_from(["1.5", "x", "", "NaN"]), st.booleans(), st.none())
+FIELDS = {"time_ns": st.one_of(st.integers(-5, 2**64), st.floats(0, 1e19), st.sampled_from(["17", "t"])),
+          "u_m_s": NUMBERS, "v_m_s": NUMBERS, "w_m_s": NUMBERS, "temperature_k": NUMBERS,
+          "diagnostic": st.one_of(st.integers(-3, 3), st.floats(0, 3), st.none(), st.just("0")),
+          "valid": st.one_of(st.booleans(), st.none(), st.integers(0, 2), st.sampled_from(["yes", "no", "maybe"])),
+          "extra": st.integers()}
+
+
+@st.composite
+def samples(draw):
+    keys = draw(st.sets(st.sampled_from(sorted(FIELDS))))
+    keys |= draw(st.sampled_from([set(), {"time_ns", "u_m_s", "v_m_s", "w_m_s"}]))
+    return {k: draw(FIELDS[k]) for k in sorted(keys)}
+
+
+@st.composite
+def messages(draw) -> bytes:
+    kind = draw(st.sampled_from(["block", "block", "block", "single", "junk"]))
+    if kind == "junk":
+        return draw(st.sampled_from([b"", b"{", b"[]", b"null", b'{"v": 1}', b'{"samples": []}', b"\xff\xfe",
+                                     b'{"v": 2, "samples": [{}]}', b'{"samples": {"a": 1}}']))
+    if kind == "single":
+        body = draw(samples())
+    else:
+        body = {"samples": draw(st.lists(samples(), min_size=0, max_size=6))}
+        if draw(st.booleans()):
+            body["v"] = draw(st.sampled_from([1, 2, "1"]))
+        if draw(st.booleans()):
+            body["sensor"] = draw(st.one_of(st.text(max_size=5), st.integers()))
+    text = json.dumps(body, allow_nan=True)
+    if draw(st.booleans()) and '"time_ns": ' in text:  # a duplicated key: the last one counts
+        text = text.replace('"time_ns": ', '"time_ns": 5, "time_ns": ', 1)
+    return text.encode()
+
+
+def outcome(parse, payload: bytes):
+    try:
+        sensor, good, bad = parse(payload)
+    except RejectedInput as exc:
+        return ("rejected", exc.reason)
+    # repr keeps NaN comparable (nan != nan)
+    return (sensor, [repr(s) for s in good], [i for i, _ in bad])
+
+
+@settings(max_examples=400, deadline=None)
+@given(messages())
+def test_fast_path_equals_general_path(payload):
+    assert outcome(parse_wind, payload) == outcome(parse_wind_general, payload)
+
+
+def test_usual_block_takes_the_fast_path_and_keeps_every_value():
+    samples = [{"time_ns": 10**18 + i, "u_m_s": 0.1 * i, "v_m_s": math.pi, "w_m_s": -1e-300,
+                "temperature_k": 288.15} for i in range(20)]
+    sensor, good, bad = parse_wind(json.dumps({"v": 1, "sensor": "sonic-1", "samples": samples}).encode())
+    assert sensor == "sonic-1" and not bad
+    assert [s.model_dump(exclude_none=True) for s in good] == samples
+
+
+def test_a_time_beyond_int64_is_an_invalid_sample_not_an_internal_error():
+    payload = json.dumps({"samples": [{"time_ns": 2**63, "u_m_s": 1, "v_m_s": 2, "w_m_s": 3},
+                                      {"time_ns": 5, "u_m_s": 1, "v_m_s": 2, "w_m_s": 3}]}).encode()
+    _, good, bad = parse_wind(payload)
+    assert [s.time_ns for s in good] == [5]
+    assert bad[0][0] == 0 and "samples[0].time_ns" in bad[0][1] and "9223372036854775807" in bad[0][1]
+
+
+@pytest.mark.parametrize("payload, reason", [(b"{", "malformed_json"), (b'{"v": 1}', "invalid_message"),
+                                             (b" " * 1_000_001, "oversized")])
+def test_unusable_messages(payload, reason):
+    with pytest.raises(RejectedInput) as exc:
+        parse_wind(payload)
+    assert exc.value.reason == reason
