@@ -129,28 +129,47 @@ class InputMoments:
     dm_dc: Array
 
 
+@dataclass(frozen=True)
+class LoadColumns:
+    """The numbers of :class:`LoadResult` for every output at once, arrays (o,) each, in the
+    model's output order: ``static``, ``rms``, ``design`` (output units), ``upcrossing_rate_hz``
+    (Hz), ``static_over_rms`` and the boolean ``linear_valid``."""
+
+    static: Array
+    rms: Array
+    design: Array
+    upcrossing_rate_hz: Array
+    static_over_rms: Array
+    linear_valid: NDArray[np.bool_]
+
+
+def load_columns(structure: Structure, static_outputs: Array, mom: SpectralMoments, k_design: float) -> LoadColumns:
+    """Static (o,), RMS = sqrt(m0) (Eq. 6), design = static + k RMS away from zero, Rice's
+    up-crossing rate, static/RMS and the linear-validity flag of every output (see
+    :class:`LoadResult`), vectorised: what :func:`load_results` reports, number for number."""
+    st = np.asarray(static_outputs, float)
+    rms = mom.rms
+    # a static value that is zero by symmetry (rounding noise) counts as zero: design = +k RMS
+    sign = np.where(st < -1e-9 * (np.abs(rms) + 1.0), -1.0, 1.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(rms > 0, st / rms, math.inf)
+    valid = ~structure.output_tension_only | (st - k_design * rms > 0.0)
+    return LoadColumns(st, rms, st + sign * k_design * rms, mom.upcrossing_rate_hz, ratio, valid)
+
+
 def load_results(structure: Structure, static_outputs: Array, mom: SpectralMoments,
                  k_design: float) -> tuple[LoadResult, ...]:
     """Each output's :class:`LoadResult` from its static value (o,) and moments (o,) each."""
-    loads = []
-    rms_all = mom.rms
-    ups, eps, vq = mom.upcrossing_rate_hz, mom.bandwidth_epsilon, mom.vanmarcke_q
-    for i, name in enumerate(structure.output_names):
-        st = float(static_outputs[i])
-        rms = float(rms_all[i])
-        # a static value that is zero by symmetry (rounding noise) counts as zero: design = +k RMS
-        sign = -1.0 if st < -1e-9 * (abs(rms) + 1.0) else 1.0
-        t_only = bool(structure.output_tension_only[i])
-        ratio = st / rms if rms > 0 else math.inf
-        loads.append(LoadResult(
-            component=name, unit=structure.output_units[i], static=st, rms=rms,
-            design=st + sign * k_design * rms,
-            m0=float(mom.m0[i]), m1=float(mom.m1[i]), m2=float(mom.m2[i]), m4=float(mom.m4[i]),
-            upcrossing_rate_hz=float(ups[i]), bandwidth_epsilon=float(eps[i]), vanmarcke_q=float(vq[i]),
-            tension_only=t_only, static_over_rms=ratio,
-            linear_valid=(not t_only) or (st - k_design * rms > 0.0),
-        ))
-    return tuple(loads)
+    cols = load_columns(structure, static_outputs, mom, k_design)
+    eps, vq = mom.bandwidth_epsilon, mom.vanmarcke_q
+    return tuple(LoadResult(
+        component=name, unit=structure.output_units[i], static=float(cols.static[i]), rms=float(cols.rms[i]),
+        design=float(cols.design[i]), m0=float(mom.m0[i]), m1=float(mom.m1[i]), m2=float(mom.m2[i]),
+        m4=float(mom.m4[i]), upcrossing_rate_hz=float(cols.upcrossing_rate_hz[i]),
+        bandwidth_epsilon=float(eps[i]), vanmarcke_q=float(vq[i]),
+        tension_only=bool(structure.output_tension_only[i]), static_over_rms=float(cols.static_over_rms[i]),
+        linear_valid=bool(cols.linear_valid[i]))
+        for i, name in enumerate(structure.output_names))
 
 
 def stiffness_at(structure: Structure, speed_m_s: float, tensions_n: Array) -> Array:
@@ -341,18 +360,19 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
     rate = float(math.sqrt(max(mom.m2[out_b], 0.0)))
     modes = with_damping(modes0, damping_at(structure, u0, c_eq)) if c_eq else modes0
 
-    loads = load_results(structure, static.outputs, mom, k_design)
+    sel = slice(0, n_out)
+    mom_out = SpectralMoments(mom.m0[sel], mom.m1[sel], mom.m2[sel], mom.m4[sel])
+    loads = load_results(structure, static.outputs, mom_out, k_design)
     shares = None
     if input_moments:
         if method == "uncoupled":
             raise AnalysisInputError("input_moments: not available for the 'uncoupled' method")
         shares = _input_moments(h, w, c_eq, phi_in, quad, out_b, in_b)
-    sel = slice(0, n_out)
     return AnalysisResult(
         wind=wind, method=method, k_design=k_design, static=static, modes=modes,
         n_modes_used=int(n_all if method == "direct" else keep.size), omega_rad_s=w,
         force_spectra=phi_in, output_spectra=spectra[sel], displacement_spectra=spectra[n_out + 1 :],
-        moments=SpectralMoments(mom.m0[sel], mom.m1[sel], mom.m2[sel], mom.m4[sel]),
+        moments=mom_out,
         loads=loads, bearing_equivalent_damping_n_m_s_rad=c_eq, bearing_rate_rms_rad_s=rate,
         input_moments=shares,
     )

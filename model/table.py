@@ -22,11 +22,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
 
-from model.analysis import LoadResult, analyze, load_results
+from model.analysis import LoadColumns, LoadResult, analyze, load_columns, load_results
 from model.assembly import Structure
 from model.errors import AnalysisInputError
 from model.moments import SpectralMoments
@@ -37,16 +38,23 @@ Array = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class TableLoads:
-    """One query's answer: ``static`` (o,) N or N m, ``moments`` (o,) each (rad/s), ``loads``
-    as :func:`model.analysis.analyze` builds them, ``bearing_c_eq`` the linearised friction
-    damper (N m s/rad) and ``nodes`` the two grid indices interpolated between."""
+    """One query's answer: ``static`` (o,) N or N m, ``moments`` (o,) each (rad/s), ``columns``
+    the loads' numbers as arrays, ``loads`` as :func:`model.analysis.analyze` builds them (made
+    on first use), ``bearing_c_eq`` the linearised friction damper (N m s/rad) and ``nodes``
+    the two grid indices interpolated between."""
 
     wind: WindState
     static: Array
     moments: SpectralMoments
-    loads: tuple[LoadResult, ...]
+    columns: LoadColumns
     bearing_c_eq: float
     nodes: tuple[int, int]
+    structure: Structure
+    k_design: float
+
+    @cached_property
+    def loads(self) -> tuple[LoadResult, ...]:
+        return load_results(self.structure, self.static, self.moments, self.k_design)
 
 
 @dataclass(frozen=True)
@@ -140,7 +148,8 @@ class ResponseTable:
                 return None
         mk = tot[:, :-1] + c * dtot[:, :-1]
         mom = SpectralMoments(mk[0], mk[1], mk[2], mk[3])
-        return TableLoads(wind, static, mom, load_results(self.structure, static, mom, self.k_design), c, (j, j + 1))
+        return TableLoads(wind, static, mom, load_columns(self.structure, static, mom, self.k_design), c, (j, j + 1),
+                          self.structure, self.k_design)
 
     def _friction_damper(self, r0: float, r1: float) -> float | None:
         """c with c = sqrt(2/pi) T_c / sigma(c) and sigma(c)^2 = r0 + c r1 (first order in c),

@@ -16,7 +16,7 @@ import numpy as np
 import scipy.special
 
 from model.alerts import AlertBank, AlertRule, Transition
-from model.analysis import LoadResult, analyze
+from model.analysis import analyze, load_columns
 from model.assembly import Structure
 from model.exceedance import EULER_GAMMA, exceedance_probabilities
 from model.table import ResponseTable
@@ -176,8 +176,16 @@ class SitePipeline:
                     rules.append(AlertRule(s.site, n, "slack", sev, thr, th.for_s, th.clear_s, th.hysteresis))
                     self._rule_index.append(len(names) + i)
         self.tension = np.array([tension[n] for n in names])
+        # per update constants: the barriers of exceedance_probabilities and the flags as lists
+        has = np.isfinite(self.limit_vec)
+        self._has_limit = has
+        self._limit0 = np.where(has, self.limit_vec, 0.0)
+        n = len(names)
+        self._levels = np.concatenate([self._limit0, -self._limit0, np.zeros(n)])
+        self._upper = np.concatenate([np.ones(n, bool), np.zeros(2 * n, bool)])
+        self._has_list, self._tension_list = has.tolist(), self.tension.tolist()
+        self._limit_list = self.limit_vec.tolist()
         self.bank = AlertBank(rules)
-        self.last_response: tuple[LoadResult, ...] | None = None
         self.alerts_version = 0  # counts the updates that changed an alert state (for status caches)
         self.last_loads: LoadsMessage | None = None
         self.last_estimate: EstimateMessage | None = None
@@ -230,40 +238,38 @@ class SitePipeline:
         wind = self.wind_state(e)
         tab = self.table.evaluate(wind) if self.table is not None else None
         if tab is not None:
-            loads_r, mom = tab.loads, tab.moments
+            cols, mom = tab.columns, tab.moments
         else:
             res = analyze(s.structure, wind, s.method, k_design=s.k_design, describe_modes=0,  # type: ignore[arg-type]
                           grid_points=s.grid_points, peak_points=s.peak_points)
-            loads_r, mom = res.loads, res.moments
-        self.last_response = loads_r
-        mean = np.array([ld.static for ld in loads_r])
+            mom = res.moments
+            cols = load_columns(s.structure, res.static.outputs, mom, s.k_design)  # = res.loads, as arrays
+        mean = cols.static
         m0, m1, m2 = mom.m0, mom.m1, mom.m2
-        lim = self.limit_vec
-        has = np.isfinite(lim)
-        lim0 = np.where(has, lim, 0.0)
-        n = mean.size
         # one call for the three barriers of every component: |load| beyond the limit (upper and
         # lower crossings, union bound) and, for lines, tension below zero
-        levels = np.concatenate([lim0, -lim0, np.zeros(n)])
-        upper = np.concatenate([np.ones(n, bool), np.zeros(2 * n, bool)])
-        p3 = exceedance_probabilities(np.tile(mean, 3), np.tile(m0, 3), np.tile(m1, 3), np.tile(m2, 3), levels,
-                                      s.exposure_s, upper).reshape(3, n)
+        p3 = exceedance_probabilities(np.concatenate((mean, mean, mean)), np.concatenate((m0, m0, m0)),
+                                      np.concatenate((m1, m1, m1)), np.concatenate((m2, m2, m2)), self._levels,
+                                      s.exposure_s, self._upper).reshape(3, mean.size)
+        has = self._has_limit
         p_over = np.where(has, np.minimum(p3[0] + p3[1], 1.0), np.nan)
         p_slack = np.where(self.tension, p3[2], np.nan)
-        now_over, now_slack, emax = point_and_peak(mean, m0, m2, lim0, s.exposure_s)
+        now_over, now_slack, emax = point_and_peak(mean, m0, m2, self._limit0, s.exposure_s)
         comps = []
-        for i, ld in enumerate(loads_r):
-            # built by this code from checked numbers: no validation needed (model_construct)
-            comps.append(ComponentLoad.model_construct(
-                component=ld.component, unit=ld.unit, static=ld.static, rms=ld.rms, design=ld.design,
-                upcrossing_rate_hz=ld.upcrossing_rate_hz, limit=float(lim[i]) if has[i] else None,
-                p_overload=float(p_over[i]) if has[i] else None,
-                p_slack=float(p_slack[i]) if self.tension[i] else None,
-                p_overload_now=float(now_over[i]) if has[i] else None,
-                p_slack_now=float(now_slack[i]) if self.tension[i] else None,
-                expected_max=float(emax[i]), linear_valid=ld.linear_valid))
+        # validated (pydantic's validator in Rust costs less than its Python model_construct)
+        for i, name, unit, st, rms, des, ups, lim, po, ps, no, ns, em, ok in zip(
+                range(mean.size), self.components, s.structure.output_units, mean.tolist(), cols.rms.tolist(),
+                cols.design.tolist(), cols.upcrossing_rate_hz.tolist(), self._limit_list, p_over.tolist(),
+                p_slack.tolist(), now_over.tolist(), now_slack.tolist(), emax.tolist(), cols.linear_valid.tolist(),
+                strict=True):
+            has_i, line = self._has_list[i], self._tension_list[i]
+            comps.append(ComponentLoad(
+                component=name, unit=unit, static=st, rms=rms, design=des, upcrossing_rate_hz=ups,
+                limit=lim if has_i else None, p_overload=po if has_i else None, p_slack=ps if line else None,
+                p_overload_now=no if has_i else None, p_slack_now=ns if line else None, expected_max=em,
+                linear_valid=ok))
         sv = wind.sigmas_m_s
-        msg = LoadsMessage.model_construct(
+        msg = LoadsMessage(
             v=1, site=s.site, time_ns=e.time_ns, exposure_s=s.exposure_s, wind_m_s=wind.mean_speed_m_s,
             sigma_u_m_s=sv[0], sigma_v_m_s=sv[1], sigma_w_m_s=sv[2], method=s.method, components=comps)
         # one probability per (component, kind): overloads first, then slack, as _rule_index expects

@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import copy
+import os
 import tomllib
+
+# one BLAS thread, as the moorwatch command sets it (service/cli.py): the service subprocesses the
+# tests start and this process then round alike, and replays compare bit for bit
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import pytest
 

@@ -161,7 +161,7 @@ def test_a_log_cut_off_by_sigkill_replays_to_its_last_complete_chunk(tmp_path):
     wind = recorded(copy, "wind")
     assert res.accepted == sum(len(m["samples"]) for m in wind) > 0
     c = res.comparison
-    assert not any(c["mismatched"].values()) and not any(c["missing"].values())
+    assert not any(c["mismatched"].values()) and not any(c["missing"].values()), c["examples"]
     assert sum(c["extra"].values()) <= 3  # outputs of the last message whose chunk was lost
 
 
