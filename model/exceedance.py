@@ -91,12 +91,14 @@ def point_probability(p: Process, level: float, upper: bool = True) -> float:
     return _phi(-r)
 
 
-def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s: float, upper=True,
+def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
                              method: Method = "vanmarcke") -> NDArray[np.float64]:
     """Vectorised :func:`exceedance_probability` over arrays (broadcast together) of means,
-    moments, levels and ``upper`` flags: one call for every output of a model."""
-    if not (math.isfinite(exposure_s) and exposure_s >= 0):
-        raise AnalysisInputError(f"exposure_s = {exposure_s!r}: expected a finite number >= 0")
+    moments, levels, exposures (s) and ``upper`` flags: one call for every output of a model,
+    or of many sites. Element-wise only: an element's value does not depend on the others."""
+    ex = np.asarray(exposure_s, float)
+    if not (np.all(np.isfinite(ex)) and np.all(ex >= 0)):
+        raise AnalysisInputError(f"exposure_s = {exposure_s!r}: expected finite numbers >= 0")
     if method not in ("poisson", "vanmarcke"):
         raise AnalysisInputError(f"method {method!r}: expected 'poisson' or 'vanmarcke'")
     arrays = [np.asarray(a, float) for a in (mean, m0, m1, m2, level)]

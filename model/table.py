@@ -36,6 +36,9 @@ from model.turbulence import PAPER_SCALES_M, WindState
 Array = NDArray[np.float64]
 
 
+WARM_REACH = 8  # grid steps around a node in use that ResponseTable.warm fills
+
+
 @dataclass(frozen=True)
 class TableLoads:
     """One query's answer: ``static`` (o,) N or N m, ``moments`` (o,) each (rad/s), ``columns``
@@ -55,6 +58,24 @@ class TableLoads:
     @cached_property
     def loads(self) -> tuple[LoadResult, ...]:
         return load_results(self.structure, self.static, self.moments, self.k_design)
+
+
+@dataclass(frozen=True)
+class TableBatch:
+    """Many queries' answers (:meth:`ResponseTable.evaluate_many`), row i for query i:
+    ``static`` (n, o) N or N m, ``moments`` (n, 4, o) the m0, m1, m2, m4 (rad/s) of each output,
+    ``bearing_c_eq`` (n,) N m s/rad, ``ok`` (n,) False where the table does not apply (the row
+    is then zeros: run the exact analysis) and ``nodes`` the grid indices interpolated between."""
+
+    static: Array
+    moments: Array
+    bearing_c_eq: Array
+    ok: NDArray[np.bool_]
+    nodes: list[tuple[int, int]]
+
+    def moments_of(self, i: int) -> SpectralMoments:
+        m = self.moments[i]
+        return SpectralMoments(m[0], m[1], m[2], m[3])
 
 
 @dataclass(frozen=True)
@@ -93,6 +114,8 @@ class ResponseTable:
         self.grid = (grid_points, peak_points)
         self._log_step = math.log1p(rel_step)
         self._nodes: dict[int, _Node] = {}
+        self._used: set[int] = set()  # nodes that queries have interpolated between
+        self._wanted: dict[int, None] = {}  # nodes near those, nearest first (an ordered set)
         self.fallbacks = 0
 
     @property
@@ -101,6 +124,32 @@ class ResponseTable:
 
     def speed_of(self, j: int) -> float:
         return self.u_ref * math.exp(j * self._log_step)
+
+    @property
+    def warming(self) -> bool:
+        """Whether :meth:`warm` has nodes to compute."""
+        return bool(self._wanted)
+
+    def warm(self) -> bool:
+        """Compute one node that is not yet computed within ``WARM_REACH`` grid steps (8 %) of
+        a node in use, the nearest first, so that a service can fill its table in idle time
+        instead of in the update where the wind first gets there; False when there is none.
+        Nodes are the same whenever they are computed: this changes no result."""
+        while self._wanted:
+            j = next(iter(self._wanted))
+            del self._wanted[j]
+            if j not in self._nodes:
+                self._node(j)
+                return True
+        return False
+
+    def _use(self, j: int) -> None:
+        """A query interpolated between nodes j and j + 1: want those within reach of them."""
+        self._used.add(j)
+        for d in range(1, WARM_REACH + 1):
+            for k in (j + 1 + d, j - d):
+                if k not in self._nodes and self.speed_of(k) >= 0.25:
+                    self._wanted[k] = None
 
     def _node(self, j: int) -> _Node:
         node = self._nodes.get(j)
@@ -118,38 +167,76 @@ class ResponseTable:
 
     def evaluate(self, wind: WindState) -> TableLoads | None:
         """The loads at ``wind`` from the table, or None where the table does not apply (other
-        scales, or a friction correction beyond its tolerance): then run the exact analysis."""
-        if (wind.length_u_m, wind.length_v_m, wind.length_w_m) != self.scales_m:
-            self.fallbacks += 1
+        scales, or a friction correction beyond its tolerance): then run the exact analysis.
+        The same numbers as :meth:`evaluate_many`, to the bit."""
+        got = self.evaluate_many([wind])
+        if not got.ok[0]:
             return None
-        u = wind.mean_speed_m_s
-        x = math.log(u / self.u_ref) / self._log_step
-        j = math.floor(x)
-        if abs(x - round(x)) < 1e-9:  # on a node: no interpolation
-            j = round(x)
-        a, b = self._node(j), self._node(j + 1)
-        lam = (u - a.speed_m_s) / (b.speed_m_s - a.speed_m_s)
-        static = a.static + lam * (b.static - a.static)
-        m = a.m + lam * (b.m - a.m)
-        dm = a.dm_dc + lam * (b.dm_dc - a.dm_dc)
-        s2 = np.asarray(wind.sigmas_m_s, float) ** 2  # Eq. (9): each share scales with sigma_i^2
-        tot = np.einsum("i,kio->ko", s2, m)  # (4, o + 1)
-        dtot = np.einsum("i,kio->ko", s2, dm)
-        c = 0.0
-        if self.torque_n_m > 0.0:
-            c = self._friction_damper(tot[2, -1], dtot[2, -1])
-            if c is None:
-                self.fallbacks += 1
-                return None
-            corr = c * dtot[0, :-1]
-            scale = np.abs(tot[0, :-1])
-            if np.any(np.abs(corr) > self.friction_tolerance * np.where(scale > 0, scale, np.inf)):
-                self.fallbacks += 1
-                return None
-        mk = tot[:, :-1] + c * dtot[:, :-1]
-        mom = SpectralMoments(mk[0], mk[1], mk[2], mk[3])
-        return TableLoads(wind, static, mom, load_columns(self.structure, static, mom, self.k_design), c, (j, j + 1),
-                          self.structure, self.k_design)
+        mom = got.moments_of(0)
+        return TableLoads(wind, got.static[0], mom, load_columns(self.structure, got.static[0], mom, self.k_design),
+                          float(got.bearing_c_eq[0]), got.nodes[0], self.structure, self.k_design)
+
+    def evaluate_many(self, winds: list[WindState]) -> TableBatch:
+        """Many queries at once (the sites of a model in one burst), each row computed by
+        element-wise array operations only, so that a query's numbers do not depend on which
+        others share its call. Rows where the table does not apply have ``ok`` False (and
+        count in :attr:`fallbacks`)."""
+        n = len(winds)
+        o = len(self.structure.output_names)
+        ok = np.ones(n, bool)
+        nodes: list[tuple[int, int]] = []
+        a_list, b_list, lam = [], [], np.zeros(n)
+        for i, wind in enumerate(winds):
+            if (wind.length_u_m, wind.length_v_m, wind.length_w_m) != self.scales_m:
+                ok[i] = False
+                nodes.append((0, 0))
+                continue
+            u = wind.mean_speed_m_s
+            x = math.log(u / self.u_ref) / self._log_step
+            j = math.floor(x)
+            if abs(x - round(x)) < 1e-9:  # on a node: no interpolation
+                j = round(x)
+            a, b = self._node(j), self._node(j + 1)
+            if j not in self._used:
+                self._use(j)
+            a_list.append(a)
+            b_list.append(b)
+            lam[i] = (u - a.speed_m_s) / (b.speed_m_s - a.speed_m_s)
+            nodes.append((j, j + 1))
+        static = np.zeros((n, o))
+        mk = np.zeros((n, 4, o))
+        c = np.zeros(n)
+        rows = np.flatnonzero(ok)
+        if rows.size:
+            lr = lam[rows]
+            a_st, b_st = np.stack([x.static for x in a_list]), np.stack([x.static for x in b_list])
+            a_m, b_m = np.stack([x.m for x in a_list]), np.stack([x.m for x in b_list])
+            a_d, b_d = np.stack([x.dm_dc for x in a_list]), np.stack([x.dm_dc for x in b_list])
+            st = a_st + lr[:, None] * (b_st - a_st)  # linear in U between the nodes
+            m = a_m + lr[:, None, None, None] * (b_m - a_m)  # (r, 4, 3, o + 1)
+            dm = a_d + lr[:, None, None, None] * (b_d - a_d)
+            s2 = np.array([winds[i].sigmas_m_s for i in rows], float) ** 2  # (r, 3)
+            # Eq. (9): each input's share scales with its sigma^2; summed u, v, w in that order
+            w0, w1, w2 = s2[:, 0, None, None], s2[:, 1, None, None], s2[:, 2, None, None]
+            tot = w0 * m[:, :, 0] + w1 * m[:, :, 1] + w2 * m[:, :, 2]  # (r, 4, o + 1)
+            dtot = w0 * dm[:, :, 0] + w1 * dm[:, :, 1] + w2 * dm[:, :, 2]
+            cr = np.zeros(rows.size)
+            if self.torque_n_m > 0.0:
+                for k in range(rows.size):
+                    ck = self._friction_damper(float(tot[k, 2, -1]), float(dtot[k, 2, -1]))
+                    if ck is None:
+                        ok[rows[k]] = False
+                    else:
+                        cr[k] = ck
+                corr = cr[:, None] * dtot[:, 0, :-1]
+                scale = np.abs(tot[:, 0, :-1])
+                beyond = np.any(np.abs(corr) > self.friction_tolerance * np.where(scale > 0, scale, np.inf), axis=1)
+                ok[rows[beyond]] = False
+            static[rows] = st
+            mk[rows] = tot[:, :, :-1] + cr[:, None, None] * dtot[:, :, :-1]
+            c[rows] = cr
+        self.fallbacks += int(n - ok.sum())
+        return TableBatch(static, mk, c, ok, nodes)
 
     def _friction_damper(self, r0: float, r1: float) -> float | None:
         """c with c = sqrt(2/pi) T_c / sigma(c) and sigma(c)^2 = r0 + c r1 (first order in c),

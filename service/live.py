@@ -8,6 +8,7 @@ and the Zenoh publications. Status queryables answer from a snapshot the worker 
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import queue
@@ -98,6 +99,9 @@ class ZenohOutput(NullSink):
             p.undeclare()
 
 
+MAX_BATCH = 256  # messages the worker takes at once from its queue
+
+
 class Service(Monitor):
     """See the module docstring. ``pipelines``: site id -> pipeline; ``sinks``: MCAP, Rerun..."""
 
@@ -118,8 +122,14 @@ class Service(Monitor):
             self.queryables.append(session.declare_queryable(f"{prefix}/{site}/status", self._on_query))
             # a late joiner asks the alerts key itself for the current state of every rule
             self.queryables.append(session.declare_queryable(f"{prefix}/{site}/alerts", self._on_query))
+        self._tables = list({id(p.table): p.table for p in pipelines.values() if p.table is not None}.values())
         self._worker = threading.Thread(target=self._run, name="moorwatch-pipeline", daemon=True)
         self._refresh_snapshot()
+        # what exists now (modules, models, pipelines) lives as long as the service: out of the
+        # garbage collector's full passes, which otherwise scan it all, 35 ms each at 200
+        # sites, in the middle of a burst (what is allocated later is still collected)
+        gc.collect()
+        gc.freeze()
         self._worker.start()
 
     # ---- Zenoh callbacks: hand off only -------------------------------------------------
@@ -139,12 +149,18 @@ class Service(Monitor):
     def _run(self) -> None:
         last_flush = time.monotonic()
         while not self._stop.is_set() or not self.q.empty():
-            try:
-                key, payload, recv = self.q.get(timeout=0.1)
+            try:  # a short wait while there are response-table nodes to warm in idle time
+                items = [self.q.get(timeout=0.001 if any(t.warming for t in self._tables) else 0.1)]
             except queue.Empty:
-                key = None
-            if key is not None:
-                self.handle_safely(key, payload, recv)
+                items = []
+            if items:
+                # what else has arrived meanwhile goes with it: one burst, one batch of numerics
+                while len(items) < MAX_BATCH:
+                    try:
+                        items.append(self.q.get_nowait())
+                    except queue.Empty:
+                        break
+                self.handle_many(items)
             now = time.monotonic()
             # outputs first: the logs are written once the burst is through (at most 0.25 s late)
             if self.pending and (self.q.empty() or now - self.pending_since > 0.25):
@@ -154,7 +170,19 @@ class Service(Monitor):
                 self.flush()
                 self._refresh_snapshot()
                 last_flush = time.monotonic()
+            # idle: fill the response tables around the wind speeds in use, a node (~8 ms) at a
+            # time, so that a wind rising into new speeds does not compute them in its updates
+            if self.q.empty() and not self._stop.is_set():
+                self._warm_tables()
         self.drain()
+
+    def _warm_tables(self) -> None:
+        for t in self._tables:
+            try:
+                if t.warm():
+                    return
+            except Exception:  # an analysis that fails here fails in the update too, and is counted there
+                log.exception("warming a response table failed")
 
     def _refresh_snapshot(self) -> None:
         snap = {}
@@ -197,6 +225,7 @@ class Service(Monitor):
         self._stop.set()
         self._worker.join(timeout=30)
         self._refresh_snapshot()
+        gc.unfreeze()
         for s in self.sinks:
             s.close()
         self.sub.undeclare()

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from model.wind import SampleBatch
-from service.pipeline import Events, SitePipeline
+from service.pipeline import Events, SitePipeline, compute_loads
 from service.protocol import RejectedInput, SonicSample, parse_wind
 
 log = logging.getLogger("moorwatch.service")
@@ -65,41 +65,106 @@ class Monitor:
         self.last_sample_ns: dict[str, int | None] = {s: None for s in pipelines}
         self.sink_errors = 0
 
-    def handle_safely(self, key: str, payload: bytes, recv_ns: int) -> None:
-        """:meth:`handle`, with an unexpected error logged and counted instead of raised."""
-        try:
-            self.handle(key, payload, recv_ns)
-        except Exception:
-            log.exception("unexpected error on %s", key)
-            self.reject("?", "internal_error", "see the service log", None, payload, recv_ns)
-
     def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
-        """One received message on ``<prefix>/<site>/wind``."""
+        """One received message on ``<prefix>/<site>/wind`` (see :meth:`handle_many`)."""
+        self.handle_many([(key, payload, recv_ns)])
+
+    def handle_many(self, items: list[tuple[str, bytes, int]]) -> None:
+        """Received messages (key, payload, receive time ns), in order: each parsed and checked
+        on its own, the loads of all of them computed together (:meth:`feed_many`). An
+        unexpected error in one message is logged and counted as ``internal_error``; the others
+        go on."""
+        feeds: list[tuple[str, list[SonicSample], int]] = []
+        payloads: list[bytes] = []
+        for key, payload, recv_ns in items:
+            try:
+                got = self._parse(key, payload, recv_ns)
+            except Exception:
+                log.exception("unexpected error on %s", key)
+                self.reject("?", "internal_error", "see the service log", None, payload, recv_ns)
+                continue
+            if got is not None:
+                feeds.append(got)
+                payloads.append(payload)
+        if feeds:
+            self.feed_many(feeds, payloads)
+
+    def _parse(self, key: str, payload: bytes, recv_ns: int) -> tuple[str, list[SonicSample], int] | None:
         self.counts.received += 1
         parts = key.split("/")
         site = parts[-2] if len(parts) >= 2 else "?"
         if site not in self.pipelines:
             self.reject(site, "unknown_site", f"site {site!r} is not configured; known: {sorted(self.pipelines)}",
                         None, payload, recv_ns)
-            return
+            return None
         try:
             _, good, bad = parse_wind(payload)
         except RejectedInput as exc:
             self.reject(site, exc.reason, exc.detail, None, payload, recv_ns)
-            return
+            return None
         for _, detail in bad:
             self.reject(site, "invalid_sample", detail, None, None, recv_ns)
-        if not good:
-            return
-        self.feed(site, good, recv_ns)
+        return (site, good, recv_ns) if good else None
 
     def feed(self, site: str, good: list[SonicSample], recv_ns: int) -> Events:
-        """Valid samples of one message, in the order received. A sample the estimator rejects
-        is logged with its reason, the sample itself and its position in ``good``, so that a
-        replay can rebuild the message exactly."""
+        """Valid samples of one message (see :meth:`feed_many`)."""
+        return self.feed_many([(site, good, recv_ns)])[0]
+
+    def feed_many(self, feeds: list[tuple[str, list[SonicSample], int]],
+                  payloads: list[bytes] | None = None) -> list[Events]:
+        """Valid samples of messages (site, samples, receive time ns), in the order received:
+        every site's estimator first, then the loads of all their updates in one
+        :func:`service.pipeline.compute_loads` (the same numbers as one at a time), then per
+        message its alerts and sinks, in order. A sample the estimator rejects is logged with
+        its reason, the sample itself and its position in its message, so that a replay can
+        rebuild the message exactly. An unexpected error in one message's estimator or sinks
+        is counted as ``internal_error`` for that message alone (logged with ``payloads[i]``,
+        the message as received, when given)."""
+        stage: list = []
+        jobs: list = []
+        for n, (site, good, recv_ns) in enumerate(feeds):
+            pipe = self.pipelines[site]
+            try:
+                estimates = pipe.estimator.feed(to_batch(good))
+                verdicts = pipe.estimator.verdicts()
+            except Exception:
+                log.exception("unexpected error in the estimator of %s", site)
+                self.reject(site, "internal_error", "see the service log", None,
+                            payloads[n] if payloads else None, recv_ns)
+                continue
+            need = [e for e in estimates if pipe.needs_loads(e)]
+            stage.append((site, good, recv_ns, estimates, verdicts, len(jobs), len(need)))
+            jobs += [(pipe, e) for e in need]
+        try:
+            loads = compute_loads(jobs)
+        except Exception:  # one at a time, so that one bad update spoils only its own message
+            log.exception("unexpected error computing loads; retrying one update at a time")
+            loads = []
+            for job in jobs:
+                try:
+                    loads += compute_loads([job])
+                except Exception:
+                    log.exception("unexpected error computing the loads of %s", job[0].settings.site)
+                    loads.append(None)
+        out = []
+        for site, good, recv_ns, estimates, verdicts, j0, nj in stage:
+            mine = loads[j0:j0 + nj]
+            if any(x is None for x in mine):
+                self.reject(site, "internal_error", "see the service log", None, None, recv_ns)
+                out.append(Events())
+                continue
+            try:
+                out.append(self._finish(site, good, recv_ns, estimates, verdicts, mine))
+            except Exception:
+                log.exception("unexpected error finishing a message of %s", site)
+                self.reject(site, "internal_error", "see the service log", None, None, recv_ns)
+                out.append(Events())
+        return out
+
+    def _finish(self, site: str, good: list[SonicSample], recv_ns: int, estimates: list, verdicts: list[str],
+                loads: list) -> Events:
         pipe = self.pipelines[site]
-        ev = pipe.feed(to_batch(good))
-        verdicts = pipe.estimator.verdicts()
+        ev = pipe.complete(estimates, loads)
         accepted = [s for s, v in zip(good, verdicts, strict=True) if not v]
         for i, (s, v) in enumerate(zip(good, verdicts, strict=True)):
             if v:
@@ -111,7 +176,7 @@ class Monitor:
         if accepted:
             self.last_sample_ns[site] = max(s.time_ns for s in accepted)
         for sink in self.immediate:
-            sink.events(site, ev, recv_ns)
+            self._each(sink, "events", site, ev, recv_ns)
         if self.defer:
             self._defer(self._write_feed, (site, accepted, ev, recv_ns))
         else:

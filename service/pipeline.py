@@ -19,6 +19,7 @@ from model.alerts import AlertBank, AlertRule, Transition
 from model.analysis import analyze, load_columns
 from model.assembly import Structure
 from model.exceedance import EULER_GAMMA, exceedance_probabilities
+from model.moments import SpectralMoments
 from model.table import ResponseTable
 from model.turbulence import PAPER_SCALES_M, WindState
 from model.wind import QualityConfig, SampleBatch, WindEstimate, WindEstimator
@@ -192,34 +193,39 @@ class SitePipeline:
 
     # ---- inputs --------------------------------------------------------------------------
     def feed(self, batch: SampleBatch) -> Events:
-        return self._handle(self.estimator.feed(batch))
+        return self.complete(self.estimator.feed(batch))
 
     def advance(self, time_ns: int) -> Events:
         """Event time has reached ``time_ns`` with no further samples (end of a log)."""
-        return self._handle(self.estimator.advance(time_ns))
+        return self.complete(self.estimator.advance(time_ns))
 
     # ---- per estimate --------------------------------------------------------------------
-    def _handle(self, estimates: list[WindEstimate]) -> Events:
-        ev = self._handle_estimates(estimates)
-        if ev.alerts:
-            self.alerts_version += 1
-        return ev
+    def needs_loads(self, e: WindEstimate) -> bool:
+        """An insufficient or calm estimate is never used for probabilities (alerts go no_data)."""
+        return bool(e.sufficient and e.mean_speed_m_s > 0.5)
 
-    def _handle_estimates(self, estimates: list[WindEstimate]) -> Events:
+    def complete(self, estimates: list[WindEstimate], loads: list | None = None) -> Events:
+        """The events of ``estimates`` (in order): their messages, loads and alert transitions.
+        ``loads``: the :func:`compute_loads` results of those that :meth:`needs_loads`, in
+        order, when the caller computed them with other sites' (computed here when None)."""
+        if loads is None:
+            loads = compute_loads([(self, e) for e in estimates if self.needs_loads(e)])
         ev = Events()
+        it = iter(loads)
         for e in estimates:
             msg = estimate_message(e)
             self.last_estimate = msg
             ev.estimates.append(msg)
-            if not e.sufficient or not (e.mean_speed_m_s > 0.5):
-                # an insufficient estimate is never used for probabilities: the alerts go no_data
+            if not self.needs_loads(e):
                 ev.alerts += [alert_message(self.settings.site, t) for t in self.bank.update(None, e.time_ns)]
                 continue
-            loads, probs = self._loads(e)
-            self.last_loads = loads
-            ev.loads.append(loads)
+            lmsg, probs = next(it)
+            self.last_loads = lmsg
+            ev.loads.append(lmsg)
             ev.alerts += [alert_message(self.settings.site, t)
                           for t in self.bank.update(probs[self._rule_index], e.time_ns)]
+        if ev.alerts:
+            self.alerts_version += 1
         return ev
 
     def wind_state(self, e: WindEstimate) -> WindState:
@@ -233,48 +239,28 @@ class SitePipeline:
             lu, lv, lw = PAPER_SCALES_M
         return WindState(e.mean_speed_m_s, su, sv, sw, lu, lv, lw)
 
-    def _loads(self, e: WindEstimate) -> tuple[LoadsMessage, np.ndarray]:
+    def _message(self, e: WindEstimate, wind: WindState, row: dict[str, list]) -> tuple[LoadsMessage, np.ndarray]:
+        """The loads message of one update from its row of :func:`compute_loads`'s arrays (as
+        lists), and the probability vector the alert rules read."""
         s = self.settings
-        wind = self.wind_state(e)
-        tab = self.table.evaluate(wind) if self.table is not None else None
-        if tab is not None:
-            cols, mom = tab.columns, tab.moments
-        else:
-            res = analyze(s.structure, wind, s.method, k_design=s.k_design, describe_modes=0,  # type: ignore[arg-type]
-                          grid_points=s.grid_points, peak_points=s.peak_points)
-            mom = res.moments
-            cols = load_columns(s.structure, res.static.outputs, mom, s.k_design)  # = res.loads, as arrays
-        mean = cols.static
-        m0, m1, m2 = mom.m0, mom.m1, mom.m2
-        # one call for the three barriers of every component: |load| beyond the limit (upper and
-        # lower crossings, union bound) and, for lines, tension below zero
-        p3 = exceedance_probabilities(np.concatenate((mean, mean, mean)), np.concatenate((m0, m0, m0)),
-                                      np.concatenate((m1, m1, m1)), np.concatenate((m2, m2, m2)), self._levels,
-                                      s.exposure_s, self._upper).reshape(3, mean.size)
-        has = self._has_limit
-        p_over = np.where(has, np.minimum(p3[0] + p3[1], 1.0), np.nan)
-        p_slack = np.where(self.tension, p3[2], np.nan)
-        now_over, now_slack, emax = point_and_peak(mean, m0, m2, self._limit0, s.exposure_s)
         comps = []
+        has, line = self._has_list, self._tension_list
         # validated (pydantic's validator in Rust costs less than its Python model_construct)
-        for i, name, unit, st, rms, des, ups, lim, po, ps, no, ns, em, ok in zip(
-                range(mean.size), self.components, s.structure.output_units, mean.tolist(), cols.rms.tolist(),
-                cols.design.tolist(), cols.upcrossing_rate_hz.tolist(), self._limit_list, p_over.tolist(),
-                p_slack.tolist(), now_over.tolist(), now_slack.tolist(), emax.tolist(), cols.linear_valid.tolist(),
-                strict=True):
-            has_i, line = self._has_list[i], self._tension_list[i]
+        for i, (name, unit, st, rms, des, ups, lim, po, ps, no, ns, em, ok) in enumerate(zip(
+                self.components, s.structure.output_units, row["static"], row["rms"], row["design"], row["ups"],
+                self._limit_list, row["p_over"], row["p_slack"], row["now_over"], row["now_slack"], row["emax"],
+                row["valid"], strict=True)):
             comps.append(ComponentLoad(
                 component=name, unit=unit, static=st, rms=rms, design=des, upcrossing_rate_hz=ups,
-                limit=lim if has_i else None, p_overload=po if has_i else None, p_slack=ps if line else None,
-                p_overload_now=no if has_i else None, p_slack_now=ns if line else None, expected_max=em,
+                limit=lim if has[i] else None, p_overload=po if has[i] else None, p_slack=ps if line[i] else None,
+                p_overload_now=no if has[i] else None, p_slack_now=ns if line[i] else None, expected_max=em,
                 linear_valid=ok))
         sv = wind.sigmas_m_s
-        msg = LoadsMessage(
-            v=1, site=s.site, time_ns=e.time_ns, exposure_s=s.exposure_s, wind_m_s=wind.mean_speed_m_s,
-            sigma_u_m_s=sv[0], sigma_v_m_s=sv[1], sigma_w_m_s=sv[2], method=s.method, components=comps)
+        msg = LoadsMessage(v=1, site=s.site, time_ns=e.time_ns, exposure_s=s.exposure_s, wind_m_s=wind.mean_speed_m_s,
+                           sigma_u_m_s=sv[0], sigma_v_m_s=sv[1], sigma_w_m_s=sv[2], method=s.method, components=comps)
         # one probability per (component, kind): overloads first, then slack, as _rule_index expects
-        probs = np.concatenate([np.nan_to_num(p_over, nan=0.0), np.nan_to_num(p_slack, nan=0.0)])
-        return msg, probs
+        probs = np.array(row["p_over"] + row["p_slack"])
+        return msg, np.nan_to_num(probs, nan=0.0)
 
     def current_alerts(self) -> list[AlertMessage]:
         """The present state of every rule, for late joiners."""
@@ -284,3 +270,60 @@ class SitePipeline:
                             st.started_ns, None, st.episode)
             out.append(alert_message(self.settings.site, tr, current=True))
         return out
+
+
+def compute_loads(jobs: list[tuple[SitePipeline, WindEstimate]]) -> list[tuple[LoadsMessage, np.ndarray]]:
+    """The loads message and the alert rules' probability vector of each (pipeline, estimate),
+    in order: the modal random response at the estimate's wind state (the site's response
+    table, else :func:`model.analysis.analyze`), then the exceedance probabilities over the
+    exposure (overload: |load| beyond the limit, upper and lower crossings by the union bound;
+    slack: tension below zero), the point-in-time probabilities and the expected maxima.
+
+    The sites of one model go through each step together, as arrays (sites, outputs), by
+    element-wise operations only: a site's numbers are the same to the bit whether it is
+    computed alone (replay, one message at a time) or in a burst with others (the live
+    service), which tests/test_pipeline.py checks."""
+    out: list = [None] * len(jobs)
+    groups: dict[int, list[int]] = {}
+    for i, (pipe, _) in enumerate(jobs):
+        groups.setdefault(id(pipe.settings.structure), []).append(i)
+    for idx in groups.values():
+        pipes = [jobs[i][0] for i in idx]
+        winds = [p.wind_state(jobs[i][1]) for p, i in zip(pipes, idx, strict=True)]
+        structure = pipes[0].settings.structure
+        n, o = len(idx), len(structure.output_names)
+        static, mom = np.zeros((n, o)), np.zeros((n, 4, o))
+        done = np.zeros(n, bool)
+        tables: dict[int, list[int]] = {}
+        for k, p in enumerate(pipes):
+            if p.table is not None:
+                tables.setdefault(id(p.table), []).append(k)
+        for ks in tables.values():
+            got = pipes[ks[0]].table.evaluate_many([winds[k] for k in ks])  # type: ignore[union-attr]
+            static[ks], mom[ks], done[ks] = got.static, got.moments, got.ok
+        for k in np.flatnonzero(~done):  # no table, or outside it: the exact analysis
+            s = pipes[k].settings
+            res = analyze(s.structure, winds[k], s.method, k_design=s.k_design, describe_modes=0,  # type: ignore[arg-type]
+                          grid_points=s.grid_points, peak_points=s.peak_points)
+            m = res.moments
+            static[k], mom[k] = res.static.outputs, (m.m0, m.m1, m.m2, m.m4)
+        k_design = np.array([p.settings.k_design for p in pipes])[:, None]
+        exposure = np.array([p.settings.exposure_s for p in pipes])[:, None]
+        moments = SpectralMoments(mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3])
+        cols = load_columns(structure, static, moments, k_design)
+        m0, m1, m2 = moments.m0, moments.m1, moments.m2
+        p3 = exceedance_probabilities(np.concatenate((static, static, static), axis=1),
+                                      np.concatenate((m0, m0, m0), axis=1), np.concatenate((m1, m1, m1), axis=1),
+                                      np.concatenate((m2, m2, m2), axis=1), np.stack([p._levels for p in pipes]),
+                                      exposure, pipes[0]._upper).reshape(n, 3, o)
+        has = np.stack([p._has_limit for p in pipes])
+        p_over = np.where(has, np.minimum(p3[:, 0] + p3[:, 1], 1.0), np.nan)
+        p_slack = np.where(pipes[0].tension, p3[:, 2], np.nan)
+        now_over, now_slack, emax = point_and_peak(static, m0, m2, np.stack([p._limit0 for p in pipes]), exposure)
+        lists = {"static": static.tolist(), "rms": cols.rms.tolist(), "design": cols.design.tolist(),
+                 "ups": cols.upcrossing_rate_hz.tolist(), "valid": cols.linear_valid.tolist(),
+                 "p_over": p_over.tolist(), "p_slack": p_slack.tolist(), "now_over": now_over.tolist(),
+                 "now_slack": now_slack.tolist(), "emax": emax.tolist()}
+        for k, (p, i) in enumerate(zip(pipes, idx, strict=True)):
+            out[i] = p._message(jobs[i][1], winds[k], {key: val[k] for key, val in lists.items()})
+    return out

@@ -62,3 +62,49 @@ def test_insufficient_data_is_never_used_and_alerts_go_no_data(storm_events):
     assert not quiet.loads
     assert {a.to_state for a in quiet.alerts} == {"no_data"}
     assert all(s.state == "no_data" for s in pipe.bank.states)
+
+
+def test_a_burst_computes_each_site_to_the_bit_as_it_would_alone(tmp_path):
+    """The live service computes the loads of a burst of sites together (compute_loads); replay
+    computes them one message at a time. Both must give the same numbers, bit for bit, whatever
+    the company: sites with other limits and exposures, sites that run the exact analysis
+    (estimated scales, response 'exact') and another model in the same batch."""
+    import numpy as np
+
+    from model.synthesis import SensorPose, sonic_record, split
+    from model.turbulence import WindState
+    from service.live import build_pipelines
+    from service.modelfile import default_model_text
+    from service.pipeline import compute_loads
+
+    heavier = tmp_path / "heavier.toml"  # another model: 10 % more lift
+    text = default_model_text()
+    line = next(x for x in text.splitlines() if x.startswith("gross_lift_n"))
+    heavier.write_text(text.replace(line, f"gross_lift_n = {1.1 * float(line.split('=')[1])}"))
+
+    sites = [{"id": f"t{i}", "window_s": 30.0, "exposure_s": 300.0 + 100 * i} for i in range(6)]
+    sites[1]["limits"] = {"nose_axial": 9000.0, "line_1": 20000.0}
+    sites[2]["scales"] = "estimated"
+    sites[3]["response"] = "exact"
+    sites[4]["model"] = str(heavier)
+    cfg = load_config(None, sites=sites)
+    burst, alone = build_pipelines(cfg), build_pipelines(cfg)
+    rng = np.random.default_rng(5)
+    blocks = {s["id"]: split(sonic_record(WindState(8.0 + 2.5 * i, 0.8 + 0.2 * i), 270.0, 20.0, 34, rng,
+                                          SensorPose(0.0), T0)[0]) for i, s in enumerate(sites)}
+    compared = 0
+    for k in range(34):
+        jobs, solo = [], []
+        for sid in blocks:
+            for pipes, out in ((burst, jobs), (alone, solo)):
+                pipe = pipes[sid]
+                out += [(pipe, e) for e in pipe.estimator.feed(blocks[sid][k]) if pipe.needs_loads(e)]
+        together = compute_loads(jobs)
+        for (pipe, e), (msg, probs) in zip(solo, together, strict=True):
+            msg1, probs1 = compute_loads([(pipe, e)])[0]
+            assert msg1.model_dump_json() == msg.model_dump_json()
+            assert probs1.tobytes() == probs.tobytes()
+            compared += 1
+    assert compared >= 6 * 3
+    assert burst["t2"].table is None and burst["t3"].table is None  # the exact path was in the batches
+    assert burst["t4"].settings.structure is not burst["t0"].settings.structure

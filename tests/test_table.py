@@ -112,3 +112,25 @@ def test_pipeline_with_the_table_matches_the_exact_pipeline():
                     worst = max(worst, abs(px / py - 1.0))
     assert worst < 5e-3
     assert at == ae
+
+
+def test_warming_fills_the_neighbourhood_of_the_speeds_in_use_and_changes_nothing(default_structure):
+    from model.table import WARM_REACH
+
+    cold, warm = ResponseTable(default_structure), ResponseTable(default_structure)
+    wind = WindState(12.3, 1.1)
+    first = warm.evaluate(wind)
+    assert warm.nodes_computed == 2 and warm.warming
+    n = 0
+    while warm.warm():
+        n += 1
+    assert not warm.warming and n == 2 * WARM_REACH  # the reach on both sides of both nodes, less the two
+    j = first.nodes[0]
+    for k in range(j - WARM_REACH, j + 1 + WARM_REACH + 1):
+        assert k in warm._nodes
+    # a query in the warmed range computes no node, and the numbers are those of a cold table
+    before = warm.nodes_computed
+    for u in (11.5, 12.3, 13.1):
+        a, b = warm.evaluate(WindState(u, 1.1)), cold.evaluate(WindState(u, 1.1))
+        assert a.static.tobytes() == b.static.tobytes() and a.moments.m0.tobytes() == b.moments.m0.tobytes()
+    assert warm.nodes_computed == before

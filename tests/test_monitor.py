@@ -1,0 +1,76 @@
+"""The monitor core without Zenoh: a burst of messages handled as one batch loses nothing good."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from model.synthesis import SensorPose, sonic_record, split
+from model.turbulence import WindState
+from service.config import load_config
+from service.live import build_pipelines
+from service.monitor import Monitor
+from service.simulate import batch_payload
+from service.sinks import MemorySink
+
+T0 = 1_800_000_000 * 10**9
+
+
+def _setup(n_sites: int = 3):
+    cfg = load_config(None, sites=[{"id": f"m{i}", "window_s": 10.0} for i in range(n_sites)])
+    rng = np.random.default_rng(11)
+    blocks = {f"m{i}": [batch_payload(b) for b in split(sonic_record(WindState(12.0 + i, 1.0), 270.0, 20.0, 14, rng,
+                                                                     SensorPose(0.0), T0)[0])]
+              for i in range(n_sites)}
+    return cfg, blocks
+
+
+def test_a_batch_with_bad_messages_gives_what_one_at_a_time_gives():
+    cfg, blocks = _setup()
+    one, many = MemorySink(), MemorySink()
+    mon1 = Monitor(build_pipelines(cfg), [one])
+    monb = Monitor(build_pipelines(cfg), [many])
+    bad = [("moorwatch/m0/wind", b"{not json", 1), ("moorwatch/zz/wind", blocks["m0"][0], 2),
+           ("moorwatch/m1/wind", json.dumps({"v": 1, "samples": [{"time_ns": 5, "u_m_s": "x", "v_m_s": 0,
+                                                                  "w_m_s": 0}]}).encode(), 3)]
+    for k in range(14):
+        items = [(f"moorwatch/{s}/wind", blocks[s][k], 100 + k) for s in blocks]
+        if k == 12:
+            items = items[:1] + bad + items[1:]
+        for it in items:
+            mon1.handle(*it)
+        monb.handle_many(items)
+    assert mon1.counts == monb.counts and mon1.rejections == monb.rejections
+    assert monb.rejections["malformed_json"] == 1 and monb.rejections["unknown_site"] == 1
+    assert monb.counts.accepted == sum(len(json.loads(b)["samples"]) for v in blocks.values() for b in v)
+    for kind in ("estimates", "loads", "alerts", "rejections"):
+        a, b = getattr(one, kind), getattr(many, kind)
+        assert [x if isinstance(x, tuple) else x.model_dump_json() for x in a] == \
+               [x if isinstance(x, tuple) else x.model_dump_json() for x in b], kind
+    assert len(many.loads) >= 3 * 3
+
+
+class _Broken(Exception):
+    pass
+
+
+def test_an_unexpected_error_in_one_message_spoils_only_that_message():
+    cfg, blocks = _setup()
+    mem = MemorySink()
+    mon = Monitor(build_pipelines(cfg), [mem])
+    est = mon.pipelines["m1"].estimator
+    real = est.feed
+
+    def feed(batch):
+        if int(batch.time_ns[0]) >= T0 + 12 * 10**9:
+            raise _Broken("a bug")
+        return real(batch)
+
+    est.feed = feed
+    for k in range(14):
+        mon.handle_many([(f"moorwatch/{s}/wind", blocks[s][k], k) for s in blocks])
+    assert mon.rejections["internal_error"] == 2  # m1's last two messages
+    per_site = {s: sum(1 for x in mem.loads if x.site == s) for s in blocks}
+    assert per_site["m0"] == per_site["m2"] > per_site["m1"]
+    assert mon.counts.accepted == sum(len(json.loads(b)["samples"]) for v in blocks.values() for b in v) - 40
