@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from model import response as rsp
 from model.assembly import Structure, assemble
 from model.errors import AnalysisInputError, ModelError
-from model.modes import Modes, check_constrained, modes_of, solve_modes, with_damping
+from model.modes import Modes, check_constrained, modes_of, solve_modes, with_added_damper
 from model.moments import SpectralMoments, quadrature_weights, spectral_moments
 from model.spec import ModelSpec
 from model.turbulence import WindState, force_spectra, gust_force_gains
@@ -189,6 +189,23 @@ def damping_at(structure: Structure, speed_m_s: float, bearing_c_eq: float = 0.0
     return c
 
 
+def _refine_static(chol, k0: Array, d_tension: Array, geometric: Array, f: Array, u: Array) -> Array | None:
+    """One modified-Newton step for K(T) u = f with the factor ``chol`` of K0 = K(T0), the
+    first of the static iteration, and K(T) u = K0 u + sum_i (T_i - T0_i) G_i u formed by
+    products with u (``geometric``: the G_i, (n_t, n, n)), not as a matrix. With the tension
+    update it contracts like the tension update alone (T/L against EA/L). None when the step
+    is not finite."""
+    ku = k0 @ u + d_tension @ (geometric @ u) if d_tension.size else k0 @ u
+    du = scipy.linalg.cho_solve(chol, f - ku, check_finite=False)
+    return u + du if np.all(np.isfinite(du)) else None
+
+
+def _free_weathervane(k: Array, structure: Structure) -> bool:
+    """Whether the rigid rotation about the bearing is free in ``k`` (no weathercock spring)."""
+    r = structure.rigid_yaw
+    return bool(np.linalg.norm(k @ r) <= 1e-9 * np.linalg.norm(k) * np.linalg.norm(r))
+
+
 def _solve_static(k: Array, f: Array, structure: Structure) -> Array:
     r = structure.rigid_yaw
     if r.any():
@@ -221,15 +238,25 @@ def static_solution(structure: Structure, speed_m_s: float, max_iter: int = 50) 
     q = 0.5 * rho * speed_m_s**2
     f = structure.load_static_fixed + q * structure.load_per_q
     tensions = structure.pretension_n.copy()
+    k0 = stiffness_at(structure, speed_m_s, tensions)
+    try:  # one factorisation (K is positive definite for a constrained, tensioned model)
+        chol = None if structure.rigid_yaw.any() and _free_weathervane(k0, structure) else \
+            scipy.linalg.cho_factor(k0, check_finite=False)
+    except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+        chol = None
+    u = scipy.linalg.cho_solve(chol, f, check_finite=False) if chol is not None else _solve_static(k0, f, structure)
     it = 0
-    for it in range(1, max_iter + 1):  # noqa: B007 - the count is reported
-        k = stiffness_at(structure, speed_m_s, tensions)
-        u = _solve_static(k, f, structure)
+    for it in range(1, max_iter + 1):
         new = structure.pretension_n + structure.truss_rows @ u
         done = np.max(np.abs(new - tensions), initial=0.0) <= 1e-10 * (1.0 + np.max(np.abs(new), initial=0.0))
         tensions = new
         if done:
             break
+        # modified Newton while it contracts as it should (a few iterations), else exact solves
+        u = _refine_static(chol, k0, tensions - structure.pretension_n, structure.geometric, f, u) \
+            if chol is not None and it <= 10 else None
+        if u is None:  # no first factor, or it is too far from K(T): solve afresh
+            u = _solve_static(stiffness_at(structure, speed_m_s, tensions), f, structure)
     k = stiffness_at(structure, speed_m_s, tensions)
     outputs = structure.output_offset + structure.output_rows @ u
     return StaticSolution(speed_m_s, u, tensions, outputs, it), k
@@ -358,7 +385,7 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
     spectra = rsp.output_spectra(h[:, :, :3], phi_in)  # Eq. (5)
     mom = spectral_moments(spectra, w, quad)  # Eq. (6): rms = sqrt(m0)
     rate = float(math.sqrt(max(mom.m2[out_b], 0.0)))
-    modes = with_damping(modes0, damping_at(structure, u0, c_eq)) if c_eq else modes0
+    modes = with_added_damper(modes0, c_eq, structure.bearing_vector) if c_eq else modes0  # C(U) + c_eq b b^T
 
     sel = slice(0, n_out)
     mom_out = SpectralMoments(mom.m0[sel], mom.m1[sel], mom.m2[sel], mom.m4[sel])

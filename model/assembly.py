@@ -319,7 +319,7 @@ def assemble(spec: ModelSpec) -> Structure:
         k_struct=kq,
         m=mq,
         c_struct=cut(c),
-        geometric=geo[:, sel][:, :, sel],
+        geometric=np.ascontiguousarray(geo[:, sel][:, :, sel]),
         weathercock=cut(weathercock),
         aero_damping=cut(aero_c),
         bearing_vector=bearing_vec[sel],

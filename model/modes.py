@@ -161,6 +161,18 @@ def with_damping(modes: Modes, c: Array) -> Modes:
     return Modes(om, modes.shapes, zeta, cm, modes.descriptions, modes.rigid)
 
 
+def with_added_damper(modes: Modes, c_add: float, vector: Array) -> Modes:
+    """The same modes with a damper ``c_add`` added along ``vector`` (n,) (C + c b b^T, the
+    bearing's linearised friction): Phi^T C Phi grows by the rank-one c (Phi^T b)(Phi^T b)^T,
+    which costs a matrix-vector product instead of :func:`with_damping`'s two matrix products."""
+    pb = modes.shapes.T @ vector
+    cm = modes.modal_damping + c_add * np.outer(pb, pb)
+    om = modes.omega_rad_s
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zeta = np.where(modes.rigid, np.nan, np.diag(cm) / (2.0 * np.where(modes.rigid, 1.0, om)))
+    return Modes(om, modes.shapes, zeta, cm, modes.descriptions, modes.rigid)
+
+
 def energy_shares(structure: Structure, phi: Array) -> dict[str, float]:
     """Where a mode's energy sits, as fractions: ``weathervane`` (kinetic energy in the rigid
     rotation about the bearing), hull kinetic energy by motion about the centre of buoyancy
@@ -207,15 +219,13 @@ def energy_shares(structure: Structure, phi: Array) -> dict[str, float]:
     return shares
 
 
-def describe_mode(structure: Structure, phi: Array, rigid: bool = False) -> str:
-    """A short description in the paper's vocabulary (Table 2): 'Weathervane' when most kinetic
-    energy is the rigid rotation about the bearing; else the largest share: hull 'Axial', 'Pitch'
-    (heave and pitch), 'Lateral' or 'Yaw' (sway and yaw, by the larger), 'Roll'; or a mooring
-    structure share such as 'Boom bend'; a second share of at least 30 % is joined with '&'."""
+def description_shares(structure: Structure, phi: Array) -> dict[str, float]:
+    """The categories :func:`describe_mode` ranks, with their shares of the mode's energy:
+    ``weathervane``; the hull's ``axial``, ``pitch`` (heave and pitch), ``lateral`` or ``yaw``
+    (sway and yaw together, named by the larger) and ``roll``; and every mooring-structure
+    share such as ``boom bend`` (see :func:`energy_shares`)."""
     shares = energy_shares(structure, phi)
-    if rigid or shares.get("weathervane", 0.0) > 0.5:
-        return "Weathervane"
-    cats: dict[str, float] = {}
+    cats: dict[str, float] = {"weathervane": shares.get("weathervane", 0.0)}
     if "axial" in shares:
         cats["axial"] = shares["axial"]
         cats["pitch"] = shares["vertical"] + shares["pitch"]
@@ -225,6 +235,17 @@ def describe_mode(structure: Structure, phi: Array, rigid: bool = False) -> str:
     for key, val in shares.items():
         if " " in key:
             cats[key] = val
+    return cats
+
+
+def describe_mode(structure: Structure, phi: Array, rigid: bool = False) -> str:
+    """A short description in the paper's vocabulary (Table 2): 'Weathervane' when most kinetic
+    energy is the rigid rotation about the bearing; else the largest share: hull 'Axial', 'Pitch'
+    (heave and pitch), 'Lateral' or 'Yaw' (sway and yaw, by the larger), 'Roll'; or a mooring
+    structure share such as 'Boom bend'; a second share of at least 30 % is joined with '&'."""
+    cats = description_shares(structure, phi)
+    if rigid or cats.pop("weathervane") > 0.5:
+        return "Weathervane"
     ranked = sorted(cats.items(), key=lambda kv: -kv[1])
     words = ranked[0][0]
     if len(ranked) > 1 and ranked[1][1] >= 0.3:

@@ -33,16 +33,16 @@ def frequency_grid(omega_modes_rad_s: Array, zeta_modes: Array, omega_min_rad_s:
     sinh-wise over +-max(``span`` half-power half-widths, 5 % of w_i), b_i = max(zeta_i, 1e-7) w_i:
     densest at the peak, and reaching out to where the base grid is fine enough for the tails
     of even a lightly damped mode. Zero-frequency modes add no points."""
-    parts = [np.geomspace(omega_min_rad_s, omega_max_rad_s, n_base)]
-    for w, z in zip(np.asarray(omega_modes_rad_s), np.asarray(zeta_modes), strict=True):
-        if not (w > 0 and w < omega_max_rad_s):
-            continue
-        zz = float(z) if np.isfinite(z) else 1.0
-        b = max(min(zz, 1.0), 1e-7) * w
-        # reach at least +-5 % of w_i, where the base grid's spacing takes over the tails
-        reach = max(span, 0.05 * w / b)
-        pts = w + b * np.sinh(np.linspace(-np.arcsinh(reach), np.arcsinh(reach), n_peak))
-        parts.append(pts[(pts > omega_min_rad_s) & (pts < omega_max_rad_s)])
+    base = np.geomspace(omega_min_rad_s, omega_max_rad_s, n_base)
+    w = np.asarray(omega_modes_rad_s, float)
+    z = np.asarray(zeta_modes, float)
+    sel = (w > 0) & (w < omega_max_rad_s)
+    w, z = w[sel], z[sel]
+    b = np.maximum(np.minimum(np.where(np.isfinite(z), z, 1.0), 1.0), 1e-7) * w
+    # reach at least +-5 % of w_i, where the base grid's spacing takes over the tails
+    a = np.arcsinh(np.maximum(span, 0.05 * w / b))
+    pts = w[:, None] + b[:, None] * np.sinh(np.linspace(-a, a, n_peak, axis=1))  # (modes, n_peak)
+    parts = [base, pts[(pts > omega_min_rad_s) & (pts < omega_max_rad_s)]]
     grid = np.unique(np.concatenate(parts))
     # merge points closer than a relative 1e-9 (duplicates from overlapping peaks)
     keep = np.concatenate([[True], np.diff(grid) > 1e-9 * grid[1:]])

@@ -12,10 +12,14 @@ Paper frame: origin at the aerostat nose, X aft, Y port, Z down.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
+import os
 import sys
 from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy: a 100-DOF model gains nothing from more
 
 import numpy as np
 import scipy.optimize
@@ -26,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 from model.aero import estimate_coefficients, lamb_coefficients  # noqa: E402
 from model.analysis import analyze, prepare  # noqa: E402
-from model.modes import energy_shares  # noqa: E402
+from model.modes import description_shares, energy_shares  # noqa: E402
 from model.spec import parse_model_dict  # noqa: E402
 from model.turbulence import WindState  # noqa: E402
 
@@ -69,7 +73,6 @@ MAST = {"area_m2": 0.0226, "mass_per_length_kg_m": 250.0}  # 0.6 m x 12 mm tube 
 BOOM = {"area_m2": 0.02, "mass_per_length_kg_m": 100.0}  # lattice girder as a beam
 OUTRIGGER = {"area_m2": 0.01, "mass_per_length_kg_m": 60.0, "ei": 4.0e8, "gj": 3.0e8}  # stiff arms
 LINE_MASS = 0.4  # kg/m, 24 mm polyester
-TIP_MASS = 80.0  # kg, line fairlead and winch at each outrigger tip
 
 AERO = estimate_coefficients(L_HULL, D_HULL, VOLUME, X_MAXD, FIN_AREA, FIN_AR, N_FINS, X_FINS, R_FINS, 20.0)
 K1, K2, KR = lamb_coefficients(L_HULL / D_HULL)
@@ -107,6 +110,7 @@ UNKNOWNS = [
     ("added_turn_inertia_kg_m2", 3.0e5, 1.0e4, 1.2e6, True),
     ("added_roll_inertia_kg_m2", 5.0e4, 1.0e3, 3.0e5, True),
     ("mast_ei_lateral_n_m2", 4e9, 1e7, 3e10, True),
+    ("tip_mass_kg", 80.0, 20.0, 600.0, True),
 ]
 _GAS = ADDED_AXIAL - K1 * RHO * VOLUME  # enclosed gas = axial added mass less Lamb's apparent axial
 _I_VOL = VOLUME * ((L_HULL / 2) ** 2 + (D_HULL / 2) ** 2) / 5.0  # spheroid's volume inertia, m^5
@@ -210,7 +214,8 @@ def build(p: dict[str, float]) -> dict:
 
     tips = [f"{name}_boom" for name, _, _ in lines]
     i_fixed = sum(inertia_about_bearing(bm) for bm in beams if bm["group"] in ("tower", "outrigger"))
-    i_fixed += sum(TIP_MASS * float(pos[t][:2] @ pos[t][:2]) for t in tips)
+    tip_mass = p["tip_mass_kg"]  # line fairlead and winch at each outrigger tip
+    i_fixed += sum(tip_mass * float(pos[t][:2] @ pos[t][:2]) for t in tips)
     boom_unit = sum(inertia_about_bearing({**bm, "mass_per_length_kg_m": 1.0}) for bm in beams
                     if bm["group"] == "boom")
     boom_mass = (I_MOORING - i_fixed) / boom_unit
@@ -220,7 +225,7 @@ def build(p: dict[str, float]) -> dict:
         if bm["group"] == "boom":
             bm["mass_per_length_kg_m"] = float(boom_mass)
     for t in tips:
-        masses.append({"id": f"mass_{t}", "node": t, "mass_kg": TIP_MASS})
+        masses.append({"id": f"mass_{t}", "node": t, "mass_kg": tip_mass})
 
     outputs = [
         {"name": "nose_axial", "kind": "node_force", "element": "nose_structure", "node": "nose_ring",
@@ -272,7 +277,6 @@ CATEGORY_KEYS = {
     "Tower bend": ("tower bend",),
 }
 N_CANDIDATES = 16
-HINGE = False  # --acceptance: zero cost inside the acceptance bands (with a margin)
 
 
 def match_modes(res, structure) -> tuple[np.ndarray, np.ndarray]:
@@ -302,18 +306,13 @@ def residuals(x: np.ndarray) -> np.ndarray:
     r = []
     for i, (_, w, z) in enumerate(TABLE2):
         j = idx[i]
-        if HINGE:
-            tol = 0.10 if i < 6 else 0.20
-            r.append(max(0.0, abs(math.log(max(om[j], 1e-6) / w)) - 0.6 * math.log(1 + tol)) / 0.01)
-            r.append(max(0.0, abs(ze[j] - z) - 0.6 * max(0.3 * z, 0.02)) / 0.004)
-        else:
-            r.append(math.log(max(om[j], 1e-6) / w) / 0.03)
-            r.append((ze[j] - z) / max(0.15 * z, 0.008) * (2.0 if i == 2 else 1.0))
+        r.append(math.log(max(om[j], 1e-6) / w) / 0.03)
+        r.append((ze[j] - z) / max(0.15 * z, 0.008) * (2.0 if i == 2 else 1.0))
         r.append(max(0.0, 0.6 - share[i]) / 0.05)  # the mode must be what the paper says
         sh = shares_of(res, structure, j)
         if " & " in TABLE2[i][0]:  # both parts at least 30 %
             parts = [sh.get(k, 0.0) for k in CATEGORY_KEYS[TABLE2[i][0]]]
-            r.append(max(0.0, 0.36 - min(parts)) / (0.01 if HINGE else 0.03))
+            r.append(max(0.0, 0.36 - min(parts)) / 0.03)
         else:  # no second description: every other category below 30 %
             mine = CATEGORY_KEYS[TABLE2[i][0]]
             cats = {"pitch": sh.get("vertical", 0) + sh.get("pitch", 0),
@@ -324,23 +323,13 @@ def residuals(x: np.ndarray) -> np.ndarray:
                 cats.pop("lateral/yaw")
             others = [v for k, v in cats.items() if k not in mine and not set(mine) & {"vertical", "pitch"}
                       or (k != "pitch" and set(mine) & {"vertical", "pitch"} and k not in mine)]
-            r.append(max(0.0, max(others, default=0.0) - 0.25) / (0.01 if HINGE else 0.03)
-                     if TABLE2[i][0] != "Weathervane" else 0.0)
+            r.append(max(0.0, max(others, default=0.0) - 0.25) / 0.03 if TABLE2[i][0] != "Weathervane" else 0.0)
     # modes not matched to the paper must lie above the 10th paper mode (else the order breaks)
     unmatched = sorted(set(range(min(N_CANDIDATES, om.size))) - set(idx.tolist()))
     for j in range(N_CANDIDATES):
         r.append(max(0.0, math.log(1.15 * TABLE2[-1][1] / om[unmatched[j]])) / 0.03
                  if j < len(unmatched) else 0.0)
     st = {ld.component: ld.static for ld in res.loads}
-    if HINGE:
-        for name, want in TABLE3_STATIC.items():
-            if abs(want) > 1000:
-                r.append(max(0.0, abs(st[name] - want) - 0.6 * 0.15 * abs(want)) / 20.0)
-        r.append(max(0.0, abs(st["spring_line"] - 203.0) - 80.0) / 10.0)
-        for name, est in ESTIMATES.items():
-            r.append(0.02 * math.log(p[name] / est))
-        out = np.array(r)
-        return np.where(np.isfinite(out), out, 1e3)
     r.append((st["nose_axial"] - TABLE3_STATIC["nose_axial"]) / 50.0)
     r.append((st["nose_vertical"] - TABLE3_STATIC["nose_vertical"]) / 100.0)
     r.append(((st["line_1"] + st["line_4"]) - (TABLE3_STATIC["line_1"] + TABLE3_STATIC["line_4"])) / 100.0)
@@ -353,8 +342,69 @@ def residuals(x: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(out), out, 1e3)
 
 
-def cost(x: np.ndarray) -> float:
-    return 0.5 * float(np.sum(residuals(x) ** 2))
+BAND_MARGIN = 0.8  # --acceptance: fit within this fraction of each acceptance band
+SHARE_MARGIN = 0.015  # ... and with this margin on every energy share a description compares
+
+
+def _description_residuals(cats: dict[str, float], want: str, margin: float = SHARE_MARGIN) -> list[float]:
+    """Three hinge residuals, zero when :func:`model.modes.describe_mode` gives ``want`` with
+    ``margin`` in every share it compares: the first word's category is the largest, and a
+    second word's is the second and at least 0.30 (without one, every other is below 0.30)."""
+    words = want.lower().split(" & ")
+    if words == ["weathervane"]:
+        return [max(0.0, 0.5 + margin - cats["weathervane"]) / 0.01, 0.0, 0.0]
+    rest = {k: v for k, v in cats.items() if k != "weathervane"}
+    a = rest.get(words[0], 0.0)
+    others = [v for k, v in rest.items() if k != words[0]]
+    r = [max(0.0, max(others) - a + margin) / 0.01]
+    if len(words) == 1:
+        return [*r, max(0.0, max(others) - (0.3 - margin)) / 0.01, 0.0]
+    b = rest.get(words[1], 0.0)
+    third = [v for k, v in rest.items() if k not in words]
+    return [*r, max(0.0, 0.3 + margin - b) / 0.01, max(0.0, max(third) - b + margin) / 0.01]
+
+
+def acceptance_residuals(x: np.ndarray) -> np.ndarray:
+    """Residuals that are zero exactly when every acceptance criterion of the issue holds with a
+    margin: each frequency within ``BAND_MARGIN`` of its band (10 % for modes 1-6, 20 % for
+    7-10), each damping ratio within ``BAND_MARGIN`` of max(30 %, 0.02), each description as
+    Table 2's (:func:`_description_residuals`), each static row above 1000 N within
+    ``BAND_MARGIN`` of 15 % and the spring line within ``BAND_MARGIN`` of 150 N; plus a weak pull
+    of the estimated coefficients to their estimates."""
+    p = decode(x)
+    n_res = 5 * len(TABLE2) + sum(abs(v) > 1000 for v in TABLE3_STATIC.values()) + 1 + len(ESTIMATES)
+    try:
+        structure = prepare(parse_model_dict(build(p), "aerostat_50m"))
+        res = analyze(structure, WIND, "complex", describe_modes=0)
+    except Exception:  # noqa: BLE001 - an infeasible parameter set scores badly
+        return np.full(n_res, 1e3)
+    om, ze = res.modes.omega_rad_s, res.modes.damping_ratio
+    r: list[float] = []
+    for i, (d, w, z) in enumerate(TABLE2):
+        tol = 0.10 if i < 6 else 0.20
+        r.append(max(0.0, abs(math.log(max(om[i], 1e-6) / w)) - BAND_MARGIN * math.log(1 + tol)) / 0.01)
+        r.append(max(0.0, abs(ze[i] - z) - BAND_MARGIN * max(0.3 * z, 0.02)) / 0.004)
+        r += _description_residuals(description_shares(structure, res.modes.shapes[:, i]), d)
+    st = {ld.component: ld.static for ld in res.loads}
+    for name, want in TABLE3_STATIC.items():
+        if abs(want) > 1000:
+            r.append(max(0.0, abs(st[name] - want) - BAND_MARGIN * 0.15 * abs(want)) / 20.0)
+    r.append(max(0.0, abs(st["spring_line"] - 203.0) - BAND_MARGIN * 150.0) / 10.0)
+    for name, est in ESTIMATES.items():
+        r.append(0.02 * math.log(p[name] / est))
+    out = np.array(r)
+    return np.where(np.isfinite(out), out, 1e3)
+
+
+def cost(x: np.ndarray, acceptance: bool = False) -> float:
+    return 0.5 * float(np.sum(objective(x, acceptance) ** 2))
+
+
+def objective(x: np.ndarray, acceptance: bool = False) -> np.ndarray:
+    """The residuals being fitted: :func:`acceptance_residuals` with ``--acceptance``, else
+    :func:`residuals`. (An argument, not a global: the global search's worker processes must
+    see it.)"""
+    return acceptance_residuals(x) if acceptance else residuals(x)
 
 
 def decode(x: np.ndarray) -> dict[str, float]:
@@ -388,6 +438,12 @@ def report(p: dict[str, float]) -> str:
     return "\n".join(lines)
 
 
+def _energy_of_subset(z: np.ndarray, energy, x_full: np.ndarray, idx: list[int]) -> float:
+    x = x_full.copy()
+    x[idx] = z
+    return energy(x)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="rebuild from stored parameters only")
@@ -395,32 +451,44 @@ def main() -> None:
                     help="start with a seeded differential evolution over the bounds")
     ap.add_argument("--generations", type=int, default=150)
     ap.add_argument("--restarts", type=int, default=0, help="seeded random restarts of the local search")
+    ap.add_argument("--subset", help="comma-separated unknowns the global search varies (the others held)")
+    ap.add_argument("--seed", type=int, default=1, help="the global search's seed")
+    ap.add_argument("--popsize", type=int, default=8, help="the global search's population per unknown")
     ap.add_argument("--acceptance", action="store_true",
-                    help="finish with hinge residuals: zero inside 60 %% of each acceptance band")
+                    help="fit the acceptance criteria themselves (hinge residuals, zero inside 80 %% of each "
+                         "band and with a 0.015 margin on every energy share a description compares)")
+    ap.add_argument("--start", help="a parameters JSON file to start from instead of the stored one")
     args = ap.parse_args()
     start = {n: v for n, v, _, _, _ in UNKNOWNS}
     if PARAMS.exists():
         start.update(json.loads(PARAMS.read_text())["parameters"])
-    global HINGE
-    HINGE = args.acceptance
+    if args.start:
+        start.update(json.loads(Path(args.start).read_text())["parameters"])
+    fun = functools.partial(objective, acceptance=args.acceptance)
+    energy = functools.partial(cost, acceptance=args.acceptance)
     if not args.check:
         lo, hi = bounds()
         x0 = np.clip(encode(start), lo + 1e-9, hi - 1e-9)
         if args.global_search:
+            names = [u[0] for u in UNKNOWNS]
+            idx = [names.index(n) for n in args.subset.split(",")] if args.subset else list(range(len(names)))
+            held = functools.partial(_energy_of_subset, energy=energy, x_full=x0, idx=idx)
             de = scipy.optimize.differential_evolution(
-                cost, list(zip(lo, hi, strict=True)), seed=1, maxiter=args.generations, popsize=8,
-                x0=x0, tol=1e-8, polish=False, workers=2, updating="deferred",
+                held, list(zip(lo[idx], hi[idx], strict=True)), seed=args.seed, maxiter=args.generations,
+                popsize=args.popsize, x0=x0[idx], tol=1e-12 if args.subset else 1e-8, polish=False, workers=2,
+                updating="deferred", mutation=(0.5, 1.0), recombination=0.7,
                 callback=lambda intermediate_result: print(f"  DE cost {intermediate_result.fun:.5g}", flush=True))
             print(f"differential evolution: cost {de.fun:.4g}, {de.nfev} evaluations")
-            x0 = de.x
-        sol = scipy.optimize.least_squares(residuals, x0, bounds=(lo, hi), max_nfev=3000,
+            x0 = x0.copy()
+            x0[idx] = de.x
+        sol = scipy.optimize.least_squares(fun, x0, bounds=(lo, hi), max_nfev=3000,
                                            diff_step=1e-4, xtol=1e-12, ftol=1e-12, gtol=1e-12)
         print(f"least squares: cost {sol.cost:.4g}, {sol.nfev} evaluations, status {sol.status}", flush=True)
         best = sol
         rng = np.random.default_rng(2)
         for k in range(args.restarts):
             xs = np.clip(best.x + rng.normal(0.0, 0.08, best.x.size) * (hi - lo) / 4, lo + 1e-9, hi - 1e-9)
-            trial = scipy.optimize.least_squares(residuals, xs, bounds=(lo, hi), max_nfev=3000,
+            trial = scipy.optimize.least_squares(fun, xs, bounds=(lo, hi), max_nfev=3000,
                                                  diff_step=1e-4, xtol=1e-12, ftol=1e-12, gtol=1e-12)
             print(f"restart {k + 1}: cost {trial.cost:.4g}", flush=True)
             if trial.cost < best.cost:

@@ -2,8 +2,11 @@
 
 Composition: :class:`Service` takes an open Zenoh session, the site pipelines and the sinks. A
 Zenoh callback only hands (key, payload, receive time) to a bounded queue and counts what it has
-to drop; one worker thread drains the queue in order, runs the pipelines and writes the sinks
-and the Zenoh publications. Status queryables answer from a snapshot the worker keeps.
+to drop; one worker thread drains the queue in order, taking what has queued up as one batch
+(:meth:`service.monitor.Monitor.handle_many`: the loads of a burst's updates are computed
+together), runs the pipelines and writes the Zenoh publications first and the log sinks after
+the burst. When idle it warms the response tables. Status queryables answer from a snapshot the
+worker keeps.
 """
 
 from __future__ import annotations

@@ -37,11 +37,7 @@ def test_mode_frequency_and_damping_match_table_2(result, i):
 # ways (docs/model.md, "Calibration"): their descriptions read "Roll", not the paper's
 # "Roll & boom twist" and "Boom twist". Known gap of the calibration, tracked here: strict, so
 # the test fails loudly once a recalibration closes it.
-KNOWN_DESCRIPTION_GAPS = {7, 8}
-
-
-@pytest.mark.parametrize("i", [pytest.param(i, marks=pytest.mark.xfail(strict=True, reason="calibration gap"))
-                               if i in KNOWN_DESCRIPTION_GAPS else i for i in range(10)])
+@pytest.mark.parametrize("i", range(10))
 def test_mode_descriptions_follow_the_papers_order(result, i):
     assert result.modes.descriptions[i] == TABLE2[i][0]
 

@@ -125,8 +125,8 @@ def test_a_fresh_service_log_replays_identically_and_what_ifs_differ(tmp_path):
     assert row["a"] == pytest.approx(pa) and row["b"] == pytest.approx(pb)
 
     # what-if 2: a model with ten times the bearing's viscous damping: other RMS values
-    text_model = default_model_text().replace("viscous_n_m_s_rad = 1105.5499051134984",
-                                              "viscous_n_m_s_rad = 11055.499051134984")
+    line = next(x for x in default_model_text().splitlines() if x.startswith("viscous_n_m_s_rad"))
+    text_model = default_model_text().replace(line, f"viscous_n_m_s_rad = {10 * float(line.split('=')[1])}")
     assert text_model != default_model_text()
     model = tmp_path / "damped.toml"
     model.write_text(text_model)

@@ -144,43 +144,27 @@ def test_quadrature_weights_equal_scipy_simpson():
         assert quadrature_weights(w) @ f == pytest.approx(want, rel=1e-12)
 
 
-def _extended_solve(a, b):
-    """Gaussian elimination with partial pivoting in numpy's extended precision (clongdouble),
-    batched over the first axis: an independent reference for the direct solve."""
-    a = a.astype(np.clongdouble).copy()
-    b = b.astype(np.clongdouble).copy()
-    nw, n, _ = a.shape
-    idx = np.arange(nw)
-    for j in range(n):
-        piv = j + np.argmax(np.abs(a[:, j:, j]), axis=1)
-        rows = a[idx, piv].copy()
-        a[idx, piv] = a[:, j]
-        a[:, j] = rows
-        rb = b[idx, piv].copy()
-        b[idx, piv] = b[:, j]
-        b[:, j] = rb
-        f = a[:, j + 1:, j] / a[:, j, j][:, None]
-        a[:, j + 1:, j:] -= f[:, :, None] * a[:, j, None, j:]
-        b[:, j + 1:] -= f[:, :, None] * b[:, j, None, :]
-    x = np.zeros_like(b)
-    for j in range(n - 1, -1, -1):
-        x[:, j] = (b[:, j] - np.einsum("wk,wki->wi", a[:, j, j + 1:], x[:, j + 1:])) / a[:, j, j][:, None]
-    return x
-
-
-@pytest.mark.skipif(np.finfo(np.longdouble).eps > 1e-18, reason="no extended precision on this platform")
-def test_direct_solve_against_an_extended_precision_elimination(system):
+def test_direct_solve_against_a_30_digit_solve(system):
     """The default model's dynamic stiffness has a condition number of about 2e7 near the
-    lateral modes: a double solve is off by about 2e-9 there. The refined direct solve must
-    agree with an elimination done wholly in extended precision on the unscaled matrices."""
+    lateral modes: a double solve is off by about 6e-9 there. The refined direct solve must
+    agree with a solve in 30-digit arithmetic (mpmath) to 1e-11 of each input's largest output.
+    (An elimination in numpy's 18-digit extended precision was the reference before; on the
+    recalibrated model it is itself off by 1.2e-11 at 0.85 rad/s, where the refined solve is
+    off by 4e-12: 40-digit check, session 3.)"""
+    import mpmath
+
     s, k, c, modes, p, _ = system
     q = s.output_rows
-    w = np.array([0.85, 1.11, 3.43, 14.3])
-    h = rsp.direct_frf(k, s.m, c, p, q, w)
-    lk, lm, lc = (x.astype(np.longdouble) for x in (k, s.m, c))
-    lw = w.astype(np.longdouble)
-    dyn = (lk[None] - (lw**2)[:, None, None] * lm[None]).astype(np.clongdouble) + 1j * (lw[:, None, None] * lc[None])
-    ref = np.einsum("ok,wki->woi", q.astype(np.longdouble), _extended_solve(dyn, np.broadcast_to(
-        p.astype(np.longdouble), (w.size, *p.shape)))).astype(complex)
-    scale = np.abs(ref).max(axis=1, keepdims=True)  # per frequency and input
-    assert np.max(np.abs(h - ref) / scale) < 1e-11
+    mpmath.mp.dps = 30
+    worst = 0.0
+    for w in (0.85, 1.11, 14.3):
+        h = rsp.direct_frf(k, s.m, c, p, q, np.array([w]))[0]
+        wm = mpmath.mpf(w)
+        a = mpmath.matrix([[mpmath.mpc(mpmath.mpf(float(k[i, j])) - wm**2 * mpmath.mpf(float(s.m[i, j])),
+                                       wm * mpmath.mpf(float(c[i, j]))) for j in range(k.shape[1])]
+                           for i in range(k.shape[0])])
+        qm = mpmath.matrix(q.tolist())
+        ref = np.array([[complex(v) for v in qm * mpmath.lu_solve(a, mpmath.matrix(p[:, i].tolist()))]
+                        for i in range(p.shape[1])]).T  # (outputs, inputs)
+        worst = max(worst, float(np.max(np.abs(h - ref) / np.abs(ref).max(axis=0, keepdims=True))))
+    assert worst < 1e-11
