@@ -201,24 +201,22 @@ def _refine_static(chol, k0: Array, d_tension: Array, geometric: Array, f: Array
 
 
 def _free_weathervane(k: Array, structure: Structure) -> bool:
-    """Whether the rigid rotation about the bearing is free in ``k`` (no weathercock spring)."""
+    """Whether the model has a bearing whose rigid rotation is free in ``k`` (no weathercock
+    spring)."""
     r = structure.rigid_yaw
-    return bool(np.linalg.norm(k @ r) <= 1e-9 * np.linalg.norm(k) * np.linalg.norm(r))
+    return bool(r.any() and np.linalg.norm(k @ r) <= 1e-9 * np.linalg.norm(k) * np.linalg.norm(r))
 
 
 def _solve_static(k: Array, f: Array, structure: Structure) -> Array:
     r = structure.rigid_yaw
-    if r.any():
-        kr = k @ r
-        if np.linalg.norm(kr) <= 1e-9 * np.linalg.norm(k) * np.linalg.norm(r):
-            # free weathervane rotation (no weathercock spring): solve M-orthogonally to it
-            if abs(f @ r) > 1e-9 * (np.linalg.norm(f) * np.linalg.norm(r) + 1e-300):
-                raise ModelError(
-                    f"the static load turns the model about the bearing (moment {f @ r:.4g} N m) "
-                    "and nothing resists it: expected a symmetric static load or a weathercock spring"
-                )
-            mr = structure.m @ r
-            k = k + (np.linalg.norm(k) / (mr @ mr)) * np.outer(mr, mr)
+    if _free_weathervane(k, structure):  # no weathercock spring: solve M-orthogonally to it
+        if abs(f @ r) > 1e-9 * (np.linalg.norm(f) * np.linalg.norm(r) + 1e-300):
+            raise ModelError(
+                f"the static load turns the model about the bearing (moment {f @ r:.4g} N m) "
+                "and nothing resists it: expected a symmetric static load or a weathercock spring"
+            )
+        mr = structure.m @ r
+        k = k + (np.linalg.norm(k) / (mr @ mr)) * np.outer(mr, mr)
     try:
         return scipy.linalg.solve(k, f, assume_a="sym", check_finite=False)
     except (np.linalg.LinAlgError, scipy.linalg.LinAlgError) as exc:
@@ -240,8 +238,7 @@ def static_solution(structure: Structure, speed_m_s: float, max_iter: int = 50) 
     tensions = structure.pretension_n.copy()
     k0 = stiffness_at(structure, speed_m_s, tensions)
     try:  # one factorisation (K is positive definite for a constrained, tensioned model)
-        chol = None if structure.rigid_yaw.any() and _free_weathervane(k0, structure) else \
-            scipy.linalg.cho_factor(k0, check_finite=False)
+        chol = None if _free_weathervane(k0, structure) else scipy.linalg.cho_factor(k0, check_finite=False)
     except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
         chol = None
     u = scipy.linalg.cho_solve(chol, f, check_finite=False) if chol is not None else _solve_static(k0, f, structure)

@@ -154,11 +154,7 @@ def modes_of(structure: Structure, k: Array, c: Array, n_describe: int = 16,
 
 def with_damping(modes: Modes, c: Array) -> Modes:
     """The same modes with modal damping Phi^T C Phi and ratios recomputed for damping ``c``."""
-    cm = modes.shapes.T @ c @ modes.shapes
-    om = modes.omega_rad_s
-    with np.errstate(divide="ignore", invalid="ignore"):
-        zeta = np.where(modes.rigid, np.nan, np.diag(cm) / (2.0 * np.where(modes.rigid, 1.0, om)))
-    return Modes(om, modes.shapes, zeta, cm, modes.descriptions, modes.rigid)
+    return _with_modal_damping(modes, modes.shapes.T @ c @ modes.shapes)
 
 
 def with_added_damper(modes: Modes, c_add: float, vector: Array) -> Modes:
@@ -166,7 +162,11 @@ def with_added_damper(modes: Modes, c_add: float, vector: Array) -> Modes:
     bearing's linearised friction): Phi^T C Phi grows by the rank-one c (Phi^T b)(Phi^T b)^T,
     which costs a matrix-vector product instead of :func:`with_damping`'s two matrix products."""
     pb = modes.shapes.T @ vector
-    cm = modes.modal_damping + c_add * np.outer(pb, pb)
+    return _with_modal_damping(modes, modes.modal_damping + c_add * np.outer(pb, pb))
+
+
+def _with_modal_damping(modes: Modes, cm: Array) -> Modes:
+    """``modes`` with modal damping ``cm`` (m, m) and ratios zeta_i = cm_ii / (2 omega_i)."""
     om = modes.omega_rad_s
     with np.errstate(divide="ignore", invalid="ignore"):
         zeta = np.where(modes.rigid, np.nan, np.diag(cm) / (2.0 * np.where(modes.rigid, 1.0, om)))

@@ -181,10 +181,7 @@ def _publish(files, args, mapping, start, end, speed) -> int:
             samples = [s for s in item.samples if in_range(s.time_ns, start, end)]
             if not samples:
                 continue
-            t = max(s.time_ns for s in samples)
-            ahead = pacer.wait(t)
-            if ahead > 0:
-                stop.wait(ahead)
+            pacer.due(samples, stop.wait)
             if item.site not in pubs:
                 pubs[item.site] = session.declare_publisher(f"{args.prefix}/{item.site}/wind",
                                                             congestion_control=zenoh.CongestionControl.BLOCK)

@@ -210,6 +210,15 @@ class Pacer:
             self._origin = (t_ns, time.perf_counter())
         return max(0.0, (t_ns - self._origin[0]) / NS / self.speed - (time.perf_counter() - self._origin[1]))
 
+    def due(self, samples: list, sleep: Callable[[float], object]) -> int:
+        """Wait with ``sleep`` (seconds) until the block of ``samples`` is due, by its last
+        sample's event time, which it returns (ns)."""
+        t = max(s.time_ns for s in samples)
+        ahead = self.wait(t)
+        if ahead > 0:
+            sleep(ahead)
+        return t
+
 
 def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = None, *,
            sites: list[str] | None = None, start_ns: int | None = None, end_ns: int | None = None,
@@ -279,10 +288,7 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
             samples = [s for s in item.samples if in_range(s.time_ns, start_ns, end_ns)]
             if not samples:
                 continue
-            t = max(s.time_ns for s in samples)
-            ahead = pacer.wait(t)
-            if ahead > 0:
-                time.sleep(ahead)
+            t = pacer.due(samples, time.sleep)
             monitor.counts.received += 1
             if item.site not in pipelines:
                 monitor.reject(item.site, "unknown_site", f"site {item.site!r} is not configured", None, None,

@@ -239,9 +239,9 @@ class SitePipeline:
             lu, lv, lw = PAPER_SCALES_M
         return WindState(e.mean_speed_m_s, su, sv, sw, lu, lv, lw)
 
-    def _message(self, e: WindEstimate, wind: WindState, row: dict[str, list]) -> tuple[LoadsMessage, np.ndarray]:
+    def _message(self, e: WindEstimate, wind: WindState, row: dict[str, list]) -> LoadsMessage:
         """The loads message of one update from its row of :func:`compute_loads`'s arrays (as
-        lists), and the probability vector the alert rules read."""
+        lists)."""
         s = self.settings
         comps = []
         has, line = self._has_list, self._tension_list
@@ -256,11 +256,9 @@ class SitePipeline:
                 p_overload_now=no if has[i] else None, p_slack_now=ns if line[i] else None, expected_max=em,
                 linear_valid=ok))
         sv = wind.sigmas_m_s
-        msg = LoadsMessage(v=1, site=s.site, time_ns=e.time_ns, exposure_s=s.exposure_s, wind_m_s=wind.mean_speed_m_s,
-                           sigma_u_m_s=sv[0], sigma_v_m_s=sv[1], sigma_w_m_s=sv[2], method=s.method, components=comps)
-        # one probability per (component, kind): overloads first, then slack, as _rule_index expects
-        probs = np.array(row["p_over"] + row["p_slack"])
-        return msg, np.nan_to_num(probs, nan=0.0)
+        return LoadsMessage(v=1, site=s.site, time_ns=e.time_ns, exposure_s=s.exposure_s,
+                            wind_m_s=wind.mean_speed_m_s, sigma_u_m_s=sv[0], sigma_v_m_s=sv[1], sigma_w_m_s=sv[2],
+                            method=s.method, components=comps)
 
     def current_alerts(self) -> list[AlertMessage]:
         """The present state of every rule, for late joiners."""
@@ -324,6 +322,9 @@ def compute_loads(jobs: list[tuple[SitePipeline, WindEstimate]]) -> list[tuple[L
                  "ups": cols.upcrossing_rate_hz.tolist(), "valid": cols.linear_valid.tolist(),
                  "p_over": p_over.tolist(), "p_slack": p_slack.tolist(), "now_over": now_over.tolist(),
                  "now_slack": now_slack.tolist(), "emax": emax.tolist()}
+        # what the alert rules read: one probability per (component, kind), overloads first, then
+        # slack, as SitePipeline._rule_index expects
+        probs = np.nan_to_num(np.concatenate([p_over, p_slack], axis=1), nan=0.0)
         for k, (p, i) in enumerate(zip(pipes, idx, strict=True)):
-            out[i] = p._message(jobs[i][1], winds[k], {key: val[k] for key, val in lists.items()})
+            out[i] = (p._message(jobs[i][1], winds[k], {key: val[k] for key, val in lists.items()}), probs[k])
     return out
