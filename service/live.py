@@ -151,6 +151,7 @@ class Service(Monitor):
     # ---- the worker ------------------------------------------------------------------------
     def _run(self) -> None:
         last_flush = time.monotonic()
+        gc_off_since: float | None = None
         while not self._stop.is_set() or not self.q.empty():
             try:  # a short wait while there are response-table nodes to warm in idle time
                 items = [self.q.get(timeout=0.001 if any(t.warming for t in self._tables) else 0.1)]
@@ -163,8 +164,16 @@ class Service(Monitor):
                         items.append(self.q.get_nowait())
                     except queue.Empty:
                         break
+                # the garbage collector waits for the end of the burst (at most a second): its
+                # passes otherwise land in the middle, on the last sites' latency
+                if gc_off_since is None:
+                    gc.disable()
+                    gc_off_since = time.monotonic()
                 self.handle_many(items)
             now = time.monotonic()
+            if gc_off_since is not None and (self.q.empty() or now - gc_off_since > 1.0):
+                gc.enable()
+                gc_off_since = None
             # outputs first: the logs are written once the burst is through (at most 0.25 s late)
             if self.pending and (self.q.empty() or now - self.pending_since > 0.25):
                 self.drain()
@@ -177,6 +186,7 @@ class Service(Monitor):
             # time, so that a wind rising into new speeds does not compute them in its updates
             if self.q.empty() and not self._stop.is_set():
                 self._warm_tables()
+        gc.enable()
         self.drain()
 
     def _warm_tables(self) -> None:
