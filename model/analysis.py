@@ -284,7 +284,7 @@ def _frf(method: str, k: Array, m: Array, c: Array, modes: Modes, keep: Array, p
 def analyze(structure: Structure, wind: WindState, method: Method = "complex", *,
             n_modes: int | Literal["all"] | None = None, omega_max_rad_s: float = 200.0,
             omega_min_rad_s: float = 1e-3, grid_points: int = 160, peak_points: int = 25,
-            k_design: float = 3.0, spectrum: str = "dryden", coulomb: bool = True,
+            k_design: float = 3.0, spectrum: str | None = None, coulomb: bool = True,
             residual_correction: bool = True, describe_modes: int = 16,
             input_moments: bool = False) -> AnalysisResult:
     """Analyse ``structure`` at ``wind``.
@@ -293,7 +293,8 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
     (the paper's) or 'direct'. ``n_modes``: modes kept by the modal methods, default those below
     ``omega_max_rad_s``; 'all' keeps every mode. The frequency grid spans [omega_min, omega_max]
     rad/s with ``grid_points`` log-spaced points plus ``peak_points`` around each mode.
-    ``k_design``: the design factor (3 in the paper). ``coulomb``: linearise the bearing's
+    ``k_design``: the design factor (3 in the paper). ``spectrum``: a kind of
+    :data:`model.turbulence.SPECTRUM_KINDS`, default the model's ``aero.spectrum``. ``coulomb``: linearise the bearing's
     Coulomb friction (else it is ignored). ``residual_correction``: add the static
     contribution of modes left out (not for 'uncoupled', which follows the paper).
     ``input_moments``: also return each gust input's share of the moments and its derivative
@@ -327,7 +328,8 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
                            omega_max_rad_s, grid_points, peak_points)
     ae = spec.aero
     gains = gust_force_gains(u0, ae.air_density_kg_m3, ae.reference_area_m2, ae.cx0, ae.y_beta, ae.z_alpha)
-    phi_in = force_spectra(w, wind, gains, spectrum)  # Eq. (9)
+    phi_in = force_spectra(w, wind, gains, spectrum or ae.spectrum, np.asarray(ae.gust_inertia_kg, float),
+                           ae.gust_averaging_length_m)  # Eq. (9)
     quad = quadrature_weights(w)
     rate_weights = w**2 * quad  # integral of w^2 S: the variance of the bearing rate
     n_out = len(structure.output_names)

@@ -218,7 +218,8 @@ def assemble(spec: ModelSpec) -> Structure:
             raise ModelError("aero: the centre of pressure lies on the bearing axis; the weathercock arm is 0 m")
         vy = cp_rows[1]
         # k = q S Y_beta / r per U^2: (1/2) rho S Y_beta / r (paper, 'Stiffness')
-        weathercock = 0.5 * rho * s * ae.y_beta / arm * np.outer(vy, vy)
+        slope = ae.y_beta + (ae.cx0 if ae.weathercock_drag else 0.0)  # the drag's arm, an option
+        weathercock = 0.5 * rho * s * slope / arm * np.outer(vy, vy)
     half = 0.5 * rho * s  # (1/2) rho S: times U gives the damping scale of Eq. (8) without gusts
     trans = (2.0 * half * ae.cx0, half * ae.y_beta, half * ae.z_alpha)
     rot = (half * lref**2 * ae.roll_damping, half * lref**2 * ae.pitch_damping, half * lref**2 * ae.yaw_damping)

@@ -21,6 +21,10 @@ from model.errors import AnalysisInputError
 
 Method = Literal["poisson", "vanmarcke"]
 EULER_GAMMA = 0.5772156649015329
+#: Exponent b of Vanmarcke's effective bandwidth q_e = q^b: his (1975) empirical 1.2. (On the
+#: default model's spectra b = 1 is a few per cent closer for q 0.25 to 0.7, but 30 % off for a
+#: lightly damped oscillator, q < 0.2, where 1.2 is within 10 %: tests/test_exceedance.py.)
+BANDWIDTH_EXPONENT = 1.2
 
 
 def _phi(x: float) -> float:
@@ -114,9 +118,9 @@ def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
         e = np.exp(-half_r2)
         if method == "poisson":
             eta = nu0 * e  # Rice (1944)
-        else:  # Vanmarcke (1975), single barrier, q_e = q^1.2, bounded by the mean-crossing rate
+        else:  # Vanmarcke (1975), single barrier, q_e = q^b, bounded by the mean-crossing rate
             q = np.sqrt(np.clip(1.0 - m1 * m1 / (m0 * m2), 0.0, 1.0))
-            clump = -np.expm1(-math.sqrt(2.0 * math.pi) * q**1.2 * r)
+            clump = -np.expm1(-math.sqrt(2.0 * math.pi) * q**BANDWIDTH_EXPONENT * r)
             # fmin: at r -> 0+ the ratio is 0/0 (nan) and the bound nu0 applies
             eta = np.fmin(nu0 * e * clump / -np.expm1(-half_r2), nu0)
         # a level on the near side of the mean: the mean-crossing rate (see exceedance_probability)
@@ -127,14 +131,72 @@ def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
     return np.clip(p, 0.0, 1.0)
 
 
+def two_sided_exceedance_probabilities(mean, m0, m1, m2, upper_level, lower_level, exposure_s,
+                                       method: Method = "vanmarcke") -> NDArray[np.float64]:
+    """Probability that the load leaves the band [``lower_level``, ``upper_level``] at least once
+    within ``exposure_s`` (s): an overload of |load| beyond a limit is the band [-limit, limit].
+    Arrays broadcast together, element-wise only (as :func:`exceedance_probabilities`).
+
+    With r_u = (upper - mean)/sigma and r_l = (mean - lower)/sigma, P = 1 - A exp(-eta T), A =
+    Phi(r_u) + Phi(r_l) - 1 the probability of starting inside the band. 'poisson': eta = nu0
+    (exp(-r_u^2/2) + exp(-r_l^2/2)), Rice's rates of the two barriers added. 'vanmarcke': each
+    barrier's single-barrier rate eta_b (see :func:`exceedance_probability`, with x_b =
+    sqrt(pi/2) q_e r_b, q_e = q^b (:data:`BANDWIDTH_EXPONENT`), so that its clump factor is
+    1 - exp(-2 x_b)) divided by 1 + exp(-x_b) s_b (1 - q)^2. Here s_b =
+    exp(-max(0, r_o^2 - r_b^2)/2) is the chance that an envelope excursion beyond barrier b also
+    reaches the other barrier o (a Rayleigh envelope's tail ratio), and (1 - q)^2 how much a
+    process is one envelope: for a narrow-band process (q -> 0) and a symmetric band (s_b = 1)
+    this is exactly Vanmarcke's (1975) double-barrier rate 2 nu0 exp(-r^2/2)
+    (1 - exp(-sqrt(pi/2) q_e r)) / (1 - exp(-r^2/2)); for a band whose far side is out of reach
+    (s_b -> 0), or a broad-band process whose up- and down-crossings come from different
+    excursions (q -> 1), it is the two single-barrier rates added. (Vanmarcke's form alone was
+    11 to 23 % low at 3.5 to 4 sigma for the default model's loads of q 0.35 to 0.5, against a
+    Monte Carlo; with the (1 - q)^2 within 10 % or three standard errors.) The union bound (the
+    two one-sided probabilities added) counts each clump of a narrow-band process twice: for
+    line_2 at +-3.5 sigma over 600 s it gave 0.86 against 0.65 by Monte Carlo
+    (tests/test_exceedance_monte_carlo.py)."""
+    ex = np.asarray(exposure_s, float)
+    if not (np.all(np.isfinite(ex)) and np.all(ex >= 0)):
+        raise AnalysisInputError(f"exposure_s = {exposure_s!r}: expected finite numbers >= 0")
+    if method not in ("poisson", "vanmarcke"):
+        raise AnalysisInputError(f"method {method!r}: expected 'poisson' or 'vanmarcke'")
+    mean, m0, m1, m2, hi, lo = np.broadcast_arrays(*(np.asarray(a, float) for a in
+                                                     (mean, m0, m1, m2, upper_level, lower_level)))
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        sigma = np.sqrt(m0)
+        r_u, r_l = (hi - mean) / sigma, (mean - lo) / sigma
+        nu0 = np.sqrt(m2 / m0) * (1.0 / (2.0 * math.pi))  # Rice's mean-crossing rate, Hz
+        if method == "poisson":
+            eta = nu0 * (np.exp(-0.5 * r_u * r_u) + np.exp(-0.5 * r_l * r_l))
+        else:
+            q = np.sqrt(np.clip(1.0 - m1 * m1 / (m0 * m2), 0.0, 1.0))
+            qe = q**BANDWIDTH_EXPONENT
+            one = (1.0 - q) ** 2  # how much the up- and down-crossings share one envelope
+
+            def rate(r: np.ndarray, other: np.ndarray) -> np.ndarray:
+                half = 0.5 * r * r
+                x = math.sqrt(0.5 * math.pi) * qe * r
+                single = np.fmin(nu0 * np.exp(-half) * -np.expm1(-2.0 * x) / -np.expm1(-half), nu0)
+                reach = one * np.exp(-0.5 * np.maximum(other * other - r * r, 0.0))
+                return np.where(r > 0, single / (1.0 + np.exp(-x) * reach), nu0)
+
+            eta = rate(r_u, r_l) + rate(r_l, r_u)
+        inside = np.clip(scipy.special.ndtr(r_u) + scipy.special.ndtr(r_l) - 1.0, 0.0, 1.0)
+        p = 1.0 - inside * np.exp(-eta * ex)
+    if not np.all(m0 > 0):  # no fluctuation: exceeded only if already outside the band
+        p = np.where(m0 > 0, p, np.where((mean < hi) & (mean > lo), 0.0, 1.0))
+    return np.clip(p, 0.0, 1.0)
+
+
 def exceedance_probability(p: Process, level: float, exposure_s: float, upper: bool = True,
                            method: Method = "vanmarcke") -> float:
     """Probability of at least one crossing of ``level`` within ``exposure_s``.
 
     'poisson': crossings as a Poisson stream at Rice's rate nu_a = nu0 exp(-r^2/2),
     P = 1 - Phi(r) exp(-nu_a T); a process that starts beyond the level counts as exceeded.
-    'vanmarcke': Vanmarcke (1975, J. Appl. Mech. 42, 215-220), single barrier, with his
-    empirical q_e = q^1.2: the rate becomes nu_a (1 - exp(-sqrt(2 pi) q_e r)) / (1 - exp(-r^2/2)),
+    'vanmarcke': Vanmarcke (1975, J. Appl. Mech. 42, 215-220), single barrier, with the
+    effective bandwidth q_e = q^b (:data:`BANDWIDTH_EXPONENT`): the rate becomes
+    nu_a (1 - exp(-sqrt(2 pi) q_e r)) / (1 - exp(-r^2/2)),
     which corrects for the clumping of crossings of a narrow-band process (q -> 0) and tends to
     Poisson for a broad one at high levels; it is bounded by the mean-crossing rate nu0 (the
     formula is meant for levels well above the mean). For a level on the near side of the mean

@@ -195,6 +195,16 @@ class Aero(_Frozen):
     pitch_damping: NonNeg = 0.0
     yaw_damping: NonNeg = 0.0
     weathercock_spring: bool = True
+    # options beyond the paper's method, each off (the paper's choice) by default
+    weathercock_drag: bool = Field(False, description="add the drag's arm to the weathercock spring: "
+                                   "k = q S (y_beta + cx0) / r")
+    gust_inertia_kg: Vec3 = Field((0.0, 0.0, 0.0), description="fluid inertia rho V + apparent mass per axis "
+                                  "(kg): adds the force m dv/dt of an accelerating gust")
+    gust_averaging_length_m: NonNeg = Field(0.0, description="hull length over which a convected gust is "
+                                            "averaged (m); 0: a point gust, the paper's")
+    spectrum: Literal["dryden", "dryden_hdbk", "von_karman"] = Field(
+        "dryden", description="turbulence spectrum: Eq. (7) repaired with MIL-F-8785C's L/pi on v and w "
+        "('dryden'), with its printed 2L/pi and MIL-HDBK-1797's shape ('dryden_hdbk'), or von Karman")
 
 
 class Output(_Frozen):

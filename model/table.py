@@ -12,7 +12,7 @@ The bearing's Coulomb friction makes the response depend on the turbulence throu
 linearised damper c_eq = sqrt(2/pi) T_c / sigma(theta') (the one nonlinearity of the method).
 Nodes are friction-free and carry the moments' derivative with respect to a bearing damper, so
 a query solves the scalar c_eq on the first-order rate variance and applies the first-order
-correction. Where that correction exceeds ``friction_tolerance`` of an output's m0, or the
+correction. Where that correction exceeds ``friction_tolerance`` of any of an output's moments, or the
 scales differ from the table's, :meth:`ResponseTable.evaluate` returns None and the caller
 runs the exact analysis. Measured against the exact rerun (tests/test_table.py): about 1e-4
 relative on RMS, static and probabilities with the default 1 % step.
@@ -228,9 +228,11 @@ class ResponseTable:
                         ok[rows[k]] = False
                     else:
                         cr[k] = ck
-                corr = cr[:, None] * dtot[:, 0, :-1]
-                scale = np.abs(tot[:, 0, :-1])
-                beyond = np.any(np.abs(corr) > self.friction_tolerance * np.where(scale > 0, scale, np.inf), axis=1)
+                # every moment, not m0 alone: the crossing rates and bandwidths come from m1, m2, m4
+                corr = cr[:, None, None] * dtot[:, :, :-1]
+                scale = np.abs(tot[:, :, :-1])
+                beyond = np.any(np.abs(corr) > self.friction_tolerance * np.where(scale > 0, scale, np.inf),
+                                axis=(1, 2))
                 ok[rows[beyond]] = False
             static[rows] = st
             mk[rows] = tot[:, :, :-1] + cr[:, None, None] * dtot[:, :, :-1]

@@ -125,14 +125,33 @@ def von_karman_transverse(omega_rad_s: Array, sigma_m_s: float, length_m: float,
             * (1.0 + 8.0 / 3.0 * x * x) / (1.0 + x * x) ** (11.0 / 6.0))
 
 
+def dryden_transverse_hdbk(omega_rad_s: Array, sigma_m_s: float, length_m: float, speed_m_s: float) -> Array:
+    """The second consistent repair of Eq. (7)'s v and w rows: the printed factor 2 L/(pi U) kept,
+    with MIL-HDBK-1797's shape S = (2 L sigma^2/(pi U)) (1 + 12 (L w/U)^2) / (1 + 4 (L w/U)^2)^2,
+    which integrates to sigma^2. It is :func:`dryden_transverse` with the scale doubled (MIL-HDBK-1797
+    writes L_v = 2 L_v of MIL-F-8785C): the paper's 98 and 53 m read as MIL-F-8785C scales (the
+    default) or as MIL-HDBK-1797 ones (this). One-sided, (m/s)^2/(rad/s)."""
+    x = length_m * np.asarray(omega_rad_s, float) / speed_m_s
+    return (2.0 * length_m * sigma_m_s**2 / (math.pi * speed_m_s)
+            * (1.0 + 12.0 * x * x) / (1.0 + 4.0 * x * x) ** 2)  # Eq. (7), v and w rows, second repair
+
+
+#: Spectrum kinds: 'dryden' (Eq. 7 with MIL-F-8785C's L/pi on v and w, the default repair),
+#: 'dryden_hdbk' (Eq. 7 with its printed 2L/pi and MIL-HDBK-1797's shape), 'von_karman'.
+SPECTRUM_KINDS: tuple[str, ...] = ("dryden", "dryden_hdbk", "von_karman")
+
+
 def velocity_spectra(omega_rad_s: Array, wind: WindState, kind: str = "dryden") -> Array:
-    """(3, n) array of S_u, S_v, S_w at ``omega_rad_s`` (rad/s); ``kind`` 'dryden' or 'von_karman'."""
+    """(3, n) array of S_u, S_v, S_w at ``omega_rad_s`` (rad/s); ``kind`` one of
+    :data:`SPECTRUM_KINDS`."""
     if kind == "dryden":
         lon, tra = dryden_longitudinal, dryden_transverse
+    elif kind == "dryden_hdbk":
+        lon, tra = dryden_longitudinal, dryden_transverse_hdbk
     elif kind == "von_karman":
         lon, tra = von_karman_longitudinal, von_karman_transverse
     else:
-        raise AnalysisInputError(f"spectrum kind {kind!r}: expected 'dryden' or 'von_karman'")
+        raise AnalysisInputError(f"spectrum kind {kind!r}: expected one of {', '.join(SPECTRUM_KINDS)}")
     su, sv, sw = wind.sigmas_m_s
     lu, lv, lw = wind.scales_m
     u = wind.mean_speed_m_s
@@ -148,10 +167,25 @@ def gust_force_gains(speed_m_s: float, air_density_kg_m3: float, reference_area_
     return np.array([2.0 * h * cx0, h * y_beta, h * z_alpha])
 
 
-def force_spectra(omega_rad_s: Array, wind: WindState, gains_n_per_m_s: Array, kind: str = "dryden") -> Array:
+def force_spectra(omega_rad_s: Array, wind: WindState, gains_n_per_m_s: Array, kind: str = "dryden",
+                  inertia_kg: Array | None = None, averaging_length_m: float = 0.0) -> Array:
     """(3, n) one-sided force spectra Phi_X, Phi_Y, Phi_Z in N^2/(rad/s): Eq. (9), the squared
-    gains of Eq. (8) times the velocity spectra of Eq. (7)."""
-    return (np.asarray(gains_n_per_m_s, float) ** 2)[:, None] * velocity_spectra(omega_rad_s, wind, kind)
+    gains of Eq. (8) times the velocity spectra of Eq. (7).
+
+    Two additions the paper does not make (off by default): ``inertia_kg`` (3,), the fluid
+    inertia (rho V + apparent mass) on each axis, adds the force m dv/dt of an accelerating
+    flow, in quadrature with the quasi-steady one: |g + i w m|^2 = g^2 + w^2 m^2;
+    ``averaging_length_m`` > 0 averages a frozen gust convected at U over that length of hull,
+    the admittance |chi|^2 = sinc^2(w l / (2 U)) (the gust's phase e^{i w x/U} averaged over
+    0 < x < l)."""
+    g2 = (np.asarray(gains_n_per_m_s, float) ** 2)[:, None]
+    w = np.asarray(omega_rad_s, float)
+    if inertia_kg is not None:
+        g2 = g2 + (np.asarray(inertia_kg, float) ** 2)[:, None] * (w * w)[None, :]
+    out = g2 * velocity_spectra(w, wind, kind)  # Eq. (9)
+    if averaging_length_m > 0.0:
+        out = out * np.sinc(w * averaging_length_m / (2.0 * math.pi * wind.mean_speed_m_s)) ** 2
+    return out
 
 
 def gaussian_series(spectrum: Array, omega_rad_s: Array, n_samples: int, dt_s: float,

@@ -97,8 +97,9 @@ class SiteStats:
     u_hist: np.ndarray = field(default_factory=lambda: np.zeros(U_EDGES.size - 1))
     ti_hist: np.ndarray = field(default_factory=lambda: np.zeros(TI_EDGES.size - 1))
     loads: int = 0
-    highest: dict = field(default_factory=dict)  # (component, kind) -> (p, time_ns, wind)
+    highest: dict = field(default_factory=dict)  # (component, kind) -> (p, time_ns, wind, linear_valid)
     above_s: dict = field(default_factory=dict)  # (component, kind, severity) -> seconds
+    nonlinear_s: dict = field(default_factory=dict)  # component -> seconds outside the linear model
     p_vs_u: dict = field(default_factory=dict)  # (component, kind) -> {u bin: max p}
     episodes: list = field(default_factory=list)  # dicts: identity, started, ended, duration_s, peak
     fired: int = 0
@@ -207,13 +208,16 @@ class LogStats:
         ubin = math.floor(d["wind_m_s"] * 2) / 2
         for c in d["components"]:
             means[f"rms/{c['component']}"] = c["rms"]
+            valid = c.get("linear_valid", True)
+            if not valid:
+                s.nonlinear_s[c["component"]] = s.nonlinear_s.get(c["component"], 0.0) + dt
             for kind in ("overload", "slack"):
                 p = c.get(f"p_{kind}")
                 if p is None:
                     continue
                 key = (c["component"], kind)
                 if p > s.highest.get(key, (-1.0,))[0]:
-                    s.highest[key] = (p, t, d["wind_m_s"])
+                    s.highest[key] = (p, t, d["wind_m_s"], valid)
                 maxima[f"p_{kind}/{c['component']}"] = p
                 pv = s.p_vs_u.setdefault(key, {})
                 pv[ubin] = max(pv.get(ubin, 0.0), p)
@@ -257,8 +261,9 @@ class LogStats:
                                                    "counts": s.ti_hist.astype(int).tolist()},
                 "alerts_fired": s.fired, "alerts_cleared": s.cleared,
                 "episodes": sorted(s.episodes, key=lambda e: e["started_ns"]),
-                "highest": {f"{c}/{k}": {"p": p, "time_ns": t, "wind_m_s": u}
-                            for (c, k), (p, t, u) in sorted(s.highest.items())},
+                "highest": {f"{c}/{k}": {"p": p, "time_ns": t, "wind_m_s": u, "linear_valid": ok}
+                            for (c, k), (p, t, u, ok) in sorted(s.highest.items())},
+                "time_outside_linear_model_s": dict(sorted(s.nonlinear_s.items())),
                 "time_above_s": {f"{c}/{k}/{sev}": v for (c, k, sev), v in sorted(s.above_s.items())},
                 "thresholds": self.thresholds_for(s.site),
             }
@@ -387,14 +392,27 @@ def _html(stats: LogStats, plots: list[Path]) -> str:
         parts += [f"<tr><th>{esc(k)}</th><td>{esc(str(v))}</td></tr>" for k, v in rows]
         parts.append("</table><h3>Highest probabilities and time above the thresholds</h3><table><tr>"
                      "<th>component</th><th>kind</th><th>highest P</th><th>at</th><th>wind m/s</th>"
+                     "<th>linear model then</th>"
                      "<th>time above warning</th><th>time above critical</th></tr>")
         for key, h in s["highest"].items():
             c, k = key.split("/")
             w = s["time_above_s"].get(f"{c}/{k}/warning", 0.0)
             cr = s["time_above_s"].get(f"{c}/{k}/critical", 0.0)
+            lin = "valid" if h.get("linear_valid", True) else "<b>outside (line slack)</b>"
             parts.append(f"<tr><td>{esc(c)}</td><td>{k}</td><td>{h['p']:.3g}</td><td>{_when(h['time_ns'])}</td>"
-                         f"<td>{h['wind_m_s']:.1f}</td><td>{w:.0f} s</td><td>{cr:.0f} s</td></tr>")
-        parts.append("</table><h3>Alert episodes</h3><table><tr><th>alert</th><th>started</th><th>ended</th>"
+                         f"<td>{h['wind_m_s']:.1f}</td><td>{lin}</td><td>{w:.0f} s</td><td>{cr:.0f} s</td></tr>")
+        parts.append("</table>")
+        outside = s.get("time_outside_linear_model_s", {})
+        if outside:
+            parts.append("<h3>Time outside the linear model</h3><p>Where a line's static tension is less than "
+                         "3 RMS it goes slack and the linear model no longer holds: its probabilities there are "
+                         "indications, not predictions.</p><table><tr><th>component</th><th>time</th>"
+                         "<th>share of the loads updates' time</th></tr>")
+            total = max(s["duration_s"], 1e-9)
+            for comp, secs in outside.items():
+                parts.append(f"<tr><td>{esc(comp)}</td><td>{secs:.0f} s</td><td>{100 * secs / total:.1f} %</td></tr>")
+            parts.append("</table>")
+        parts.append("<h3>Alert episodes</h3><table><tr><th>alert</th><th>started</th><th>ended</th>"
                      "<th>duration</th><th>peak P</th></tr>")
         for ep in s["episodes"]:
             parts.append(f"<tr><td>{esc(ep['identity'])}</td><td>{_when(ep['started_ns'])}</td>"

@@ -12,6 +12,7 @@ import sys
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from model.errors import ModelError
+from model.turbulence import SPECTRUM_KINDS
 
 
 def _positive(text: str) -> float:
@@ -72,7 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="use MIL-F-8785C low-altitude scales and sigma ratios at this height, m")
     an.add_argument("--intensity", type=_non_negative,
                     help="turbulence intensity sigma_u/U; with --sweep keeps it constant (overrides --turbulence)")
-    an.add_argument("--spectrum", choices=("dryden", "von_karman"), default="dryden")
+    an.add_argument("--spectrum", choices=SPECTRUM_KINDS, default=None,
+                    help="turbulence spectrum (default: the model file's aero.spectrum, 'dryden')")
     an.add_argument("--method", choices=("complex", "coupled", "uncoupled", "direct"), default="complex",
                     help="response method (default complex: coupled modal by complex modes)")
     an.add_argument("--n-modes", type=int, help="modes kept by modal methods (default: all below 200 rad/s)")
@@ -131,6 +133,25 @@ def build_parser() -> argparse.ArgumentParser:
     cp = sub.add_parser("compare", help="two logs side by side (a run and its what-if replay)")
     cp.add_argument("a")
     cp.add_argument("b")
+
+    ca = sub.add_parser("calibrate", help="fit a model file's declared parameters to measured modes and loads",
+                        description="Fit the free parameters a parameters file declares (bounds, scale, prior, "
+                                    "where each goes in the model file) to a targets file (measured modes, static "
+                                    "loads, RMS loads at a wind state, each with a tolerance) by bounded, "
+                                    "regularised least squares, then write the calibrated model file.")
+    ca.add_argument("model", metavar="MODEL.toml", help="the model file to calibrate")
+    ca.add_argument("--parameters", required=True, metavar="PARAMS.toml", help="the free parameters ([[parameters]])")
+    ca.add_argument("--targets", required=True, metavar="TARGETS.toml",
+                    help="what to fit ([wind], [[modes]], [[static]], [[rms]])")
+    ca.add_argument("--out", required=True, metavar="CALIBRATED.toml", help="where to write the calibrated model")
+    ca.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    ca.add_argument("--report", metavar="FIT.json", help="also write the fit report as JSON")
+    ca.add_argument("--global-search", action="store_true",
+                    help="a seeded differential evolution over the bounds before the least squares")
+    ca.add_argument("--seed", type=int, default=1, help="the global search's seed (default 1)")
+    ca.add_argument("--popsize", type=int, default=8, help="the global search's population per parameter")
+    ca.add_argument("--generations", type=int, default=50, help="the global search's generations at most")
+    ca.add_argument("--max-evaluations", type=int, default=200, help="least-squares iterations at most (200)")
 
     rr_ = sub.add_parser("report", help="a log's wind, alerts and probabilities: PNG plots and an HTML page")
     rr_.add_argument("log", nargs="+", metavar="LOG.mcap")
@@ -197,6 +218,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "analyze":
             return cmd_analyze(args)
+        if args.command == "calibrate":
+            from service.calibrate import run
+
+            return run(args)
         from service import commands
 
         if args.command == "serve":

@@ -18,7 +18,7 @@ import scipy.special
 from model.alerts import AlertBank, AlertRule, Transition
 from model.analysis import analyze, load_columns
 from model.assembly import Structure
-from model.exceedance import EULER_GAMMA, exceedance_probabilities
+from model.exceedance import EULER_GAMMA, exceedance_probabilities, two_sided_exceedance_probabilities
 from model.moments import SpectralMoments
 from model.table import ResponseTable
 from model.turbulence import PAPER_SCALES_M, WindState
@@ -48,8 +48,9 @@ class SiteSettings:
     the response through :class:`model.table.ResponseTable` (within about 1e-4 of an exact
     rerun; it runs the exact analysis wherever the table does not apply), 'exact' reruns
     :func:`model.analysis.analyze` at every update. ``grid_points``, ``peak_points``: the
-    frequency grid of both (twice analyze's default: the boom torque's quadrature error near
-    27 m/s falls from 1.8e-3 to 7e-5 of m0)."""
+    frequency grid of both (four times analyze's default: with twice it, line_2's RMS of the
+    recalibrated model near 29.8 m/s moved by 8e-4 from one speed to the next, and a 4-sigma
+    probability by 1.3 %; with four times, 2e-5)."""
 
     site: str
     structure: Structure
@@ -63,8 +64,8 @@ class SiteSettings:
     method: str = "complex"
     scales: str = "paper"
     response: str = "table"
-    grid_points: int = 320
-    peak_points: int = 50
+    grid_points: int = 640
+    peak_points: int = 100
     thresholds: AlertThresholds = field(default_factory=AlertThresholds)
     quality: QualityConfig = field(default_factory=QualityConfig)
 
@@ -182,8 +183,6 @@ class SitePipeline:
         self._has_limit = has
         self._limit0 = np.where(has, self.limit_vec, 0.0)
         n = len(names)
-        self._levels = np.concatenate([self._limit0, -self._limit0, np.zeros(n)])
-        self._upper = np.concatenate([np.ones(n, bool), np.zeros(2 * n, bool)])
         self._has_list, self._tension_list = has.tolist(), self.tension.tolist()
         self._limit_list = self.limit_vec.tolist()
         self.bank = AlertBank(rules)
@@ -274,7 +273,7 @@ def compute_loads(jobs: list[tuple[SitePipeline, WindEstimate]]) -> list[tuple[L
     """The loads message and the alert rules' probability vector of each (pipeline, estimate),
     in order: the modal random response at the estimate's wind state (the site's response
     table, else :func:`model.analysis.analyze`), then the exceedance probabilities over the
-    exposure (overload: |load| beyond the limit, upper and lower crossings by the union bound;
+    exposure (overload: |load| beyond the limit, the two-sided first passage out of [-limit, limit];
     slack: tension below zero), the point-in-time probabilities and the expected maxima.
 
     The sites of one model go through each step together, as arrays (sites, outputs), by
@@ -310,14 +309,14 @@ def compute_loads(jobs: list[tuple[SitePipeline, WindEstimate]]) -> list[tuple[L
         moments = SpectralMoments(mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3])
         cols = load_columns(structure, static, moments, k_design)
         m0, m1, m2 = moments.m0, moments.m1, moments.m2
-        p3 = exceedance_probabilities(np.concatenate((static, static, static), axis=1),
-                                      np.concatenate((m0, m0, m0), axis=1), np.concatenate((m1, m1, m1), axis=1),
-                                      np.concatenate((m2, m2, m2), axis=1), np.stack([p._levels for p in pipes]),
-                                      exposure, pipes[0]._upper).reshape(n, 3, o)
+        limits = np.stack([p._limit0 for p in pipes])
         has = np.stack([p._has_limit for p in pipes])
-        p_over = np.where(has, np.minimum(p3[:, 0] + p3[:, 1], 1.0), np.nan)
-        p_slack = np.where(pipes[0].tension, p3[:, 2], np.nan)
-        now_over, now_slack, emax = point_and_peak(static, m0, m2, np.stack([p._limit0 for p in pipes]), exposure)
+        # overload: |load| beyond the limit, the band [-limit, limit] left at least once (two-sided)
+        p_over = np.where(has, two_sided_exceedance_probabilities(static, m0, m1, m2, limits, -limits, exposure),
+                          np.nan)
+        p_low = exceedance_probabilities(static, m0, m1, m2, 0.0, exposure, False)  # tension below zero
+        p_slack = np.where(pipes[0].tension, p_low, np.nan)
+        now_over, now_slack, emax = point_and_peak(static, m0, m2, limits, exposure)
         lists = {"static": static.tolist(), "rms": cols.rms.tolist(), "design": cols.design.tolist(),
                  "ups": cols.upcrossing_rate_hz.tolist(), "valid": cols.linear_valid.tolist(),
                  "p_over": p_over.tolist(), "p_slack": p_slack.tolist(), "now_over": now_over.tolist(),

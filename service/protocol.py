@@ -88,7 +88,8 @@ class ComponentLoad(_Msg):
     p_overload_now: float | None
     p_slack_now: float | None
     expected_max: float
-    linear_valid: bool
+    linear_valid: bool = Field(description="False where a line's static tension is less than k_design RMS: the "
+                               "line goes slack and the linear model no longer holds")
 
 
 class LoadsMessage(_Msg):

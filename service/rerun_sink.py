@@ -3,6 +3,7 @@
 Everything goes to an explicit ``rerun.RecordingStream`` (never the global one), on the
 timeline ``event_time`` (the samples' own time). Entities per site: ``/<site>/wind/*`` (U, TI,
 sigmas), ``/<site>/rms/<component>``, ``/<site>/probability/{overload,slack}/<component>``,
+``/<site>/linear_valid/<component>`` (1 while the linear model holds, 0 where a line goes slack),
 ``/<site>/alerts`` (text log) and ``/<site>/model`` (the structure from its model file).
 """
 
@@ -24,7 +25,9 @@ def blueprint(sites: list[str]) -> rrb.Blueprint:
         tabs.append(rrb.Horizontal(
             rrb.Vertical(rrb.TimeSeriesView(origin=f"/{s}/wind", name=f"{s}: wind"),
                          rrb.TimeSeriesView(origin=f"/{s}/probability", name=f"{s}: probabilities"),
-                         rrb.TimeSeriesView(origin=f"/{s}/rms", name=f"{s}: load RMS")),
+                         rrb.TimeSeriesView(origin=f"/{s}/rms", name=f"{s}: load RMS"),
+                         rrb.TimeSeriesView(origin=f"/{s}/linear_valid",
+                                            name=f"{s}: linear model valid (1 yes, 0 slack)")),
             rrb.Vertical(rrb.Spatial3DView(origin=f"/{s}/model", name=f"{s}: model"),
                          rrb.TextLogView(origin=f"/{s}/alerts", name=f"{s}: alerts")),
             name=s))
@@ -96,6 +99,8 @@ class RerunSink:
         for ld in ev.loads:
             for c in ld.components:
                 self._scalar(f"/{site}/rms/{c.component}", ld.time_ns, c.rms)
+                if c.linear_valid is not None:
+                    self._scalar(f"/{site}/linear_valid/{c.component}", ld.time_ns, float(c.linear_valid))
                 if c.p_overload is not None:
                     self._scalar(f"/{site}/probability/overload/{c.component}", ld.time_ns, c.p_overload)
                 if c.p_slack is not None:

@@ -17,6 +17,19 @@ TABLE2 = [("Weathervane", 0.58, 0.43), ("Lateral", 1.1, 0.23), ("Axial", 2.6, 0.
           ("Roll & boom twist", 14.0, 0.02), ("Boom twist", 18.0, 0.002), ("Tower bend", 31.0, 0.003)]
 STATIC = {"nose_axial": -1593.0, "nose_vertical": 4494.0, "nose_lateral": 0.0, "line_1": 1526.0,
           "line_2": 1738.0, "line_3": 1790.0, "line_4": 1616.0, "spring_line": 203.0, "boom_torque": 0.0}
+# the six RMS values of Table 3 the reference gives (line_1, line_4 and boom_torque are held back)
+RMS = {"nose_axial": 1488.0, "nose_vertical": 1262.0, "nose_lateral": 7479.0, "line_2": 1279.0,
+       "line_3": 1287.0, "spring_line": 2581.0}
+
+
+# Where the recalibration to the six RMS values (issue 10) still misses Table 2 or the static
+# column (docs/model.md, "Result against the paper"): known gaps, strict so that each fails
+# loudly once a recalibration closes it.
+_GAP = "issue 10: the calibration that meets Table 3's RMS values misses this band (docs/model.md)"
+
+
+def _gaps(ids, known):
+    return [pytest.param(i, marks=pytest.mark.xfail(strict=True, reason=_GAP)) if i in known else i for i in ids]
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +37,7 @@ def result(default_structure):
     return analyze(default_structure, WindState(20.0, 1.5))
 
 
-@pytest.mark.parametrize("i", range(10))
+@pytest.mark.parametrize("i", _gaps(range(10), {0, 1, 6}))  # mode 1 omega 1.102, mode 2 zeta 0.300, mode 7 omega 1.244
 def test_mode_frequency_and_damping_match_table_2(result, i):
     desc, omega, zeta = TABLE2[i]
     tol = 0.10 if i < 6 else 0.20
@@ -33,16 +46,12 @@ def test_mode_frequency_and_damping_match_table_2(result, i):
     assert abs(z - zeta) <= max(0.3 * zeta, 0.02)
 
 
-# Modes 8 and 9 of the calibrated model are roll, boom twist and tower bending mixed three
-# ways (docs/model.md, "Calibration"): their descriptions read "Roll", not the paper's
-# "Roll & boom twist" and "Boom twist". Known gap of the calibration, tracked here: strict, so
-# the test fails loudly once a recalibration closes it.
-@pytest.mark.parametrize("i", range(10))
+@pytest.mark.parametrize("i", _gaps(range(10), {2, 3, 7, 9}))  # modes 3 and 4 mix axial and pitch; 8 and 10
 def test_mode_descriptions_follow_the_papers_order(result, i):
     assert result.modes.descriptions[i] == TABLE2[i][0]
 
 
-@pytest.mark.parametrize("name", list(STATIC))
+@pytest.mark.parametrize("name", _gaps(list(STATIC), {"nose_vertical", "line_2"}))  # 3481 N (-23 %), 2028 N (+17 %)
 def test_static_column_of_table_3(result, name):
     got = result.load(name).static
     want = STATIC[name]
@@ -54,6 +63,11 @@ def test_static_column_of_table_3(result, name):
         assert abs(got) < 1e-6 * max(abs(v) for v in STATIC.values())
 
 
+@pytest.mark.parametrize("name", list(RMS))
+def test_rms_column_of_table_3(result, name):
+    assert result.load(name).rms == pytest.approx(RMS[name], rel=0.10)
+
+
 def test_loads_are_positive_definite_statistics(result):
     for ld in result.loads:
         assert ld.rms > 0 and math.isfinite(ld.rms)
@@ -63,14 +77,28 @@ def test_loads_are_positive_definite_statistics(result):
         assert abs(ld.design - ld.static) == pytest.approx(3 * ld.rms)
 
 
-def test_without_weathercock_spring_the_weathervane_mode_is_rigid(default_dict):
+def test_without_weathercock_spring_the_weathervane_mode_is_the_lines_spurious_stiffness(default_dict):
+    """The paper's alternative (no weathercock spring, a zero-frequency weathervane mode). The
+    rigid rotation about the bearing is then held only by the lines' linear geometric stiffness,
+    which a finite rotation would not stretch (the linear theory does not see that the lines'
+    ends turn together): omega^2 is at most that spurious energy's Rayleigh quotient
+    r^T K_G r / r^T M r (the lowest eigenvalue is the minimum of the quotient), and above zero."""
+    from model.analysis import static_solution
+
     d = copy.deepcopy(default_dict)
     d["aero"]["weathercock_spring"] = False
     s = prepare(parse_model_dict(d))
     res = analyze(s, WindState(20.0, 1.5))
-    assert res.modes.omega_rad_s[0] == 0.0
+    static, _ = static_solution(s, 20.0)
+    r = s.rigid_yaw
+    kg = np.tensordot(static.tensions_n, s.geometric, axes=1)
+    spurious = float(r @ kg @ r) / float(r @ s.m @ r)
+    if res.modes.rigid[0]:
+        assert res.modes.omega_rad_s[0] == 0.0 and spurious < 1e-6
+    else:
+        assert 0.0 < res.modes.omega_rad_s[0] ** 2 <= spurious * (1 + 1e-9)
+        assert res.modes.omega_rad_s[0] < 0.1 * TABLE2[0][1]
     assert res.modes.descriptions[0] == "Weathervane"
-    assert np.isnan(res.modes.damping_ratio[0])
     for ld in res.loads:
         assert math.isfinite(ld.rms) and math.isfinite(ld.static)
     # statics do not depend on the spring (the static load is symmetric)

@@ -56,7 +56,9 @@ def test_table_against_the_exact_rerun(default_structure, speed, intensity):
     table = ResponseTable(default_structure)
     wind = WindState(speed, intensity * speed, 0.7 * intensity * speed, 0.45 * intensity * speed)
     got = table.evaluate(wind)
-    assert got is not None
+    if got is None:  # the friction's first-order correction would move a moment by over 1 %
+        assert table.fallbacks == 1 and speed < 20.0  # light wind: the exact analysis answers
+        return
     ref = analyze(default_structure, wind, describe_modes=0)
     for g, r in zip(got.loads, ref.loads, strict=True):
         assert g.rms == pytest.approx(r.rms, rel=1e-3)
