@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed-stamp
 # small dense matrices: one BLAS thread is faster and keeps timings steady on 2 cores
 export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: demo test lint bench calibrate clean
+.PHONY: demo test check lint bench calibrate clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -18,6 +18,10 @@ demo: $(STAMP)
 
 test: $(STAMP) lint
 	$(BIN)/python -m pytest -q
+
+# the fast inner loop: lint and the unit tests (no network, files, real time or Monte Carlo)
+check: $(STAMP) lint
+	$(BIN)/python -m pytest -q -m unit
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -381,6 +381,10 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=1, help="processes for the global search")
     ap.add_argument("--hinge", type=float, default=0.8,
                     help="with --acceptance: the share of each tolerance inside which a residual is zero (0.8)")
+    ap.add_argument("--restarts", type=int, default=0,
+                    help="after the fit, this many seeded perturbations of the best point (--seed), each polished")
+    ap.add_argument("--restart-scale", type=float, default=0.02,
+                    help="the perturbations' standard deviation as a share of each parameter's range")
     ap.add_argument("--continuation", type=int, default=0,
                     help="first fit N problems whose RMS targets move from the start's values to the paper's")
     ap.add_argument("--acceptance", action="store_true",
@@ -418,6 +422,17 @@ def main() -> None:
                   generations=args.generations, max_evaluations=args.max_evaluations, workers=args.workers,
                   progress=progress)
         print(f"fit: cost {res.cost:.4g}, {res.evaluations} evaluations ({res.status})", flush=True)
+        rng = np.random.default_rng(args.seed)
+        lo, hi = prob.bounds()
+        for k in range(args.restarts):  # seeded perturbations of the best point, each polished
+            x = np.clip(res.x + rng.normal(0.0, args.restart_scale, res.x.size) * (hi - lo), lo, hi)
+            trial = fit(prob, prob.decode(x), max_evaluations=args.max_evaluations, progress=progress)
+            print(f"restart {k + 1}/{args.restarts}: cost {trial.cost:.4g} (best {min(res.cost, trial.cost):.4g})",
+                  flush=True)
+            if trial.cost < res.cost:
+                res = trial
+                PARAMS.write_text(json.dumps({"parameters": res.values, "cost": res.cost, "estimates": ESTIMATES},
+                                             indent=2) + "\n")
         start = res.values
         PARAMS.write_text(json.dumps({"parameters": start, "cost": res.cost, "estimates": ESTIMATES},
                                      indent=2) + "\n")

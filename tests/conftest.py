@@ -16,6 +16,34 @@ from model.analysis import prepare
 from model.spec import parse_model_dict
 from service.modelfile import default_model_text, load_model
 
+# Test kinds (markers, registered in pyproject.toml): `make check` runs the unit tests, `make test`
+# (CI) every kind. A module's kind is set here, in one place, so that a newcomer sees the split:
+# - integration: real Zenoh sessions and routers on loopback, real MCAP and .rrd files, the
+#   TypeScript reader, TLS certificates;
+# - system: real time or whole processes (the minute-long load test, SIGKILL and SIGTERM of a
+#   running service, the whole demo);
+# - slow: unit tests that take over about five seconds (extended-precision and Monte Carlo
+#   checks), left out of `make check` as well;
+# - unit: everything else (pure functions and in-process pipelines).
+INTEGRATION = {"test_live", "test_security", "test_replay", "test_mcap_js", "test_sinks", "test_config"}
+SYSTEM = {"test_load", "test_robustness", "test_report"}
+SLOW_UNIT = {"test_exceedance_monte_carlo", "test_monte_carlo"}
+SLOW_TESTS = {"test_direct_solve_against_a_30_digit_solve", "test_pipeline_with_the_table_matches_the_exact_pipeline"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1]
+        if module in SYSTEM:
+            item.add_marker(pytest.mark.system)
+        elif module in INTEGRATION:
+            item.add_marker(pytest.mark.integration)
+        elif module in SLOW_UNIT or item.originalname in SLOW_TESTS:
+            item.add_marker(pytest.mark.slow)
+        else:
+            item.add_marker(pytest.mark.unit)
+
+
 
 @pytest.fixture(scope="session")
 def default_spec():
