@@ -105,9 +105,9 @@ def check(log: Path, minutes: float) -> dict:
     from replay.reader import Scan
     from replay.run import recorded_config
     from replay.sources import WindInput, moorwatch_inputs
-    from service.live import site_settings
     from service.monitor import to_batch
     from service.pipeline import SitePipeline
+    from service.sites import site_settings
 
     cfg, _ = recorded_config(log)
     st = site_settings(cfg.sites[0])

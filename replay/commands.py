@@ -110,11 +110,11 @@ def run_replay(args) -> int:
     if args.rerun:
         import rerun as rr
 
-        from service.cli import _rerun_override
-        from service.live import site_settings
+        from service.config import rerun_override
         from service.rerun_sink import RerunSink
+        from service.sites import site_settings
 
-        ov = _rerun_override(args.rerun)
+        ov = rerun_override(args.rerun)
         if ov["mode"] != "off":
             rec = rr.RecordingStream("moorwatch-replay")
             {"spawn": lambda: rec.spawn(), "connect": lambda: rec.connect_grpc(ov.get("url")) if ov.get("url")
@@ -161,10 +161,10 @@ def _publish(files, args, mapping, start, end, speed) -> int:
 
     from replay.reader import Scan
     from replay.run import Pacer, in_range, iter_inputs
-    from service.commands import _stop_on_signals
     from service.live import open_with_retry, zenoh_config
+    from service.signals import stop_on_signals
 
-    stop = _stop_on_signals() if threading.current_thread() is threading.main_thread() else threading.Event()
+    stop = stop_on_signals() if threading.current_thread() is threading.main_thread() else threading.Event()
     session = open_with_retry(zenoh_config("client", args.endpoint or ["tcp/127.0.0.1:7447"]), stop)
     if session is None:
         return 0

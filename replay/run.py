@@ -28,10 +28,10 @@ from model.spec import parse_model_toml
 from replay.reader import Scan, read_metadata
 from replay.sources import FieldMapping, Input, RecordedOutput, RejectInput, foreign_inputs, moorwatch_inputs
 from service.config import ServiceConfig, SiteConfig
-from service.live import build_pipelines
 from service.monitor import Monitor
 from service.pipeline import Events
 from service.sinks import NullSink
+from service.sites import build_pipelines
 
 NS = 1_000_000_000
 

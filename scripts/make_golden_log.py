@@ -23,10 +23,10 @@ import numpy as np
 from model.synthesis import add_spikes, nan_bursts, scenario_from_dict
 from service.commands import log_metadata
 from service.config import load_config
-from service.live import build_pipelines
 from service.monitor import Monitor
 from service.simulate import batch_payload, scenario_blocks
 from service.sinks import McapSink
+from service.sites import build_pipelines
 
 GOLDEN = Path(__file__).resolve().parents[1] / "tests" / "data" / "golden.mcap"
 SCENARIO = scenario_from_dict({"name": "golden", "segments": [

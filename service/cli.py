@@ -13,6 +13,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from model.errors import ModelError
 from model.turbulence import SPECTRUM_KINDS
+from service.config import rerun_override
 
 
 def _positive(text: str) -> float:
@@ -200,19 +201,6 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
-def _rerun_override(words: list[str] | None) -> dict | None:
-    if not words:
-        return None
-    mode, rest = words[0], words[1:]
-    if mode in ("spawn", "off") and not rest:
-        return {"mode": mode}
-    if mode == "connect" and len(rest) <= 1:
-        return {"mode": mode, "url": rest[0] if rest else None}
-    if mode == "save" and len(rest) == 1:
-        return {"mode": mode, "path": rest[0]}
-    raise ValueError(f"--rerun {' '.join(words)!r}: expected spawn, connect [URL], save FILE or off")
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -225,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         from service import commands
 
         if args.command == "serve":
-            return commands.serve(args.config, _rerun_override(args.rerun))
+            return commands.serve(args.config, rerun_override(args.rerun))
         if args.command == "router":
             return commands.router(args.listen or ["tcp/127.0.0.1:7447"])
         if args.command == "simulate":

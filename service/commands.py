@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import signal
 import socket
 import threading
 import time
@@ -12,20 +11,10 @@ import zenoh
 
 from service.config import ServiceConfig, SiteConfig, load_config
 from service.live import build_service, open_with_retry, zenoh_config
+from service.signals import stop_on_signals
 from service.sinks import McapSink, MemorySink
 
 NS = 1_000_000_000
-
-
-def _stop_on_signals() -> threading.Event:
-    stop = threading.Event()
-
-    def handler(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-    return stop
 
 
 def log_metadata(cfg: ServiceConfig) -> dict[str, dict[str, str]]:
@@ -62,13 +51,13 @@ def _sinks(cfg: ServiceConfig, structures: dict, extra: list | None = None) -> l
 
 def serve(config_path: str | None, rerun: dict | None = None) -> int:
     cfg = load_config(config_path, **({"rerun": rerun} if rerun else {}))
-    stop = _stop_on_signals()
+    stop = stop_on_signals()
     z = cfg.zenoh
     session = open_with_retry(zenoh_config(z.mode, z.endpoints, config_file=z.config_file), stop)
     if session is None:
         return 0
     try:
-        from service.live import site_settings
+        from service.sites import site_settings
 
         structures = {sc.id: site_settings(sc).structure for sc in cfg.sites}
         service = build_service(cfg, session, _sinks(cfg, structures))
@@ -84,7 +73,7 @@ def serve(config_path: str | None, rerun: dict | None = None) -> int:
 
 
 def router(listen: list[str]) -> int:
-    stop = _stop_on_signals()
+    stop = stop_on_signals()
     with zenoh.open(zenoh_config("router", listen=listen)):
         print(f"moorwatch router listening on {', '.join(listen)}; Ctrl-C to stop", flush=True)
         stop.wait()
@@ -95,7 +84,7 @@ def simulate(site: str, scenario: str, rate_hz: float, speed: float | None, endp
              seed: int) -> int:
     from service.simulate import publish_blocks, scenario_blocks, scenario_by_name
 
-    stop = _stop_on_signals()
+    stop = stop_on_signals()
     sc = scenario_by_name(scenario)
     blocks = scenario_blocks(sc, rate_hz, seed, time.time_ns())
     session = open_with_retry(zenoh_config("client", endpoints), stop)
@@ -123,9 +112,9 @@ def demo(out_dir: str = "demo-output", speed: float = 25.0, seed: int = 7, live:
     from rich.console import Console
     from rich.live import Live
 
-    from service.live import site_settings
     from service.rerun_sink import RerunSink
     from service.simulate import publish_blocks, scenario_blocks, scenario_by_name
+    from service.sites import site_settings
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

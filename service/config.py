@@ -109,3 +109,17 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> ServiceConf
     if len(set(ids)) != len(ids):
         raise ModelError(f"configuration: duplicate site ids in {ids}")
     return cfg
+
+
+def rerun_override(words: list[str] | None) -> dict | None:
+    """The ``--rerun`` words of ``serve`` and ``replay`` as a ``[rerun]`` table (None: no words)."""
+    if not words:
+        return None
+    mode, rest = words[0], words[1:]
+    if mode in ("spawn", "off") and not rest:
+        return {"mode": mode}
+    if mode == "connect" and len(rest) <= 1:
+        return {"mode": mode, "url": rest[0] if rest else None}
+    if mode == "save" and len(rest) == 1:
+        return {"mode": mode, "path": rest[0]}
+    raise ValueError(f"--rerun {' '.join(words)!r}: expected spawn, connect [URL], save FILE or off")

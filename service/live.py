@@ -20,11 +20,11 @@ import time
 
 import zenoh
 
-from service.config import DEFAULT_LIMITS_N, ServiceConfig, SiteConfig
-from service.modelfile import load_model
+from service.config import ServiceConfig
 from service.monitor import Monitor
-from service.pipeline import AlertThresholds, Events, SitePipeline, SiteSettings, table_key
+from service.pipeline import Events, SitePipeline
 from service.sinks import NullSink
+from service.sites import build_pipelines
 
 log = logging.getLogger("moorwatch.service")
 NS = 1_000_000_000
@@ -59,24 +59,6 @@ def open_with_retry(cfg: zenoh.Config, stop: threading.Event, first_wait_s: floa
             stop.wait(wait)
             wait = min(max_wait_s, wait * 2)
     return None
-
-
-def site_settings(sc: SiteConfig, structures: dict | None = None) -> SiteSettings:
-    """A site's pipeline settings. ``structures``: a cache of assembled models by model file,
-    so that sites of one model share one structure (and one response table)."""
-    from model.analysis import prepare
-
-    if structures is not None and sc.model in structures:
-        structure = structures[sc.model]
-    else:
-        structure = prepare(load_model(sc.model))
-        if structures is not None:
-            structures[sc.model] = structure
-    limits = dict(sc.limits) if sc.limits is not None else (
-        {k: v for k, v in DEFAULT_LIMITS_N.items() if k in structure.output_names} if sc.model is None else {})
-    return SiteSettings(sc.id, structure, limits, sc.rate_hz, sc.heading_deg, sc.window_s, sc.cadence_s,
-                        sc.exposure_s, thresholds=AlertThresholds(**sc.alerts.model_dump()), scales=sc.scales,
-                        response=sc.response)
 
 
 class ZenohOutput(NullSink):
@@ -244,22 +226,6 @@ class Service(Monitor):
         self.sub.undeclare()
         for qb in self.queryables:
             qb.undeclare()
-
-
-def build_pipelines(cfg: ServiceConfig, structures: dict | None = None) -> dict[str, SitePipeline]:
-    """Every configured site's pipeline; sites of one model share its structure and table.
-    ``structures``: assembled models by model entry to use instead of reading the files."""
-    structures = dict(structures or {})
-    tables: dict = {}
-    out = {}
-    for sc in cfg.sites:
-        st = site_settings(sc, structures)
-        key = table_key(st)
-        pipe = SitePipeline(st, tables.get(key))
-        if pipe.table is not None:
-            tables[key] = pipe.table
-        out[sc.id] = pipe
-    return out
 
 
 def build_service(cfg: ServiceConfig, session: zenoh.Session, sinks: list) -> Service:

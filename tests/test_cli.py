@@ -73,14 +73,14 @@ def test_bad_arguments_exit_with_usage(capsys):
 
 
 def test_rerun_option_of_serve():
-    from service.cli import _rerun_override
+    from service.config import rerun_override
 
-    assert _rerun_override(["save", "x.rrd"]) == {"mode": "save", "path": "x.rrd"}
-    assert _rerun_override(["connect"]) == {"mode": "connect", "url": None}
-    assert _rerun_override(["spawn"]) == {"mode": "spawn"}
-    assert _rerun_override(None) is None
+    assert rerun_override(["save", "x.rrd"]) == {"mode": "save", "path": "x.rrd"}
+    assert rerun_override(["connect"]) == {"mode": "connect", "url": None}
+    assert rerun_override(["spawn"]) == {"mode": "spawn"}
+    assert rerun_override(None) is None
     with pytest.raises(ValueError, match="expected spawn"):
-        _rerun_override(["save"])
+        rerun_override(["save"])
 
 
 def test_scenario_files(tmp_path):

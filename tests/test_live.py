@@ -13,10 +13,11 @@ from mcap.reader import make_reader
 
 from model.synthesis import Scenario, Segment
 from service.config import load_config
-from service.live import build_service, site_settings, zenoh_config
+from service.live import build_service, zenoh_config
 from service.pipeline import SitePipeline
 from service.simulate import publish_blocks, scenario_blocks
 from service.sinks import McapSink, MemorySink
+from service.sites import site_settings
 
 pytestmark = pytest.mark.timeout(120)
 

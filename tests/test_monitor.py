@@ -9,10 +9,10 @@ import numpy as np
 from model.synthesis import SensorPose, sonic_record, split
 from model.turbulence import WindState
 from service.config import load_config
-from service.live import build_pipelines
 from service.monitor import Monitor
 from service.simulate import batch_payload
 from service.sinks import MemorySink
+from service.sites import build_pipelines
 
 T0 = 1_800_000_000 * 10**9
 

@@ -6,9 +6,9 @@ import pytest
 
 from model.synthesis import STORM
 from service.config import load_config
-from service.live import site_settings
 from service.pipeline import SitePipeline
 from service.simulate import scenario_blocks
+from service.sites import site_settings
 
 pytestmark = pytest.mark.timeout(240)
 T0 = 1_800_000_000 * 10**9
@@ -73,9 +73,9 @@ def test_a_burst_computes_each_site_to_the_bit_as_it_would_alone(tmp_path):
 
     from model.synthesis import SensorPose, sonic_record, split
     from model.turbulence import WindState
-    from service.live import build_pipelines
     from service.modelfile import default_model_text
     from service.pipeline import compute_loads
+    from service.sites import build_pipelines
 
     heavier = tmp_path / "heavier.toml"  # another model: 10 % more lift
     text = default_model_text()

@@ -199,7 +199,7 @@ def test_a_foreign_log_replays_with_the_field_mapping(tmp_path):
     assert res.accepted == n
     assert res.rejected == {"invalid_sample": 3}
     # the same samples straight into the pure pipeline give the same estimates
-    from service.live import build_pipelines
+    from service.sites import build_pipelines
 
     pipe: SitePipeline = build_pipelines(cfg)["mast-1"]
     direct = []
@@ -340,8 +340,8 @@ def test_bad_replay_arguments_are_named(args, message, capsys):
 def test_a_log_replays_with_its_recorded_model_after_the_file_is_gone(tmp_path):
     """The log carries each site's model text: replaying months later, without the model file,
     gives the same outputs."""
-    from service.live import build_pipelines
     from service.monitor import Monitor
+    from service.sites import build_pipelines
 
     model = tmp_path / "stiff_bearing.toml"
     model.write_text(default_model_text().replace("viscous_n_m_s_rad = 1105.5499051134984",

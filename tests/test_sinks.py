@@ -13,12 +13,12 @@ from rerun.chunk import RrdReader
 from model.synthesis import Scenario, Segment
 from service.commands import recover
 from service.config import load_config
-from service.live import site_settings
 from service.pipeline import SitePipeline
 from service.protocol import SonicSample
 from service.rerun_sink import RerunSink
 from service.simulate import scenario_blocks
 from service.sinks import McapSink
+from service.sites import site_settings
 
 SC = Scenario("t", (Segment(200.0, 18.0, None, 0.1),))
 

@@ -13,9 +13,9 @@ from model.synthesis import scenario_from_dict
 from model.table import ResponseTable
 from model.turbulence import WindState
 from service.config import load_config
-from service.live import site_settings
 from service.pipeline import SitePipeline
 from service.simulate import scenario_blocks
+from service.sites import site_settings
 from tests.conftest import spec_of
 
 pytestmark = pytest.mark.timeout(300)
