@@ -37,7 +37,7 @@ def result(default_structure):
     return analyze(default_structure, WindState(20.0, 1.5))
 
 
-@pytest.mark.parametrize("i", _gaps(range(10), {0, 1, 6}))  # mode 1 omega 1.102, mode 2 zeta 0.300, mode 7 omega 1.244
+@pytest.mark.parametrize("i", range(10))
 def test_mode_frequency_and_damping_match_table_2(result, i):
     desc, omega, zeta = TABLE2[i]
     tol = 0.10 if i < 6 else 0.20
@@ -51,7 +51,7 @@ def test_mode_descriptions_follow_the_papers_order(result, i):
     assert result.modes.descriptions[i] == TABLE2[i][0]
 
 
-@pytest.mark.parametrize("name", _gaps(list(STATIC), {"nose_vertical", "line_2"}))  # 3481 N (-23 %), 2028 N (+17 %)
+@pytest.mark.parametrize("name", _gaps(list(STATIC), {"nose_vertical"}))  # 3660 N, 19 % under the paper's 4494
 def test_static_column_of_table_3(result, name):
     got = result.load(name).static
     want = STATIC[name]
