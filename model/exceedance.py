@@ -18,6 +18,7 @@ import scipy.special
 from numpy.typing import NDArray
 
 from model.errors import AnalysisInputError
+from model.moments import rice_rate_hz, vanmarcke_q
 
 Method = Literal["poisson", "vanmarcke"]
 EULER_GAMMA = 0.5772156649015329
@@ -59,15 +60,13 @@ class Process:
 
     @property
     def nu0_hz(self) -> float:
-        """Rice's mean-level up-crossing rate sqrt(m2/m0)/(2 pi), Hz."""
-        return math.sqrt(self.m2 / self.m0) / (2.0 * math.pi) if self.m0 > 0 else 0.0
+        """Rice's mean-level up-crossing rate (:func:`model.moments.rice_rate_hz`), Hz."""
+        return float(rice_rate_hz(self.m0, self.m2))
 
     @property
     def vanmarcke_q(self) -> float:
-        """Bandwidth q = sqrt(1 - m1^2/(m0 m2)) (Vanmarcke 1972), 0 narrow-band, 1 broad."""
-        if self.m0 <= 0 or self.m2 <= 0:
-            return 1.0
-        return math.sqrt(max(0.0, 1.0 - self.m1**2 / (self.m0 * self.m2)))
+        """Vanmarcke's bandwidth (:func:`model.moments.vanmarcke_q`), 0 narrow-band, 1 broad."""
+        return float(vanmarcke_q(self.m0, self.m1, self.m2))
 
 
 def _reduced_level(p: Process, level: float, upper: bool) -> float:
@@ -113,13 +112,13 @@ def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         dist = np.where(up, level - mean, mean - level)
         r = dist / np.sqrt(m0)  # +-inf (or nan) where there is no fluctuation: handled last
-        nu0 = np.sqrt(m2 / m0) * (1.0 / (2.0 * math.pi))
+        nu0 = rice_rate_hz(m0, m2)
         half_r2 = 0.5 * r * r
         e = np.exp(-half_r2)
         if method == "poisson":
             eta = nu0 * e  # Rice (1944)
         else:  # Vanmarcke (1975), single barrier, q_e = q^b, bounded by the mean-crossing rate
-            q = np.sqrt(np.clip(1.0 - m1 * m1 / (m0 * m2), 0.0, 1.0))
+            q = vanmarcke_q(m0, m1, m2)
             clump = -np.expm1(-math.sqrt(2.0 * math.pi) * q**BANDWIDTH_EXPONENT * r)
             # fmin: at r -> 0+ the ratio is 0/0 (nan) and the bound nu0 applies
             eta = np.fmin(nu0 * e * clump / -np.expm1(-half_r2), nu0)
@@ -165,11 +164,11 @@ def two_sided_exceedance_probabilities(mean, m0, m1, m2, upper_level, lower_leve
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         sigma = np.sqrt(m0)
         r_u, r_l = (hi - mean) / sigma, (mean - lo) / sigma
-        nu0 = np.sqrt(m2 / m0) * (1.0 / (2.0 * math.pi))  # Rice's mean-crossing rate, Hz
+        nu0 = rice_rate_hz(m0, m2)  # Rice's mean-crossing rate, Hz
         if method == "poisson":
             eta = nu0 * (np.exp(-0.5 * r_u * r_u) + np.exp(-0.5 * r_l * r_l))
         else:
-            q = np.sqrt(np.clip(1.0 - m1 * m1 / (m0 * m2), 0.0, 1.0))
+            q = vanmarcke_q(m0, m1, m2)
             qe = q**BANDWIDTH_EXPONENT
             one = (1.0 - q) ** 2  # how much the up- and down-crossings share one envelope
 
@@ -212,15 +211,21 @@ def slack_probability(p: Process, exposure_s: float, method: Method = "vanmarcke
     return exceedance_probability(p, 0.0, exposure_s, upper=False, method=method)
 
 
+def davenport_peak_factor(n) -> NDArray[np.float64]:
+    """Davenport's (1964) peak factor g(n) = sqrt(2 ln n) + 0.5772/sqrt(2 ln n) for n = nu0 T
+    mean-level up-crossings in the exposure, n > e; 1 otherwise (a short or slow record's largest
+    value is taken as mean + sigma). Element-wise; the one definition."""
+    n = np.asarray(n, float)
+    big = n > math.e
+    g = np.sqrt(2.0 * np.log(np.where(big, n, math.e)))
+    return np.where(big, g + EULER_GAMMA / g, 1.0)
+
+
 def expected_maximum(p: Process, exposure_s: float) -> float:
-    """Davenport's (1964) expected largest value over T: mean + g sigma with the peak factor
-    g = sqrt(2 ln(nu0 T)) + 0.5772/sqrt(2 ln(nu0 T)) (for nu0 T > e; else mean + sigma)."""
+    """Davenport's (1964) expected largest value over T: mean + g(nu0 T) sigma
+    (:func:`davenport_peak_factor`)."""
     _check("exposure_s", exposure_s)
-    n = p.nu0_hz * exposure_s
-    if n <= math.e:
-        return p.mean + p.sigma
-    s = math.sqrt(2.0 * math.log(n))
-    return p.mean + (s + EULER_GAMMA / s) * p.sigma  # Davenport, peak factor
+    return p.mean + float(davenport_peak_factor(p.nu0_hz * exposure_s)) * p.sigma
 
 
 def design_level(p: Process, probability: float, exposure_s: float, upper: bool = True,
@@ -251,6 +256,7 @@ def design_level(p: Process, probability: float, exposure_s: float, upper: bool 
 __all__ = [
     "Process",
     "crossing_rate_hz",
+    "davenport_peak_factor",
     "design_level",
     "exceedance_probability",
     "expected_maximum",

@@ -10,12 +10,33 @@ grid's first point, S(w_0) w_0^(k+1)/(k+1).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
+
+
+def rice_rate_hz(m0, m2) -> Array:
+    """Rice's (1944) mean rate of up-crossings of the mean level, nu0 = sqrt(m2/m0)/(2 pi), in Hz;
+    0 where m0 <= 0 (no fluctuation). m0 in y^2, m2 in y^2/s^2 (one-sided over rad/s); arrays
+    broadcast, element-wise. The one definition: the moments, the exceedance probabilities and
+    the pipeline's peak factors all call it."""
+    m0, m2 = np.asarray(m0, float), np.asarray(m2, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(m0 > 0, np.sqrt(m2 / m0) / (2.0 * math.pi), 0.0)
+
+
+def vanmarcke_q(m0, m1, m2) -> Array:
+    """Vanmarcke's (1972) bandwidth q = sqrt(1 - m1^2/(m0 m2)), 0 narrow-band, 1 broad; 1 where
+    m0 m2 <= 0 (no fluctuation or no rate: nothing to clump, counted broad, which leaves the
+    exceedance rates Poisson's). Arrays broadcast, element-wise; the one definition."""
+    m0, m1, m2 = np.asarray(m0, float), np.asarray(m1, float), np.asarray(m2, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(m0 * m2 > 0, m1 * m1 / (m0 * m2), 0.0)
+    return np.sqrt(np.clip(1.0 - r, 0.0, 1.0))
 
 
 @dataclass(frozen=True)
@@ -35,9 +56,8 @@ class SpectralMoments:
 
     @property
     def upcrossing_rate_hz(self) -> Array:
-        """Rice's mean rate of up-crossings of the mean level, nu0 = sqrt(m2/m0)/(2 pi), in Hz."""
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(self.m0 > 0, np.sqrt(self.m2 / self.m0) / (2 * np.pi), 0.0)
+        """Rice's mean rate of up-crossings of the mean level (:func:`rice_rate_hz`), in Hz."""
+        return rice_rate_hz(self.m0, self.m2)
 
     @property
     def bandwidth_epsilon(self) -> Array:
@@ -48,10 +68,8 @@ class SpectralMoments:
 
     @property
     def vanmarcke_q(self) -> Array:
-        """Vanmarcke's bandwidth q = sqrt(1 - m1^2/(m0 m2)), 0 narrow, 1 broad."""
-        with np.errstate(divide="ignore", invalid="ignore"):
-            r = np.where(self.m0 * self.m2 > 0, self.m1**2 / (self.m0 * self.m2), 1.0)
-        return np.sqrt(np.clip(1.0 - r, 0.0, 1.0))
+        """Vanmarcke's bandwidth (:func:`vanmarcke_q`), 0 narrow, 1 broad."""
+        return vanmarcke_q(self.m0, self.m1, self.m2)
 
 
 def quadrature_weights(omega_rad_s: Array) -> Array:

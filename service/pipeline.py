@@ -18,8 +18,8 @@ import scipy.special
 from model.alerts import AlertBank, AlertRule, Transition
 from model.analysis import analyze, load_columns
 from model.assembly import Structure
-from model.exceedance import EULER_GAMMA, exceedance_probabilities, two_sided_exceedance_probabilities
-from model.moments import SpectralMoments
+from model.exceedance import davenport_peak_factor, exceedance_probabilities, two_sided_exceedance_probabilities
+from model.moments import SpectralMoments, rice_rate_hz
 from model.table import ResponseTable
 from model.turbulence import PAPER_SCALES_M, WindState
 from model.wind import QualityConfig, SampleBatch, WindEstimate, WindEstimator
@@ -127,7 +127,8 @@ def point_and_peak(mean: np.ndarray, m0: np.ndarray, m2: np.ndarray, limit: np.n
     """Per component (arrays (o,)): the point-in-time probability of |load| beyond ``limit``,
     1 - Phi(r_up) + Phi(-r_down) (:func:`model.exceedance.point_probability` both ways), that of
     tension below zero, Phi(-mean/sigma), and Davenport's expected maximum over the exposure,
-    mean + g sigma (:func:`model.exceedance.expected_maximum`), all vectorised."""
+    mean + g sigma (:func:`model.exceedance.davenport_peak_factor` of Rice's
+    :func:`model.moments.rice_rate_hz` times the exposure), all vectorised."""
     with np.errstate(divide="ignore", invalid="ignore"):
         sigma = np.sqrt(m0)
         live = m0 > 0
@@ -136,10 +137,7 @@ def point_and_peak(mean: np.ndarray, m0: np.ndarray, m2: np.ndarray, limit: np.n
         zero = np.where(live, mean / sigma, np.where(mean > 0, np.inf, -np.inf))
         over = scipy.special.ndtr(-up) + scipy.special.ndtr(-dn)
         slack = scipy.special.ndtr(-zero)
-        n = np.where(live, np.sqrt(m2 / m0) / (2.0 * math.pi), 0.0) * exposure_s
-        big = n > math.e
-        g = np.sqrt(2.0 * np.log(np.where(big, n, math.e)))
-        peak = np.where(big, g + EULER_GAMMA / g, 1.0)  # Davenport's peak factor (else mean + sigma)
+        peak = davenport_peak_factor(rice_rate_hz(m0, m2) * exposure_s)
     return over, slack, mean + peak * sigma
 
 
