@@ -55,6 +55,34 @@ def main() -> None:
           f"{'max RMS diff':>13} {'modes':>6}")
     for method, med, p90, worst, nm in rows:
         print(f"{method:<10} {med * 1e3:10.2f} {p90 * 1e3:8.2f} {base / med:19.1f} {worst * 100:12.4f}% {nm:6d}")
+    service_grid(structure, speeds)
+
+
+def service_grid(structure, speeds: list[float]) -> None:
+    """The live pipeline's costs on its own grid (SiteSettings' grid_points and peak_points):
+    an exact analysis, a response-table node, and a table query between computed nodes."""
+    from model.table import ResponseTable
+    from service.pipeline import SiteSettings
+
+    gp, pp = SiteSettings.grid_points, SiteSettings.peak_points
+
+    def median_ms(fn, items) -> float:
+        times = []
+        for x in items:
+            t0 = time.perf_counter()
+            fn(x)
+            times.append(time.perf_counter() - t0)
+        return 1e3 * statistics.median(times)
+
+    exact = median_ms(lambda u: analyze(structure, WindState(u, 0.075 * u), describe_modes=0, grid_points=gp,
+                                        peak_points=pp), speeds[:20])
+    table = ResponseTable(structure, grid_points=gp, peak_points=pp)
+    node = median_ms(table._node, range(400, 460, 3))
+    for u in speeds:
+        table.evaluate(WindState(u, 0.075 * u))  # its nodes computed, so that the queries below only query
+    query = median_ms(lambda u: table.evaluate(WindState(u * 1.0003, 0.075 * u)), speeds * 5)
+    print(f"service grid ({gp} + {pp} per mode): exact analysis {exact:.2f} ms, table node {node:.2f} ms, "
+          f"table query {query:.3f} ms (medians)")
 
 
 if __name__ == "__main__":

@@ -48,7 +48,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from model.analysis import AnalysisResult, analyze, prepare
 from model.assembly import Structure
 from model.errors import ModelError
-from model.modes import description_shares
+from model.modes import describe_shares, description_shares
 from model.spec import ModelSpec, parse_model_dict
 from model.turbulence import WindState
 
@@ -315,8 +315,9 @@ def description_residuals(cats: dict[str, float], want: str, margin: float = BAN
 
 @dataclass(frozen=True)
 class Evaluation:
-    """A model's values of every target: ``omega_rad_s``, ``damping_ratio``, ``descriptions``
-    (per mode target), ``static`` and ``rms`` (per target, output units), and the analyses."""
+    """A model's values of every target: ``omega_rad_s``, ``damping_ratio``, ``descriptions`` (the
+    model's, per mode target) and their energy ``shares`` (empty where the target gives no
+    description), ``static`` and ``rms`` (per target, output units), and the analyses."""
 
     omega_rad_s: Array
     damping_ratio: Array
@@ -346,7 +347,7 @@ class Problem:
         if len(set(names)) != len(names):
             raise CalibrationError(f"parameters: duplicate names in {names}")
         spec = self.spec(self.initial_values())
-        outputs = set(spec.outputs and (o.name for o in spec.outputs))
+        outputs = {o.name for o in spec.outputs}
         for kind, items in (("static", self.targets.static), ("rms", self.targets.rms)):
             for t in items:
                 if t.output not in outputs:
@@ -358,6 +359,7 @@ class Problem:
             if t.number > n_modes:
                 raise CalibrationError(f"targets: mode number {t.number}: the model has {n_modes} modes")
         self._winds = self._distinct_winds()
+        self._n_residuals = len(self.residual_labels())
 
     def _distinct_winds(self) -> list[WindState]:
         winds = [self.targets.wind.state()]
@@ -390,18 +392,18 @@ class Problem:
         self.evaluations += 1
         structure: Structure = prepare(self.spec(values))
         t = self.targets
-        n_desc = max((m.number for m in t.modes if m.description), default=0)
         results = [analyze(structure, w, t.method, describe_modes=0) for w in self._winds]
         first = results[0]
         idx = [m.number - 1 for m in t.modes]
         shares = tuple(description_shares(structure, first.modes.shapes[:, i]) if m.description else {}
                        for m, i in zip(t.modes, idx, strict=True))
-        del n_desc
         static = np.array([first.load(s.output).static for s in t.static])
         rms = np.array([results[self._winds.index((r.wind or t.wind).state())].load(r.output).rms for r in t.rms])
         om = first.modes.omega_rad_s[idx] if idx else np.zeros(0)
         ze = first.modes.damping_ratio[idx] if idx else np.zeros(0)
-        return Evaluation(om, ze, tuple(m.description or "" for m in t.modes), shares, static, rms, tuple(results))
+        described = tuple(describe_shares(sh, bool(first.modes.rigid[i])) if sh else ""
+                          for sh, i in zip(shares, idx, strict=True))
+        return Evaluation(om, ze, described, shares, static, rms, tuple(results))
 
     def target_residuals(self, ev: Evaluation, hinge: float | None = None) -> Array:
         """The targets' normalised residuals, in the order of :meth:`residual_labels`; with
@@ -451,7 +453,7 @@ class Problem:
         """All residuals at solver coordinates ``x`` (``plain``: without the hinge); a model
         that cannot be analysed scores 1e3 on every residual (the solver steps back from it)."""
         values = self.decode(x)
-        n = len(self.residual_labels())
+        n = self._n_residuals
         try:
             ev = self.evaluate(values)
             r = np.concatenate([self.target_residuals(ev, None if plain else self.hinge),
@@ -514,10 +516,10 @@ def fit(problem: Problem, start: dict[str, float] | None = None, *, global_searc
         return r
 
     if global_search:
-        idx = [names.index(n) for n in subset] if subset else list(range(len(names)))
         unknown = sorted(set(subset or []) - set(names))
         if unknown:
             raise CalibrationError(f"subset: unknown parameters {unknown}; expected some of {names}")
+        idx = [names.index(n) for n in subset] if subset else list(range(len(names)))
 
         def cb(intermediate_result: scipy.optimize.OptimizeResult) -> None:
             if progress is not None:
@@ -545,9 +547,10 @@ class Identifiability:
     (log-scaled: ln(10) sd) or absolute (linear) spread in the parameter's terms, ``prior_sd``
     the prior's in the same terms (nan without a prior), ``data_share`` the share of each
     parameter's information that comes from the targets rather than its prior (0: the prior
-    alone decides it; 1: the targets do), and ``sensitivity`` (targets, parameters): d residual /
-    d (ln p) for log-scaled or d residual / d p for linear parameters, in tolerances, so that 1
-    means a 1 % (log) change moves that target by 0.01 of its tolerance x 100."""
+    alone decides it; 1: the targets do), ``identified`` whether the targets pin it (a data share
+    of at least a half and a spread below a quarter of its bounded range, in solver coordinates),
+    and ``sensitivity`` (targets, parameters): how many tolerances a target moves for a 1 %
+    change of a log-scaled parameter, or for 1 % of a linear parameter's bounded range."""
 
     labels: tuple[str, ...]
     names: tuple[str, ...]

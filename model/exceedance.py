@@ -94,16 +94,22 @@ def point_probability(p: Process, level: float, upper: bool = True) -> float:
     return _phi(-r)
 
 
-def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
-                             method: Method = "vanmarcke") -> NDArray[np.float64]:
-    """Vectorised :func:`exceedance_probability` over arrays (broadcast together) of means,
-    moments, levels, exposures (s) and ``upper`` flags: one call for every output of a model,
-    or of many sites. Element-wise only: an element's value does not depend on the others."""
+def _exposure_and_method(exposure_s, method: str) -> np.ndarray:
+    """The exposures as an array (s), checked finite and >= 0, and the method checked."""
     ex = np.asarray(exposure_s, float)
     if not (np.all(np.isfinite(ex)) and np.all(ex >= 0)):
         raise AnalysisInputError(f"exposure_s = {exposure_s!r}: expected finite numbers >= 0")
     if method not in ("poisson", "vanmarcke"):
         raise AnalysisInputError(f"method {method!r}: expected 'poisson' or 'vanmarcke'")
+    return ex
+
+
+def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
+                             method: Method = "vanmarcke") -> NDArray[np.float64]:
+    """Vectorised :func:`exceedance_probability` over arrays (broadcast together) of means,
+    moments, levels, exposures (s) and ``upper`` flags: one call for every output of a model,
+    or of many sites. Element-wise only: an element's value does not depend on the others."""
+    ex = _exposure_and_method(exposure_s, method)
     arrays = [np.asarray(a, float) for a in (mean, m0, m1, m2, level)]
     up = np.asarray(upper, bool)
     shape = np.broadcast_shapes(*(x.shape for x in arrays), up.shape)
@@ -124,7 +130,7 @@ def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
             eta = np.fmin(nu0 * e * clump / -np.expm1(-half_r2), nu0)
         # a level on the near side of the mean: the mean-crossing rate (see exceedance_probability)
         eta = np.where(r > 0, eta, nu0)
-        p = 1.0 - scipy.special.ndtr(r) * np.exp(-eta * exposure_s)
+        p = 1.0 - scipy.special.ndtr(r) * np.exp(-eta * ex)
     if not np.all(m0 > 0):  # no fluctuation: the level is crossed only if already beyond it
         p = np.where(m0 > 0, p, np.where(dist > 0, 0.0, 1.0))
     return np.clip(p, 0.0, 1.0)
@@ -154,11 +160,7 @@ def two_sided_exceedance_probabilities(mean, m0, m1, m2, upper_level, lower_leve
     two one-sided probabilities added) counts each clump of a narrow-band process twice: for
     line_2 at +-3.5 sigma over 600 s it gave 0.86 against 0.65 by Monte Carlo
     (tests/test_exceedance_monte_carlo.py)."""
-    ex = np.asarray(exposure_s, float)
-    if not (np.all(np.isfinite(ex)) and np.all(ex >= 0)):
-        raise AnalysisInputError(f"exposure_s = {exposure_s!r}: expected finite numbers >= 0")
-    if method not in ("poisson", "vanmarcke"):
-        raise AnalysisInputError(f"method {method!r}: expected 'poisson' or 'vanmarcke'")
+    ex = _exposure_and_method(exposure_s, method)
     mean, m0, m1, m2, hi, lo = np.broadcast_arrays(*(np.asarray(a, float) for a in
                                                      (mean, m0, m1, m2, upper_level, lower_level)))
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):

@@ -243,7 +243,13 @@ def describe_mode(structure: Structure, phi: Array, rigid: bool = False) -> str:
     energy is the rigid rotation about the bearing; else the largest share: hull 'Axial', 'Pitch'
     (heave and pitch), 'Lateral' or 'Yaw' (sway and yaw, by the larger), 'Roll'; or a mooring
     structure share such as 'Boom bend'; a second share of at least 30 % is joined with '&'."""
-    cats = description_shares(structure, phi)
+    return describe_shares(description_shares(structure, phi), rigid)
+
+
+def describe_shares(cats: dict[str, float], rigid: bool = False) -> str:
+    """The description :func:`describe_mode` gives a mode whose :func:`description_shares` are
+    ``cats`` (see there)."""
+    cats = dict(cats)
     if rigid or cats.pop("weathervane") > 0.5:
         return "Weathervane"
     ranked = sorted(cats.items(), key=lambda kv: -kv[1])

@@ -45,7 +45,7 @@ def _read(path: str, what: str) -> str:
         raise CalibrationError(f"{what} {path!r}: cannot be read ({exc})") from exc
 
 
-def load_problem(model_path: str, parameters_path: str, targets_path: str) -> tuple[Problem, dict]:
+def load_problem(model_path: str, parameters_path: str, targets_path: str) -> Problem:
     """The calibration problem of three files (raises :class:`CalibrationError` or
     :class:`ModelError` naming the file, item and value)."""
     text = _read(model_path, "model file")
@@ -55,8 +55,7 @@ def load_problem(model_path: str, parameters_path: str, targets_path: str) -> tu
         raise ModelError(f"{model_path}: not valid TOML: {exc}") from exc
     params = parse_parameters(_read(parameters_path, "parameters file"), parameters_path)
     targets = parse_targets(_read(targets_path, "targets file"), targets_path)
-    build = path_builder(base, params)
-    return Problem(build, params, targets, model_path), base
+    return Problem(path_builder(base, params), params, targets, model_path)
 
 
 def fit_rows(problem: Problem, result: FitResult) -> list[dict[str, Any]]:
@@ -64,8 +63,7 @@ def fit_rows(problem: Problem, result: FitResult) -> list[dict[str, Any]]:
     ev = problem.evaluate(result.values)
     t = problem.targets
     rows: list[dict[str, Any]] = []
-    for m, om, ze, desc in zip(t.modes, ev.omega_rad_s, ev.damping_ratio,
-                               _descriptions(problem, result), strict=True):
+    for m, om, ze, desc in zip(t.modes, ev.omega_rad_s, ev.damping_ratio, ev.descriptions, strict=True):
         rows.append({"kind": "mode", "what": f"mode {m.number} omega, rad/s", "target": m.omega_rad_s,
                      "fitted": float(om), "tolerance": f"{100 * m.omega_tolerance:.0f} %",
                      "within": bool(abs(math.log(om / m.omega_rad_s)) <= math.log1p(m.omega_tolerance))})
@@ -86,21 +84,19 @@ def fit_rows(problem: Problem, result: FitResult) -> list[dict[str, Any]]:
     return rows
 
 
-def _descriptions(problem: Problem, result: FitResult) -> list[str]:
-    from model.analysis import analyze, prepare
-
-    structure = prepare(problem.spec(result.values))
-    n = max((m.number for m in problem.targets.modes), default=0)
-    res = analyze(structure, problem.targets.wind.state(), problem.targets.method, describe_modes=n)
-    return [res.modes.descriptions[m.number - 1] for m in problem.targets.modes]
+def _spread(p, ident: Identifiability, i: int) -> str:
+    """A parameter's one-sigma spread as text: a factor for a log-scaled one ('unbounded' past
+    e^5, where the targets and prior say nothing), a +- for a linear one."""
+    if p.scale == "log":
+        return "unbounded" if ident.relative_sd[i] > 5.0 else f"x/ {math.exp(ident.relative_sd[i]):.3g}"
+    return f"+- {ident.relative_sd[i]:.3g}"
 
 
 def parameter_rows(problem: Problem, result: FitResult, ident: Identifiability) -> list[dict[str, Any]]:
     rows = []
     for i, p in enumerate(problem.parameters):
         v = result.values[p.name]
-        spread = (f"x/ {math.exp(ident.relative_sd[i]):.3g}" if p.scale == "log"
-                  else f"+- {ident.relative_sd[i]:.3g}")
+        spread = _spread(p, ident, i)
         at_bound = math.isclose(v, p.lower, rel_tol=1e-6) or math.isclose(v, p.upper, rel_tol=1e-6)
         rows.append({"name": p.name, "fitted": v, "unit": p.unit, "sd": spread, "initial": p.initial,
                      "prior": p.prior_centre, "data_share": float(ident.data_share[i]), "at_bound": at_bound,
@@ -119,9 +115,7 @@ def identifiability_table(problem: Problem, ident: Identifiability, values: dict
         col = np.abs(ident.sensitivity[:, i])
         order = [j for j in np.argsort(-col)[:top] if col[j] > 1e-3]
         names = ", ".join(f"{ident.labels[j]} {ident.sensitivity[j, i]:+.2g}" for j in order) or "nothing"
-        big = ident.relative_sd[i] > 5.0 if p.scale == "log" else not ident.identified[i]
-        spread = ((f"x/ {math.exp(ident.relative_sd[i]):.3g}" if not big else "unbounded") if p.scale == "log"
-                  else f"+- {ident.relative_sd[i]:.3g}")
+        spread = _spread(p, ident, i)
         share = f"{100 * ident.data_share[i]:.0f} %" + ("" if ident.identified[i] else ", free")
         fitted = f"{values[p.name]:.4g}" if values else ""
         lines.append(f"| {p.name} | {fitted} | {spread} | {share} | {names} |")
@@ -142,7 +136,7 @@ def run(args) -> int:
     from rich.table import Table
 
     console = Console(stderr=False)
-    problem, _ = load_problem(args.model, args.parameters, args.targets)
+    problem = load_problem(args.model, args.parameters, args.targets)
     out = Path(args.out)
     if out.exists() and not args.force:
         raise CalibrationError(f"--out {args.out!r}: the file exists; expected a new path (or --force)")

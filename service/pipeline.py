@@ -176,11 +176,10 @@ class SitePipeline:
                     rules.append(AlertRule(s.site, n, "slack", sev, thr, th.for_s, th.clear_s, th.hysteresis))
                     self._rule_index.append(len(names) + i)
         self.tension = np.array([tension[n] for n in names])
-        # per update constants: the barriers of exceedance_probabilities and the flags as lists
+        # per update constants: the limits and the flags as lists
         has = np.isfinite(self.limit_vec)
         self._has_limit = has
         self._limit0 = np.where(has, self.limit_vec, 0.0)
-        n = len(names)
         self._has_list, self._tension_list = has.tolist(), self.tension.tolist()
         self._limit_list = self.limit_vec.tolist()
         self.bank = AlertBank(rules)

@@ -99,8 +99,7 @@ class RerunSink:
         for ld in ev.loads:
             for c in ld.components:
                 self._scalar(f"/{site}/rms/{c.component}", ld.time_ns, c.rms)
-                if c.linear_valid is not None:
-                    self._scalar(f"/{site}/linear_valid/{c.component}", ld.time_ns, float(c.linear_valid))
+                self._scalar(f"/{site}/linear_valid/{c.component}", ld.time_ns, float(c.linear_valid))
                 if c.p_overload is not None:
                     self._scalar(f"/{site}/probability/overload/{c.component}", ld.time_ns, c.p_overload)
                 if c.p_slack is not None:

@@ -213,7 +213,7 @@ def test_the_shipped_example_files_calibrate_the_default_model(base, tmp_path):
     docs = Path(__file__).resolve().parents[1] / "docs" / "calibration"
     model = tmp_path / "model.toml"
     model.write_text(default_model_text())
-    problem, _ = load_problem(str(model), str(docs / "parameters.toml"), str(docs / "targets.toml"))
+    problem = load_problem(str(model), str(docs / "parameters.toml"), str(docs / "targets.toml"))
     x0 = problem.encode(problem.initial_values())
     result = fit(problem, max_evaluations=20)
     assert result.cost <= problem.cost(x0)
