@@ -20,9 +20,9 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model.analysis import METHODS, analyze, prepare
-from model.turbulence import WindState
-from service.modelfile import load_model
+from moorwatch.model.analysis import METHODS, analyze, prepare
+from moorwatch.model.turbulence import WindState
+from moorwatch.service.pipeline.modelfile import load_model
 
 
 def main() -> None:
@@ -61,8 +61,8 @@ def main() -> None:
 def service_grid(structure, speeds: list[float]) -> None:
     """The live pipeline's costs on its own grid (SiteSettings' grid_points and peak_points):
     an exact analysis, a response-table node, and a table query between computed nodes."""
-    from model.table import ResponseTable
-    from service.pipeline import SiteSettings
+    from moorwatch.model.table import ResponseTable
+    from moorwatch.service.pipeline.site import SiteSettings
 
     gp, pp = SiteSettings.grid_points, SiteSettings.peak_points
 

@@ -36,11 +36,11 @@ SITE = "bench"
 def generate(path: Path, hours: float) -> dict:
     import numpy as np
 
-    from model.synthesis import SensorPose, scenario_from_dict, scenario_record, split
-    from service.commands import log_metadata
-    from service.config import load_config
-    from service.protocol import SonicSample
-    from service.sinks import McapSink
+    from moorwatch.model.synthesis import SensorPose, scenario_from_dict, scenario_record, split
+    from moorwatch.service.cli.commands import log_metadata
+    from moorwatch.service.pipeline.config import load_config
+    from moorwatch.service.pipeline.protocol import SonicSample
+    from moorwatch.service.pipeline.sinks import McapSink
 
     q = hours * 3600 / 4
     sc = scenario_from_dict({"name": "day", "segments": [
@@ -72,8 +72,8 @@ def phase(name: str, log: str, out: str | None) -> dict:
                 n += len(json.loads(m.data)["samples"])
         res = {"samples": n}
     else:
-        from replay.run import replay
-        from service.sinks import McapSink
+        from moorwatch.replay.run import replay
+        from moorwatch.service.pipeline.sinks import McapSink
 
         sinks = [McapSink(out)] if out else []
         r = replay([log], sinks)
@@ -102,12 +102,12 @@ def check(log: Path, minutes: float) -> dict:
     """The shortcut against the exact rerun over the first ``minutes`` after the window fills."""
     import dataclasses
 
-    from replay.reader import Scan
-    from replay.run import recorded_config
-    from replay.sources import WindInput, moorwatch_inputs
-    from service.monitor import to_batch
-    from service.pipeline import SitePipeline
-    from service.sites import site_settings
+    from moorwatch.replay.reader import Scan
+    from moorwatch.replay.run import recorded_config
+    from moorwatch.replay.sources import WindInput, moorwatch_inputs
+    from moorwatch.service.pipeline.monitor import to_batch
+    from moorwatch.service.pipeline.site import SitePipeline
+    from moorwatch.service.pipeline.sites import site_settings
 
     cfg, _ = recorded_config(log)
     st = site_settings(cfg.sites[0])

@@ -33,10 +33,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np
 import zenoh
 
-from model.synthesis import SensorPose, sonic_record, split
-from model.turbulence import WindState
-from service.live import zenoh_config
-from service.simulate import batch_payload
+from moorwatch.model.synthesis import SensorPose, sonic_record, split
+from moorwatch.model.turbulence import WindState
+from moorwatch.service.live import zenoh_config
+from moorwatch.service.pipeline.protocol import batch_payload
 
 ROOT = Path(__file__).resolve().parents[1]
 RATE = 20.0
@@ -66,7 +66,7 @@ def start_service(tmp: Path, sites: list[str], endpoint: str) -> subprocess.Pope
            "mcap": {"path": str(tmp / "bench.mcap")}}
     path = tmp / "bench.toml"
     path.write_text(tomli_w.dumps(cfg))
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--config", str(path)],
+    proc = subprocess.Popen([sys.executable, "-m", "moorwatch.service.cli", "serve", "--config", str(path)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
     line = proc.stdout.readline()

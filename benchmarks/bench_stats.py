@@ -23,11 +23,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
 
-from model import synthesis as syn
-from model.alerts import AlertBank, AlertRule
-from model.exceedance import exceedance_probabilities
-from model.turbulence import WindState
-from model.wind import NS, WindEstimator
+from moorwatch.model import synthesis as syn
+from moorwatch.model.alerts import AlertBank, AlertRule
+from moorwatch.model.exceedance import exceedance_probabilities
+from moorwatch.model.turbulence import WindState
+from moorwatch.model.wind import NS, WindEstimator
 
 RATE = 20.0
 

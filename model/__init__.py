@@ -5,10 +5,10 @@ plots. Frame: the paper's, origin at the aerostat nose, X aft, Y port, Z down (r
 All quantities are SI; angular frequencies are rad/s; spectra are one-sided per rad/s.
 """
 
-from model.analysis import AnalysisResult, LoadResult, analyze, prepare
-from model.errors import AnalysisInputError, ModelError, UnconstrainedError
-from model.spec import ModelSpec, parse_model_dict, parse_model_toml
-from model.turbulence import WindState
+from moorwatch.model.analysis import AnalysisResult, LoadResult, analyze, prepare
+from moorwatch.model.errors import AnalysisInputError, ModelError, UnconstrainedError
+from moorwatch.model.spec import ModelSpec, parse_model_dict, parse_model_toml
+from moorwatch.model.turbulence import WindState
 
 __all__ = [
     "AnalysisInputError",

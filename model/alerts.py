@@ -22,7 +22,7 @@ from typing import Literal
 
 import numpy as np
 
-from model.errors import AnalysisInputError
+from moorwatch.model.errors import AnalysisInputError
 
 StateName = Literal["normal", "pending", "firing", "recovering", "no_data"]
 Kind = Literal["overload", "slack"]

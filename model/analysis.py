@@ -21,13 +21,13 @@ import scipy.linalg
 import scipy.optimize
 from numpy.typing import NDArray
 
-from model import response as rsp
-from model.assembly import Structure, assemble
-from model.errors import AnalysisInputError, ModelError
-from model.modes import Modes, check_constrained, modes_of, solve_modes, with_added_damper
-from model.moments import SpectralMoments, quadrature_weights, spectral_moments
-from model.spec import ModelSpec
-from model.turbulence import WindState, force_spectra, gust_force_gains
+from moorwatch.model import response as rsp
+from moorwatch.model.assembly import Structure, assemble
+from moorwatch.model.errors import AnalysisInputError, ModelError
+from moorwatch.model.modes import Modes, check_constrained, modes_of, solve_modes, with_added_damper
+from moorwatch.model.moments import SpectralMoments, quadrature_weights, spectral_moments
+from moorwatch.model.spec import ModelSpec
+from moorwatch.model.turbulence import WindState, force_spectra, gust_force_gains
 
 Array = NDArray[np.float64]
 Method = Literal["complex", "coupled", "uncoupled", "direct"]
@@ -294,8 +294,8 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
     ``omega_max_rad_s``; 'all' keeps every mode. The frequency grid spans [omega_min, omega_max]
     rad/s with ``grid_points`` log-spaced points plus ``peak_points`` around each mode.
     ``k_design``: the design factor (3 in the paper). ``spectrum``: a kind of
-    :data:`model.turbulence.SPECTRUM_KINDS`, default the model's ``aero.spectrum``. ``coulomb``: linearise the bearing's
-    Coulomb friction (else it is ignored). ``residual_correction``: add the static
+    :data:`moorwatch.model.turbulence.SPECTRUM_KINDS`, default the model's ``aero.spectrum``.
+    ``coulomb``: linearise the bearing's Coulomb friction (else it is ignored). ``residual_correction``: add the static
     contribution of modes left out (not for 'uncoupled', which follows the paper).
     ``input_moments``: also return each gust input's share of the moments and its derivative
     with respect to a bearing damper (:class:`InputMoments`; not for 'uncoupled').

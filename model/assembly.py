@@ -1,4 +1,4 @@
-"""Assembly: from a :class:`~model.spec.ModelSpec` to constrained matrices in free coordinates.
+"""Assembly: from a :class:`~moorwatch.model.spec.ModelSpec` to constrained matrices in free coordinates.
 
 The full DOF vector has 6 entries per node (ux, uy, uz, rx, ry, rz; paper frame, m and rad).
 The free coordinates q are the DOFs left after rigid-body slaving, supports and the bearing, and
@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from model import elements as el
-from model.errors import ModelError
-from model.spec import DOF_NAMES, ModelSpec
+from moorwatch.model import elements as el
+from moorwatch.model.errors import ModelError
+from moorwatch.model.spec import DOF_NAMES, ModelSpec
 
 Array = NDArray[np.float64]
 

@@ -21,7 +21,7 @@ their priors.
 Residuals (dimensionless):
 - mode frequency: ln(omega / omega_target) / ln(1 + tol) (tol relative, default 0.10);
 - mode damping ratio: (zeta - zeta_target) / tol (tol absolute);
-- mode description: hinge residuals that are zero when :func:`model.modes.describe_mode`
+- mode description: hinge residuals that are zero when :func:`moorwatch.model.modes.describe_mode`
   gives the target's words with a margin (:func:`description_residuals`);
 - static load: (static - value) / tol (tol in the output's unit);
 - RMS load: ln(rms / value) / ln(1 + tol) (tol relative, default 0.10);
@@ -45,12 +45,12 @@ import scipy.optimize
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from model.analysis import AnalysisResult, analyze, prepare
-from model.assembly import Structure
-from model.errors import ModelError
-from model.modes import describe_shares, description_shares
-from model.spec import ModelSpec, parse_model_dict
-from model.turbulence import WindState
+from moorwatch.model.analysis import AnalysisResult, analyze, prepare
+from moorwatch.model.assembly import Structure
+from moorwatch.model.errors import ModelError
+from moorwatch.model.modes import describe_shares, description_shares
+from moorwatch.model.spec import ModelSpec, parse_model_dict
+from moorwatch.model.turbulence import WindState
 
 Array = NDArray[np.float64]
 
@@ -66,7 +66,7 @@ class _Strict(BaseModel):
 
 class WindSpec(_Strict):
     """A wind state: mean speed (m/s) and sigma_u (m/s); sigma_v, sigma_w and the scales take the
-    paper's values (:class:`model.turbulence.WindState`) unless given."""
+    paper's values (:class:`moorwatch.model.turbulence.WindState`) unless given."""
 
     mean_speed_m_s: float = Field(gt=0.0, allow_inf_nan=False)
     sigma_u_m_s: float = Field(ge=0.0, allow_inf_nan=False)
@@ -295,8 +295,8 @@ BAND_MARGIN_SHARE = 0.015  # description residuals: margin on every energy share
 
 
 def description_residuals(cats: dict[str, float], want: str, margin: float = BAND_MARGIN_SHARE) -> list[float]:
-    """Three hinge residuals, zero when :func:`model.modes.describe_mode` gives ``want`` with
-    ``margin`` on every share it compares (``cats`` from :func:`model.modes.description_shares`):
+    """Three hinge residuals, zero when :func:`moorwatch.model.modes.describe_mode` gives ``want`` with
+    ``margin`` on every share it compares (``cats`` from :func:`moorwatch.model.modes.description_shares`):
     the first word's category is the largest; a second word's is the next and at least 0.30
     (without one, every other is below 0.30). Units: shares over 0.01."""
     words = want.lower().split(" & ")

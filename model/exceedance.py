@@ -1,7 +1,7 @@
 """Probabilities of exceedance of a stationary Gaussian load process over an exposure time.
 
 A load y(t) = mean + x(t), x zero-mean Gaussian with one-sided spectral moments m0, m1, m2
-(w in rad/s, see :mod:`model.moments`); sigma = sqrt(m0). Levels are in the load's units;
+(w in rad/s, see :mod:`moorwatch.model.moments`); sigma = sqrt(m0). Levels are in the load's units;
 times in s; rates in Hz (1/s). An upper limit is exceeded when y up-crosses it; a line goes
 slack when its tension down-crosses zero (a lower limit). All probabilities lie in [0, 1].
 """
@@ -17,8 +17,8 @@ import scipy.optimize
 import scipy.special
 from numpy.typing import NDArray
 
-from model.errors import AnalysisInputError
-from model.moments import rice_rate_hz, vanmarcke_q
+from moorwatch.model.errors import AnalysisInputError
+from moorwatch.model.moments import rice_rate_hz, vanmarcke_q
 
 Method = Literal["poisson", "vanmarcke"]
 EULER_GAMMA = 0.5772156649015329
@@ -60,12 +60,12 @@ class Process:
 
     @property
     def nu0_hz(self) -> float:
-        """Rice's mean-level up-crossing rate (:func:`model.moments.rice_rate_hz`), Hz."""
+        """Rice's mean-level up-crossing rate (:func:`moorwatch.model.moments.rice_rate_hz`), Hz."""
         return float(rice_rate_hz(self.m0, self.m2))
 
     @property
     def vanmarcke_q(self) -> float:
-        """Vanmarcke's bandwidth (:func:`model.moments.vanmarcke_q`), 0 narrow-band, 1 broad."""
+        """Vanmarcke's bandwidth (:func:`moorwatch.model.moments.vanmarcke_q`), 0 narrow-band, 1 broad."""
         return float(vanmarcke_q(self.m0, self.m1, self.m2))
 
 

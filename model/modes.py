@@ -14,9 +14,9 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from model.assembly import Structure
-from model.elements import rigid_link
-from model.errors import ModelError, UnconstrainedError
+from moorwatch.model.assembly import Structure
+from moorwatch.model.elements import rigid_link
+from moorwatch.model.errors import ModelError, UnconstrainedError
 
 Array = NDArray[np.float64]
 

@@ -6,7 +6,7 @@ unit in its name (``ea_n``, ``xyz_m``, ``mass_kg``). Frame: the paper's, origin 
 nose, X aft, Y port, Z down. Degrees of freedom of a node are named ``x``, ``y``, ``z``
 (translations, m) and ``rx``, ``ry``, ``rz`` (rotations about the global axes, rad).
 
-A broken description raises :class:`model.errors.ModelError` whose message names the item, the
+A broken description raises :class:`moorwatch.model.errors.ModelError` whose message names the item, the
 value and what was expected.
 """
 
@@ -18,7 +18,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from model.errors import ModelError
+from moorwatch.model.errors import ModelError
 
 DOF_NAMES: tuple[str, ...] = ("x", "y", "z", "rx", "ry", "rz")
 Dof = Literal["x", "y", "z", "rx", "ry", "rz"]

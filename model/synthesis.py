@@ -3,7 +3,7 @@
 Frames: the earth frame has x to true north, y to the west, z up (a sensor with heading 0 and
 no tilt). The mean-wind frame has x where the air goes, y to its left, z up. A sensor has its
 +x at compass ``heading_deg`` and may be tilted by ``pitch_deg`` (about its y axis) and
-``roll_deg`` (about its x axis). Velocities in m/s, times in integer ns (see :mod:`model.wind`).
+``roll_deg`` (about its x axis). Velocities in m/s, times in integer ns (see :mod:`moorwatch.model.wind`).
 Randomness is always an argument (a ``numpy.random.Generator``).
 """
 
@@ -15,9 +15,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from model.errors import AnalysisInputError
-from model.turbulence import WindState, fft_omegas, gaussian_series, velocity_spectra
-from model.wind import NS, SampleBatch
+from moorwatch.model.errors import AnalysisInputError
+from moorwatch.model.turbulence import WindState, fft_omegas, gaussian_series, velocity_spectra
+from moorwatch.model.wind import NS, SampleBatch
 
 Array = NDArray[np.float64]
 
@@ -288,6 +288,16 @@ def split(batch: SampleBatch, every_s: float = 1.0) -> list[SampleBatch]:
 
 __all__ = [
     "SCENARIOS", "STEADY", "STORM", "Scenario", "Segment", "SensorPose", "add_spikes", "clock_jump", "drop",
-    "duplicate", "flag_diagnostics", "nan_bursts", "reorder", "scenario_record", "sonic_record", "split", "stuck",
-    "turbulence", "wind_to_earth",
+    "duplicate", "flag_diagnostics", "nan_bursts", "reorder", "scenario_blocks", "scenario_record", "sonic_record",
+    "split", "stuck", "turbulence", "wind_to_earth",
 ]
+
+
+def scenario_blocks(scenario: Scenario, rate_hz: float, seed: int, start_ns: int,
+                    heading_deg: float = 0.0) -> list[SampleBatch]:
+    """A scenario as a sensor's one-second logger blocks: :func:`scenario_record` at ``rate_hz``
+    (Hz) from ``seed``, starting at ``start_ns`` (event time, ns), by a sensor on a mast of
+    heading ``heading_deg`` (deg) mounted 2 m up and 1 m aside."""
+    rng = np.random.default_rng(seed)
+    batch, _, _ = scenario_record(scenario, rate_hz, rng, SensorPose(heading_deg, 2.0, -1.0), start_ns)
+    return split(batch)

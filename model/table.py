@@ -4,7 +4,7 @@ For uncorrelated gust inputs the output spectra are the sum of each input's shar
 each share is that input's sigma^2 times a spectrum that depends only on U and the integral
 scales (Eqs. 7 and 9). So at a fixed mean speed the moments are exactly linear in
 (sigma_u^2, sigma_v^2, sigma_w^2): :class:`ResponseTable` stores, on a geometric grid of U
-(nodes ``u_ref (1 + rel_step)^j``, computed lazily by :func:`model.analysis.analyze`), the
+(nodes ``u_ref (1 + rel_step)^j``, computed lazily by :func:`moorwatch.model.analysis.analyze`), the
 static outputs and each input's unit moments, and at a query interpolates them linearly in U
 and combines them with the query's sigmas.
 
@@ -27,11 +27,11 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
-from model.analysis import LoadColumns, LoadResult, analyze, load_columns, load_results
-from model.assembly import Structure
-from model.errors import AnalysisInputError
-from model.moments import SpectralMoments
-from model.turbulence import PAPER_SCALES_M, WindState
+from moorwatch.model.analysis import LoadColumns, LoadResult, analyze, load_columns, load_results
+from moorwatch.model.assembly import Structure
+from moorwatch.model.errors import AnalysisInputError
+from moorwatch.model.moments import SpectralMoments
+from moorwatch.model.turbulence import PAPER_SCALES_M, WindState
 
 Array = NDArray[np.float64]
 
@@ -42,7 +42,7 @@ WARM_REACH = 8  # grid steps around a node in use that ResponseTable.warm fills
 @dataclass(frozen=True)
 class TableLoads:
     """One query's answer: ``static`` (o,) N or N m, ``moments`` (o,) each (rad/s), ``columns``
-    the loads' numbers as arrays, ``loads`` as :func:`model.analysis.analyze` builds them (made
+    the loads' numbers as arrays, ``loads`` as :func:`moorwatch.model.analysis.analyze` builds them (made
     on first use), ``bearing_c_eq`` the linearised friction damper (N m s/rad) and ``nodes``
     the two grid indices interpolated between."""
 
@@ -90,7 +90,7 @@ class ResponseTable:
     """See the module docstring. ``method``: any but 'uncoupled' when the model has Coulomb
     friction; ``scales_m``: the (L_u, L_v, L_w) every query must use (m); ``rel_step``: the
     grid's relative spacing in U; ``k_design``, ``grid_points`` and ``peak_points`` (the
-    frequency grid) as in :func:`model.analysis.analyze`."""
+    frequency grid) as in :func:`moorwatch.model.analysis.analyze`."""
 
     def __init__(self, structure: Structure, method: str = "complex", scales_m: tuple[float, float, float] =
                  PAPER_SCALES_M, k_design: float = 3.0, rel_step: float = 0.01, friction_tolerance: float = 0.01,

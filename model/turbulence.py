@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from model.errors import AnalysisInputError
+from moorwatch.model.errors import AnalysisInputError
 
 Array = NDArray[np.float64]
 

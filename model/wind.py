@@ -25,7 +25,7 @@ import numpy as np
 import scipy.fft
 from numpy.typing import NDArray
 
-from model.errors import AnalysisInputError
+from moorwatch.model.errors import AnalysisInputError
 
 Array = NDArray[np.float64]
 NS = 1_000_000_000

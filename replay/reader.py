@@ -18,7 +18,7 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from model.errors import ModelError
+from moorwatch.model.errors import ModelError
 
 
 @dataclass(frozen=True)

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from model.errors import ModelError
-from replay.reader import Scan, read_metadata
+from moorwatch.model.errors import ModelError
+from moorwatch.replay.reader import Scan, read_metadata
 
 NS = 1_000_000_000
 U_EDGES = np.arange(0.0, 41.0, 1.0)
@@ -119,7 +119,7 @@ class SiteStats:
 
 def _thresholds(meta: dict) -> dict[str, dict[str, float]]:
     """Per site: the alert thresholds the recording used (defaults where none is recorded)."""
-    from service.config import AlertConfig, ServiceConfig
+    from moorwatch.service.pipeline.config import AlertConfig, ServiceConfig
 
     out: dict[str, dict[str, float]] = {}
     cfg = None

@@ -1,8 +1,8 @@
 """Replay: recorded wind through exactly the pipeline and sinks of the live service.
 
 :func:`replay` reads one or more logs by a linear scan (constant memory, unfinished logs up to
-their last complete chunk), rebuilds the inputs the service received (``replay.sources``) and
-feeds them to a :class:`service.monitor.Monitor` built from the recorded configuration and
+their last complete chunk), rebuilds the inputs the service received (``moorwatch.replay.sources``) and
+feeds them to a :class:`moorwatch.service.pipeline.monitor.Monitor` built from the recorded configuration and
 model texts, or from another configuration (a what-if). The replay is driven by event time
 only; ``speed`` paces it against the wall clock for a live-looking feed. With ``compare`` the
 replayed estimates, loads and alert transitions are checked, message by message, against the
@@ -22,16 +22,16 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from model.analysis import prepare
-from model.errors import ModelError
-from model.spec import parse_model_toml
-from replay.reader import Scan, read_metadata
-from replay.sources import FieldMapping, Input, RecordedOutput, RejectInput, foreign_inputs, moorwatch_inputs
-from service.config import ServiceConfig, SiteConfig
-from service.monitor import Monitor
-from service.pipeline import Events
-from service.sinks import NullSink
-from service.sites import build_pipelines
+from moorwatch.model.analysis import prepare
+from moorwatch.model.errors import ModelError
+from moorwatch.model.spec import parse_model_toml
+from moorwatch.replay.reader import Scan, read_metadata
+from moorwatch.replay.sources import FieldMapping, Input, RecordedOutput, RejectInput, foreign_inputs, moorwatch_inputs
+from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig
+from moorwatch.service.pipeline.monitor import Monitor
+from moorwatch.service.pipeline.sinks import NullSink
+from moorwatch.service.pipeline.site import Events
+from moorwatch.service.pipeline.sites import build_pipelines
 
 NS = 1_000_000_000
 

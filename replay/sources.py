@@ -1,6 +1,6 @@
 """What a log holds, as the inputs the service received: moorwatch logs and foreign logs.
 
-A moorwatch log (written by :class:`service.sinks.McapSink`) keeps, per site, the accepted
+A moorwatch log (written by :class:`moorwatch.service.pipeline.sinks.McapSink`) keeps, per site, the accepted
 samples of each received message on ``/<site>/wind`` and every rejection on ``/<site>/rejected``;
 a sample the estimator rejected carries its JSON and its position among the message's valid
 samples. :func:`moorwatch_inputs` rebuilds each message's valid samples in their original
@@ -19,10 +19,10 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from model.errors import ModelError
-from model.wind import REASONS
-from replay.reader import Record
-from service.protocol import SonicSample
+from moorwatch.model.errors import ModelError
+from moorwatch.model.wind import REASONS
+from moorwatch.replay.reader import Record
+from moorwatch.service.pipeline.protocol import SonicSample
 
 NS = 1_000_000_000
 ESTIMATOR_REASONS = frozenset(REASONS)

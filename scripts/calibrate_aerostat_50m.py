@@ -26,12 +26,12 @@ import tomli_w
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from model.aero import estimate_coefficients, lamb_coefficients  # noqa: E402
-from model.analysis import analyze, prepare  # noqa: E402
-from model.calibration import FitResult, Parameter, Problem, fit, identifiability, parse_targets  # noqa: E402
-from model.spec import parse_model_dict  # noqa: E402
-from model.turbulence import WindState  # noqa: E402
-from service.calibrate import identifiability_table  # noqa: E402
+from moorwatch.model.aero import estimate_coefficients, lamb_coefficients  # noqa: E402
+from moorwatch.model.analysis import analyze, prepare  # noqa: E402
+from moorwatch.model.calibration import FitResult, Parameter, Problem, fit, identifiability, parse_targets  # noqa: E402
+from moorwatch.model.spec import parse_model_dict  # noqa: E402
+from moorwatch.model.turbulence import WindState  # noqa: E402
+from moorwatch.service.cli.calibrate import identifiability_table  # noqa: E402
 
 OUT = Path(os.environ.get("MOORWATCH_CALIBRATION_OUT", ROOT / "model" / "data" / "aerostat_50m.toml"))
 PARAMS = Path(os.environ.get("MOORWATCH_CALIBRATION_PARAMS", ROOT / "model" / "data" / "aerostat_50m.calibration.json"))
@@ -127,7 +127,7 @@ PRIOR_SIGMA = {"added_turn_inertia_kg_m2": 1.0, "y_beta": 1.0, "z_alpha": 0.5, "
 
 
 def parameters(start: dict[str, float]) -> tuple[Parameter, ...]:
-    """The unknowns as :class:`model.calibration.Parameter` s starting at ``start``, with the
+    """The unknowns as :class:`moorwatch.model.calibration.Parameter` s starting at ``start``, with the
     aerodynamic estimates (Jones and DeLaurier style, Lamb) as priors."""
     out = []
     for name, initial, lo, hi, log in UNKNOWNS:

@@ -1,6 +1,6 @@
 """Regenerate the golden log tests/data/golden.mcap (run: `.venv/bin/python scripts/make_golden_log.py`).
 
-Twelve minutes of one site's sonic at 10 Hz through the service's own core (service.monitor,
+Twelve minutes of one site's sonic at 10 Hz through the service's own core (moorwatch.service.pipeline.monitor,
 the same code as `moorwatch serve`, without the network), with fixed receive times so the file
 is reproducible: a calm start, a ramp to 28 m/s that fires overload and slack alerts, and back
 down so that they clear. Faults in the stream: spikes, a NaN burst, a malformed message, an
@@ -20,13 +20,13 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
-from model.synthesis import add_spikes, nan_bursts, scenario_from_dict
-from service.commands import log_metadata
-from service.config import load_config
-from service.monitor import Monitor
-from service.simulate import batch_payload, scenario_blocks
-from service.sinks import McapSink
-from service.sites import build_pipelines
+from moorwatch.model.synthesis import add_spikes, nan_bursts, scenario_blocks, scenario_from_dict
+from moorwatch.service.cli.commands import log_metadata
+from moorwatch.service.pipeline.config import load_config
+from moorwatch.service.pipeline.monitor import Monitor
+from moorwatch.service.pipeline.protocol import batch_payload
+from moorwatch.service.pipeline.sinks import McapSink
+from moorwatch.service.pipeline.sites import build_pipelines
 
 GOLDEN = Path(__file__).resolve().parents[1] / "tests" / "data" / "golden.mcap"
 SCENARIO = scenario_from_dict({"name": "golden", "segments": [

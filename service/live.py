@@ -3,7 +3,7 @@
 Composition: :class:`Service` takes an open Zenoh session, the site pipelines and the sinks. A
 Zenoh callback only hands (key, payload, receive time) to a bounded queue and counts what it has
 to drop; one worker thread drains the queue in order, taking what has queued up as one batch
-(:meth:`service.monitor.Monitor.handle_many`: the loads of a burst's updates are computed
+(:meth:`moorwatch.service.pipeline.monitor.Monitor.handle_many`: the loads of a burst's updates are computed
 together), runs the pipelines and writes the Zenoh publications first and the log sinks after
 the burst. When idle it warms the response tables. Status queryables answer from a snapshot the
 worker keeps.
@@ -20,11 +20,11 @@ import time
 
 import zenoh
 
-from service.config import ServiceConfig
-from service.monitor import Monitor
-from service.pipeline import Events, SitePipeline
-from service.sinks import NullSink
-from service.sites import build_pipelines
+from moorwatch.service.pipeline.config import ServiceConfig
+from moorwatch.service.pipeline.monitor import Monitor
+from moorwatch.service.pipeline.sinks import NullSink
+from moorwatch.service.pipeline.site import Events, SitePipeline
+from moorwatch.service.pipeline.sites import build_pipelines
 
 log = logging.getLogger("moorwatch.service")
 NS = 1_000_000_000
@@ -44,6 +44,17 @@ def zenoh_config(mode: str, endpoints: list[str] | None = None, listen: list[str
         if mode != "router":
             c.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 500}))
     return c
+
+
+def open_session(mode: str, endpoints: list[str] | None = None, listen: list[str] | None = None) -> zenoh.Session:
+    """An open Zenoh session (a context manager: close it) with :func:`zenoh_config`'s settings."""
+    return zenoh.open(zenoh_config(mode, endpoints, listen))
+
+
+def blocking_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher on ``key`` that blocks rather than drops under congestion (Zenoh's default
+    drops): every sample of a sensor, or of a log put back on the wire, is wanted."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
 def open_with_retry(cfg: zenoh.Config, stop: threading.Event, first_wait_s: float = 0.2,
@@ -67,8 +78,7 @@ class ZenohOutput(NullSink):
     subscriber then slows the worker, whose input queue counts what it must drop."""
 
     def __init__(self, session: zenoh.Session, prefix: str, sites: list[str]):
-        self.pubs = {(site, kind): session.declare_publisher(f"{prefix}/{site}/{kind}",
-                                                             congestion_control=zenoh.CongestionControl.BLOCK)
+        self.pubs = {(site, kind): blocking_publisher(session, f"{prefix}/{site}/{kind}")
                      for site in sites for kind in ("estimate", "loads", "alerts")}
 
     def events(self, site: str, ev: Events, recv_ns: int) -> None:

@@ -13,8 +13,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from model.assembly import Structure
-from service.pipeline import Events
+from moorwatch.model.assembly import Structure
+from moorwatch.service.pipeline.site import Events
 
 NS = 1_000_000_000
 

@@ -1,48 +1,29 @@
-"""A stand-in for a sonic anemometer: publishes synthetic samples over Zenoh."""
+"""A stand-in for a sonic anemometer: publishes synthetic samples over Zenoh.
+
+The samples come from :func:`moorwatch.model.synthesis.scenario_blocks` (the synthesis this
+drives, pure and seeded) and go out as the wire's wind messages
+(:func:`moorwatch.service.pipeline.protocol.batch_payload`)."""
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
-from model.synthesis import SCENARIOS, Scenario, SensorPose, scenario_from_dict, scenario_record, split
-from model.wind import NS, SampleBatch
-from service.modelfile import read_toml
-
-
-def batch_payload(b: SampleBatch, sensor: str | None = None) -> bytes:
-    """One logger block as a wind message (see docs/protocol.md)."""
-    samples = []
-    for i in range(len(b)):
-        s = {"time_ns": int(b.time_ns[i]), "u_m_s": float(b.u_m_s[i]), "v_m_s": float(b.v_m_s[i]),
-             "w_m_s": float(b.w_m_s[i])}
-        if b.temperature_k is not None:
-            s["temperature_k"] = float(b.temperature_k[i])
-        samples.append(s)
-    body = {"v": 1, "samples": samples}
-    if sensor:
-        body["sensor"] = sensor
-    return json.dumps(body).encode()
-
-
-def scenario_blocks(scenario: Scenario, rate_hz: float, seed: int, start_ns: int,
-                    heading_deg: float = 0.0) -> list[SampleBatch]:
-    rng = np.random.default_rng(seed)
-    batch, _, _ = scenario_record(scenario, rate_hz, rng, SensorPose(heading_deg, 2.0, -1.0), start_ns)
-    return split(batch)
+from moorwatch.model.synthesis import SCENARIOS, Scenario, scenario_from_dict
+from moorwatch.model.wind import NS, SampleBatch
+from moorwatch.service.live import blocking_publisher
+from moorwatch.service.pipeline.modelfile import read_toml
+from moorwatch.service.pipeline.protocol import batch_payload
 
 
 def publish_blocks(session: zenoh.Session, key: str, blocks: list[SampleBatch], speed: float | None,
                    stop: threading.Event | None = None, on_block=None) -> int:
     """Put each block on ``key``; ``speed`` None publishes as fast as possible, else at
     ``speed`` times real time (by the blocks' event times). Returns the blocks sent."""
-    # block rather than drop under congestion: a sensor's samples are all wanted
-    pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = blocking_publisher(session, key)
     try:
         t0_wall = time.monotonic()
         t0_event = int(blocks[0].time_ns[0]) if blocks else 0
@@ -68,7 +49,7 @@ def publish_blocks(session: zenoh.Session, key: str, blocks: list[SampleBatch], 
 
 
 def scenario_by_name(name: str) -> Scenario:
-    """A built-in scenario by name, or a TOML scenario file (see model.synthesis.scenario_from_dict)."""
+    """A built-in scenario by name, or a TOML scenario file (see moorwatch.model.synthesis.scenario_from_dict)."""
     if name in SCENARIOS:
         return SCENARIOS[name]
     path = Path(name)

@@ -12,9 +12,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import pytest
 
-from model.analysis import prepare
-from model.spec import parse_model_dict
-from service.modelfile import default_model_text, load_model
+from moorwatch.model.analysis import prepare
+from moorwatch.model.spec import parse_model_dict
+from moorwatch.service.pipeline.modelfile import default_model_text, load_model
 
 # Test kinds (markers, registered in pyproject.toml): `make check` runs the unit tests, `make test`
 # (CI) every kind. A module's kind is set here, in one place, so that a newcomer sees the split:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from model.alerts import NS, AlertRule, AlertState, step
-from model.errors import AnalysisInputError
+from moorwatch.model.alerts import NS, AlertRule, AlertState, step
+from moorwatch.model.errors import AnalysisInputError
 
 RULE = AlertRule("site-a", "line_1", "slack", "warning", threshold=0.1, for_s=10.0, clear_s=30.0, hysteresis=0.5)
 
@@ -118,7 +118,7 @@ def test_bad_probability_is_rejected():
 def test_alert_bank_equals_step_rule_by_rule():
     import numpy as np
 
-    from model.alerts import AlertBank
+    from moorwatch.model.alerts import AlertBank
 
     rules = [AlertRule("s", f"c{i}", "overload" if i % 2 else "slack", "warning", threshold=0.05 + 0.1 * (i % 3),
                        for_s=float(i % 4), clear_s=float(2 * (i % 3)), hysteresis=0.5) for i in range(12)]

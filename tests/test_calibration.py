@@ -8,8 +8,8 @@ import tomllib
 
 import pytest
 
-from model.analysis import analyze, prepare
-from model.calibration import (
+from moorwatch.model.analysis import analyze, prepare
+from moorwatch.model.calibration import (
     CalibrationError,
     Problem,
     fit,
@@ -18,10 +18,10 @@ from model.calibration import (
     parse_targets,
     path_builder,
 )
-from model.spec import parse_model_dict, parse_model_toml
-from model.turbulence import WindState
-from service.cli import main
-from service.modelfile import default_model_text
+from moorwatch.model.spec import parse_model_dict, parse_model_toml
+from moorwatch.model.turbulence import WindState
+from moorwatch.service.cli.main import main
+from moorwatch.service.pipeline.modelfile import default_model_text
 
 LINES = ("line_1", "line_2", "line_3", "line_4")
 
@@ -208,7 +208,7 @@ def test_the_shipped_example_files_calibrate_the_default_model(base, tmp_path):
     without getting worse and within the declared bounds."""
     from pathlib import Path
 
-    from service.calibrate import load_problem
+    from moorwatch.service.cli.calibrate import load_problem
 
     docs = Path(__file__).resolve().parents[1] / "docs" / "calibration"
     model = tmp_path / "model.toml"

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from service.cli import main
+from moorwatch.service.cli.main import main
 
 
 def run(capsys, *argv):
@@ -73,7 +73,7 @@ def test_bad_arguments_exit_with_usage(capsys):
 
 
 def test_rerun_option_of_serve():
-    from service.config import rerun_override
+    from moorwatch.service.pipeline.config import rerun_override
 
     assert rerun_override(["save", "x.rrd"]) == {"mode": "save", "path": "x.rrd"}
     assert rerun_override(["connect"]) == {"mode": "connect", "url": None}
@@ -84,8 +84,8 @@ def test_rerun_option_of_serve():
 
 
 def test_scenario_files(tmp_path):
-    from model.errors import AnalysisInputError
-    from service.simulate import scenario_by_name
+    from moorwatch.model.errors import AnalysisInputError
+    from moorwatch.service.simulate import scenario_by_name
 
     f = tmp_path / "gusty.toml"
     f.write_text('name = "gusty"\n[[segments]]\nduration_s = 120\nspeed_m_s = 10\nspeed_end_m_s = 25\n'

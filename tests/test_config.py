@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from model.errors import ModelError
-from service.config import load_config
+from moorwatch.model.errors import ModelError
+from moorwatch.service.pipeline.config import load_config
 
 
 def test_defaults_and_toml_and_environment(tmp_path, monkeypatch):
@@ -44,7 +44,7 @@ def test_published_json_schemas_are_current():
     import json
     from pathlib import Path
 
-    from service.protocol import schemas
+    from moorwatch.service.pipeline.protocol import schemas
 
     folder = Path(__file__).resolve().parents[1] / "docs" / "schemas"
     for name, sch in schemas().items():

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from model.analysis import analyze, prepare
-from model.spec import parse_model_dict
-from model.turbulence import WindState
+from moorwatch.model.analysis import analyze, prepare
+from moorwatch.model.spec import parse_model_dict
+from moorwatch.model.turbulence import WindState
 
 TABLE2 = [("Weathervane", 0.58, 0.43), ("Lateral", 1.1, 0.23), ("Axial", 2.6, 0.12), ("Pitch", 3.9, 0.036),
           ("Yaw", 6.9, 0.29), ("Pitch", 8.7, 0.14), ("Boom bend", 11.0, 0.015),
@@ -83,7 +83,7 @@ def test_without_weathercock_spring_the_weathervane_mode_is_the_lines_spurious_s
     which a finite rotation would not stretch (the linear theory does not see that the lines'
     ends turn together): omega^2 is at most that spurious energy's Rayleigh quotient
     r^T K_G r / r^T M r (the lowest eigenvalue is the minimum of the quotient), and above zero."""
-    from model.analysis import static_solution
+    from moorwatch.model.analysis import static_solution
 
     d = copy.deepcopy(default_dict)
     d["aero"]["weathercock_spring"] = False
@@ -132,8 +132,8 @@ def test_weathercock_mode_stays_elastic_in_light_wind(default_structure, speed):
     """With the weathercock spring the first mode is a real oscillation whose omega^2 grows
     with U^2 (the spring ~ q), not a free weathervane taken for rigid (a 1e-9 zero test did
     that up to 6.2 m/s)."""
-    from model.analysis import static_solution
-    from model.modes import modes_of
+    from moorwatch.model.analysis import static_solution
+    from moorwatch.model.modes import modes_of
 
     _, k = static_solution(default_structure, speed)
     modes = modes_of(default_structure, k, default_structure.c_struct, 0)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.analysis import damping_at, prepare, static_solution
-from model.elements import beam_mass_local, beam_stiffness_local, truss_stiffness
-from model.modes import modes_of, solve_modes
+from moorwatch.model.analysis import damping_at, prepare, static_solution
+from moorwatch.model.elements import beam_mass_local, beam_stiffness_local, truss_stiffness
+from moorwatch.model.modes import modes_of, solve_modes
 from tests.conftest import spec_of
 
 BARE_AERO = {"reference_area_m2": 1.0, "reference_length_m": 1.0, "gross_lift_n": 0.0, "cx0": 0.0,

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from model.errors import AnalysisInputError
-from model.exceedance import (
+from moorwatch.model.errors import AnalysisInputError
+from moorwatch.model.exceedance import (
     Process,
     crossing_rate_hz,
     design_level,
@@ -19,8 +19,8 @@ from model.exceedance import (
     point_probability,
     slack_probability,
 )
-from model.moments import spectral_moments
-from model.turbulence import fft_omegas, gaussian_series
+from moorwatch.model.moments import spectral_moments
+from moorwatch.model.turbulence import fft_omegas, gaussian_series
 
 
 def simulate(spectrum_fn, dt, n, reps, seed):
@@ -126,8 +126,8 @@ def test_probabilities_are_bounded_and_monotone(p, level, t1, dt, dl, method, up
 def test_crossing_rates_of_the_default_models_loads_match_monte_carlo(default_structure):
     """Gaussian series with the default model's own output spectra (nose and line loads at the
     paper's wind): Rice's rates from the model's moments against counted crossings."""
-    from model.analysis import analyze
-    from model.turbulence import WindState
+    from moorwatch.model.analysis import analyze
+    from moorwatch.model.turbulence import WindState
 
     res = analyze(default_structure, WindState(20.0, 1.5), describe_modes=0)
     dt, n, reps = 0.02, 2**17, 4
@@ -151,8 +151,8 @@ def test_crossing_rates_of_the_default_models_loads_match_monte_carlo(default_st
 def test_vectorised_point_probabilities_and_peaks_equal_the_scalar_ones(mean, sigma, rate, limit, exposure):
     """The pipeline's vectorised point-in-time probabilities and expected maxima against the
     scalar point_probability and expected_maximum, one component at a time."""
-    from model.exceedance import expected_maximum, point_probability
-    from service.pipeline import point_and_peak
+    from moorwatch.model.exceedance import expected_maximum, point_probability
+    from moorwatch.service.pipeline.site import point_and_peak
 
     m0 = sigma**2
     m2 = (2 * math.pi * rate) ** 2 * m0

@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from model.analysis import analyze
-from model.exceedance import exceedance_probabilities, two_sided_exceedance_probabilities
-from model.turbulence import WindState, fft_omegas, gaussian_series
+from moorwatch.model.analysis import analyze
+from moorwatch.model.exceedance import exceedance_probabilities, two_sided_exceedance_probabilities
+from moorwatch.model.turbulence import WindState, fft_omegas, gaussian_series
 
 EXPOSURE_S = 600.0
 DT_S = 0.05  # Nyquist 63 rad/s: the load spectra are negligible beyond

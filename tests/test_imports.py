@@ -9,16 +9,24 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("model", "service", "replay")
+FOLDERS = ("model", "service", "replay")  # installed as moorwatch.model, moorwatch.service, moorwatch.replay
+
+
+def _modules() -> dict[str, Path]:
+    """Every project module by its import name (moorwatch.<folder>.<...>) -> its file."""
+    mods = {}
+    for folder in FOLDERS:
+        for f in (ROOT / folder).rglob("*.py"):
+            parts = ["moorwatch", *f.relative_to(ROOT).with_suffix("").parts]
+            if parts[-1] == "__init__":
+                parts.pop()
+            mods[".".join(parts)] = f
+    return mods
 
 
 def _graph() -> dict[str, set[str]]:
     """Module -> the project modules it imports (module level and inside functions)."""
-    mods = {}
-    for pkg in PACKAGES:
-        for f in (ROOT / pkg).glob("*.py"):
-            name = f"{pkg}.{f.stem}" if f.stem != "__init__" else pkg
-            mods[name] = f
+    mods = _modules()
     graph: dict[str, set[str]] = {m: set() for m in mods}
     for m, f in mods.items():
         for node in ast.walk(ast.parse(f.read_text())):
@@ -57,8 +65,40 @@ def test_the_project_has_no_import_cycles():
 def test_the_numerical_core_imports_nothing_above_it():
     graph = _graph()
     for m, deps in graph.items():
-        if m.startswith("model"):
-            assert all(d.startswith("model") for d in deps), (m, deps)
+        if m.startswith("moorwatch.model"):
+            assert all(d.startswith("moorwatch.model") for d in deps), (m, deps)
+
+
+def test_zenoh_is_imported_only_by_the_live_service_and_the_simulator():
+    for m, f in _modules().items():
+        tree = ast.parse(f.read_text())
+        names = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        names |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+        if any(x.split(".")[0] == "zenoh" for x in names):
+            assert m in ("moorwatch.service.live", "moorwatch.service.simulate"), m
+
+
+def test_every_package_is_installed_under_the_one_import_name():
+    """pyproject.toml lists every folder with an __init__.py as moorwatch.<folder path>, so that
+    a wheel holds them all and nothing else."""
+    import tomllib
+
+    tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    found = {".".join(["moorwatch", *f.parent.relative_to(ROOT).parts])
+             for folder in FOLDERS for f in (ROOT / folder).rglob("__init__.py")}
+    assert set(tool["packages"]) == found
+    assert tool["package-dir"] == {f"moorwatch.{f}": f for f in FOLDERS}
+
+
+def test_the_bare_folder_names_are_not_importable_once_installed(tmp_path):
+    """Outside the source tree, only moorwatch.* imports: the project adds no generic top-level
+    names (model, service, replay) to the environment."""
+    code = ("import importlib.util\n"
+            "import moorwatch.model, moorwatch.service, moorwatch.replay, moorwatch.service.cli.main\n"
+            "print([n for n in ('model', 'service', 'replay') if importlib.util.find_spec(n) is not None])\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
 
 
 def test_replay_and_the_pipeline_import_with_zenoh_and_rerun_unimportable():
@@ -69,10 +109,11 @@ def test_replay_and_the_pipeline_import_with_zenoh_and_rerun_unimportable():
         "        if name.split('.')[0] in ('zenoh', 'rerun'):\n"
         "            raise ImportError(f'{name} is blocked for this test')\n"
         "sys.meta_path.insert(0, Block())\n"
-        "import replay.run, replay.report, replay.sources, service.sites, service.pipeline, service.monitor\n"
-        "import service.sinks, service.config, service.protocol\n"
-        "from service.sites import build_pipelines\n"
-        "from service.config import load_config\n"
+        "import moorwatch.replay.run, moorwatch.replay.report, moorwatch.replay.sources\n"
+        "import moorwatch.service.pipeline.site, moorwatch.service.pipeline.monitor\n"
+        "import moorwatch.service.pipeline.sinks, moorwatch.service.pipeline.protocol\n"
+        "from moorwatch.service.pipeline.sites import build_pipelines\n"
+        "from moorwatch.service.pipeline.config import load_config\n"
         "pipes = build_pipelines(load_config(None, sites=[{'id': 's'}]))\n"
         "assert list(pipes) == ['s']\n"
         "assert 'zenoh' not in sys.modules and 'rerun' not in sys.modules\n"

@@ -11,13 +11,13 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from model.synthesis import Scenario, Segment
-from service.config import load_config
-from service.live import build_service, zenoh_config
-from service.pipeline import SitePipeline
-from service.simulate import publish_blocks, scenario_blocks
-from service.sinks import McapSink, MemorySink
-from service.sites import site_settings
+from moorwatch.model.synthesis import Scenario, Segment, scenario_blocks
+from moorwatch.service.live import build_service, zenoh_config
+from moorwatch.service.pipeline.config import load_config
+from moorwatch.service.pipeline.sinks import McapSink, MemorySink
+from moorwatch.service.pipeline.site import SitePipeline
+from moorwatch.service.pipeline.sites import site_settings
+from moorwatch.service.simulate import publish_blocks
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -140,7 +140,7 @@ def test_service_starts_before_its_router():
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     stop = threading.Event()
-    from service.live import open_with_retry
+    from moorwatch.service.live import open_with_retry
 
     result = {}
 

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from model.synthesis import SensorPose, sonic_record, split
-from model.turbulence import WindState
-from service.config import load_config
-from service.live import build_service, zenoh_config
-from service.simulate import batch_payload
+from moorwatch.model.synthesis import SensorPose, sonic_record, split
+from moorwatch.model.turbulence import WindState
+from moorwatch.service.live import build_service, zenoh_config
+from moorwatch.service.pipeline.config import load_config
+from moorwatch.service.pipeline.protocol import batch_payload
 from tests.test_live import free_port
 
 pytestmark = pytest.mark.timeout(300)

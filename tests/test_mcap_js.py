@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from service.sinks import McapSink
+from moorwatch.service.pipeline.sinks import McapSink
 from tests.test_sinks import run_pipeline
 
 JS = Path(__file__).resolve().parent / "js"

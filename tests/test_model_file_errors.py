@@ -6,11 +6,11 @@ import copy
 
 import pytest
 
-from model.analysis import analyze, prepare
-from model.errors import ModelError, UnconstrainedError
-from model.spec import parse_model_dict, parse_model_toml
-from model.turbulence import WindState
-from service.modelfile import load_model
+from moorwatch.model.analysis import analyze, prepare
+from moorwatch.model.errors import ModelError, UnconstrainedError
+from moorwatch.model.spec import parse_model_dict, parse_model_toml
+from moorwatch.model.turbulence import WindState
+from moorwatch.service.pipeline.modelfile import load_model
 
 
 def broken(d, fn):

@@ -6,13 +6,13 @@ import json
 
 import numpy as np
 
-from model.synthesis import SensorPose, sonic_record, split
-from model.turbulence import WindState
-from service.config import load_config
-from service.monitor import Monitor
-from service.simulate import batch_payload
-from service.sinks import MemorySink
-from service.sites import build_pipelines
+from moorwatch.model.synthesis import SensorPose, sonic_record, split
+from moorwatch.model.turbulence import WindState
+from moorwatch.service.pipeline.config import load_config
+from moorwatch.service.pipeline.monitor import Monitor
+from moorwatch.service.pipeline.protocol import batch_payload
+from moorwatch.service.pipeline.sinks import MemorySink
+from moorwatch.service.pipeline.sites import build_pipelines
 
 T0 = 1_800_000_000 * 10**9
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from model.analysis import analyze, damping_at, equivalent_coulomb_damping, static_solution
-from model.turbulence import WindState, fft_omegas, gaussian_series, gust_force_gains, velocity_spectra
+from moorwatch.model.analysis import analyze, damping_at, equivalent_coulomb_damping, static_solution
+from moorwatch.model.turbulence import WindState, fft_omegas, gaussian_series, gust_force_gains, velocity_spectra
 
 WIND = WindState(20.0, 1.5)
 

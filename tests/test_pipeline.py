@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import pytest
 
-from model.synthesis import STORM
-from service.config import load_config
-from service.pipeline import SitePipeline
-from service.simulate import scenario_blocks
-from service.sites import site_settings
+from moorwatch.model.synthesis import STORM, scenario_blocks
+from moorwatch.service.pipeline.config import load_config
+from moorwatch.service.pipeline.site import SitePipeline
+from moorwatch.service.pipeline.sites import site_settings
 
 pytestmark = pytest.mark.timeout(240)
 T0 = 1_800_000_000 * 10**9
@@ -71,11 +70,11 @@ def test_a_burst_computes_each_site_to_the_bit_as_it_would_alone(tmp_path):
     (estimated scales, response 'exact') and another model in the same batch."""
     import numpy as np
 
-    from model.synthesis import SensorPose, sonic_record, split
-    from model.turbulence import WindState
-    from service.modelfile import default_model_text
-    from service.pipeline import compute_loads
-    from service.sites import build_pipelines
+    from moorwatch.model.synthesis import SensorPose, sonic_record, split
+    from moorwatch.model.turbulence import WindState
+    from moorwatch.service.pipeline.modelfile import default_model_text
+    from moorwatch.service.pipeline.site import compute_loads
+    from moorwatch.service.pipeline.sites import build_pipelines
 
     heavier = tmp_path / "heavier.toml"  # another model: 10 % more lift
     text = default_model_text()

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.protocol import RejectedInput, parse_wind, parse_wind_general
+from moorwatch.service.pipeline.protocol import RejectedInput, parse_wind, parse_wind_general
 
 NUMBERS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**20, 10**20),
                     st.sampled_from(["1.5", "x", "", "NaN"]), st.booleans(), st.none())

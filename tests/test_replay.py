@@ -14,20 +14,20 @@ import zenoh
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from model.errors import ModelError
-from model.synthesis import Scenario, Segment, add_spikes
-from replay.reader import Scan
-from replay.run import replay
-from replay.sources import FieldMapping, time_ns_of
-from service.cli import main
-from service.commands import log_metadata, recover
-from service.config import load_config
-from service.live import build_service, zenoh_config
-from service.modelfile import default_model_text
-from service.monitor import to_batch
-from service.pipeline import SitePipeline
-from service.simulate import batch_payload, scenario_blocks
-from service.sinks import McapSink, MemorySink
+from moorwatch.model.errors import ModelError
+from moorwatch.model.synthesis import Scenario, Segment, add_spikes, scenario_blocks
+from moorwatch.replay.reader import Scan
+from moorwatch.replay.run import replay
+from moorwatch.replay.sources import FieldMapping, time_ns_of
+from moorwatch.service.cli.commands import log_metadata, recover
+from moorwatch.service.cli.main import main
+from moorwatch.service.live import build_service, zenoh_config
+from moorwatch.service.pipeline.config import load_config
+from moorwatch.service.pipeline.modelfile import default_model_text
+from moorwatch.service.pipeline.monitor import to_batch
+from moorwatch.service.pipeline.protocol import batch_payload
+from moorwatch.service.pipeline.sinks import McapSink, MemorySink
+from moorwatch.service.pipeline.site import SitePipeline
 from tests.test_live import free_port
 from tests.test_robustness import _feed, _serve, _wait_accepted
 
@@ -117,7 +117,7 @@ def test_a_fresh_service_log_replays_identically_and_what_ifs_differ(tmp_path):
     pb = max(c["p_overload"] for m in b for c in m["components"] if c["component"] == "line_2")
     assert pb > pa
     assert [m["components"][3]["rms"] for m in a] == [m["components"][3]["rms"] for m in b]
-    from replay.report import compare_logs
+    from moorwatch.replay.report import compare_logs
 
     text, data = compare_logs(path, out)
     assert "line_2/overload" in text
@@ -199,13 +199,13 @@ def test_a_foreign_log_replays_with_the_field_mapping(tmp_path):
     assert res.accepted == n
     assert res.rejected == {"invalid_sample": 3}
     # the same samples straight into the pure pipeline give the same estimates
-    from service.sites import build_pipelines
+    from moorwatch.service.pipeline.sites import build_pipelines
 
     pipe: SitePipeline = build_pipelines(cfg)["mast-1"]
     direct = []
     for b in blocks:
         for i in range(len(b)):
-            from service.protocol import SonicSample
+            from moorwatch.service.pipeline.protocol import SonicSample
 
             s = SonicSample(time_ns=int(b.time_ns[i]), u_m_s=float(b.u_m_s[i]), v_m_s=float(b.v_m_s[i]),
                             w_m_s=float(b.w_m_s[i]))
@@ -304,7 +304,7 @@ def test_a_damaged_record_is_counted_and_the_rest_replays(tmp_path):
     path = tmp_path / "damaged.mcap"
     sink = McapSink(path, metadata=log_metadata(cfg))
     blocks = scenario_blocks(Scenario("d", (Segment(120.0, 12.0, None, 0.1),)), 20.0, 8, T0)
-    from service.protocol import SonicSample
+    from moorwatch.service.pipeline.protocol import SonicSample
 
     n = 0
     for i, b in enumerate(blocks):
@@ -340,8 +340,8 @@ def test_bad_replay_arguments_are_named(args, message, capsys):
 def test_a_log_replays_with_its_recorded_model_after_the_file_is_gone(tmp_path):
     """The log carries each site's model text: replaying months later, without the model file,
     gives the same outputs."""
-    from service.monitor import Monitor
-    from service.sites import build_pipelines
+    from moorwatch.service.pipeline.monitor import Monitor
+    from moorwatch.service.pipeline.sites import build_pipelines
 
     model = tmp_path / "stiff_bearing.toml"
     model.write_text(default_model_text().replace("viscous_n_m_s_rad = 1105.5499051134984",
@@ -361,7 +361,7 @@ def test_a_log_replays_with_its_recorded_model_after_the_file_is_gone(tmp_path):
 
 
 def test_rerun_words_do_not_swallow_the_logs():
-    from replay.commands import split_rerun_words
+    from moorwatch.service.cli.replay import split_rerun_words
 
     assert split_rerun_words(["spawn", "a.mcap"], []) == (["spawn"], ["a.mcap"])
     assert split_rerun_words(["save", "x.rrd", "a.mcap", "b.mcap"], []) == (["save", "x.rrd"], ["a.mcap", "b.mcap"])

@@ -9,8 +9,8 @@ import matplotlib.image as mpimg
 import pytest
 from mcap.reader import make_reader
 
-from replay.report import _Bins, write_report
-from service.commands import demo
+from moorwatch.replay.report import _Bins, write_report
+from moorwatch.service.cli.commands import demo
 
 pytestmark = pytest.mark.timeout(300)
 NS = 1_000_000_000

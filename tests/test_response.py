@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from model import response as rsp
-from model.analysis import analyze, damping_at, prepare, static_solution
-from model.modes import modes_of
-from model.moments import spectral_moments
-from model.turbulence import WindState
+from moorwatch.model import response as rsp
+from moorwatch.model.analysis import analyze, damping_at, prepare, static_solution
+from moorwatch.model.modes import modes_of
+from moorwatch.model.moments import spectral_moments
+from moorwatch.model.turbulence import WindState
 from tests.conftest import spec_of
 
 WIND = WindState(20.0, 1.5)
@@ -134,7 +134,7 @@ def test_friction_by_sherman_morrison_equals_damping_in_the_matrix(system):
 def test_quadrature_weights_equal_scipy_simpson():
     import scipy.integrate
 
-    from model.moments import quadrature_weights
+    from moorwatch.model.moments import quadrature_weights
 
     rng = np.random.default_rng(0)
     for n in (3, 4, 5, 10, 11, 200, 201):

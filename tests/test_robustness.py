@@ -13,12 +13,12 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from model.synthesis import Scenario, Segment
-from service.commands import recover
-from service.config import load_config
-from service.live import build_service, zenoh_config
-from service.simulate import batch_payload, scenario_blocks
-from service.sinks import MemorySink
+from moorwatch.model.synthesis import Scenario, Segment, scenario_blocks
+from moorwatch.service.cli.commands import recover
+from moorwatch.service.live import build_service, zenoh_config
+from moorwatch.service.pipeline.config import load_config
+from moorwatch.service.pipeline.protocol import batch_payload
+from moorwatch.service.pipeline.sinks import MemorySink
 from tests.test_live import free_port
 
 pytestmark = pytest.mark.timeout(180)
@@ -74,7 +74,7 @@ def _serve(tmp_path: Path, endpoint: str) -> tuple[subprocess.Popen, Path]:
     cfg.write_text(f'[[sites]]\nid = "site-a"\nwindow_s = 60.0\n[zenoh]\nendpoints = ["{endpoint}"]\n'
                    f'[mcap]\npath = "{mcap}"\n')
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--config", str(cfg)],
+    proc = subprocess.Popen([sys.executable, "-m", "moorwatch.service.cli", "serve", "--config", str(cfg)],
                             cwd=Path(__file__).resolve().parents[1], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     line = proc.stdout.readline()

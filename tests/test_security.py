@@ -10,9 +10,9 @@ import time
 import pytest
 import zenoh
 
-from service.config import load_config
-from service.live import build_service, zenoh_config
-from service.sinks import MemorySink
+from moorwatch.service.live import build_service, zenoh_config
+from moorwatch.service.pipeline.config import load_config
+from moorwatch.service.pipeline.sinks import MemorySink
 from tests.test_live import free_port
 
 pytestmark = pytest.mark.timeout(60)

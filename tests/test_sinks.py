@@ -10,15 +10,14 @@ import rerun as rr
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
-from model.synthesis import Scenario, Segment
-from service.commands import recover
-from service.config import load_config
-from service.pipeline import SitePipeline
-from service.protocol import SonicSample
-from service.rerun_sink import RerunSink
-from service.simulate import scenario_blocks
-from service.sinks import McapSink
-from service.sites import site_settings
+from moorwatch.model.synthesis import Scenario, Segment, scenario_blocks
+from moorwatch.service.cli.commands import recover
+from moorwatch.service.pipeline.config import load_config
+from moorwatch.service.pipeline.protocol import SonicSample
+from moorwatch.service.pipeline.sinks import McapSink
+from moorwatch.service.pipeline.site import SitePipeline
+from moorwatch.service.pipeline.sites import site_settings
+from moorwatch.service.rerun_sink import RerunSink
 
 SC = Scenario("t", (Segment(200.0, 18.0, None, 0.1),))
 

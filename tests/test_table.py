@@ -8,14 +8,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from model.analysis import analyze, prepare
-from model.synthesis import scenario_from_dict
-from model.table import ResponseTable
-from model.turbulence import WindState
-from service.config import load_config
-from service.pipeline import SitePipeline
-from service.simulate import scenario_blocks
-from service.sites import site_settings
+from moorwatch.model.analysis import analyze, prepare
+from moorwatch.model.synthesis import scenario_blocks, scenario_from_dict
+from moorwatch.model.table import ResponseTable
+from moorwatch.model.turbulence import WindState
+from moorwatch.service.pipeline.config import load_config
+from moorwatch.service.pipeline.site import SitePipeline
+from moorwatch.service.pipeline.sites import site_settings
 from tests.conftest import spec_of
 
 pytestmark = pytest.mark.timeout(300)
@@ -117,7 +116,7 @@ def test_pipeline_with_the_table_matches_the_exact_pipeline():
 
 
 def test_warming_fills_the_neighbourhood_of_the_speeds_in_use_and_changes_nothing(default_structure):
-    from model.table import WARM_REACH
+    from moorwatch.model.table import WARM_REACH
 
     cold, warm = ResponseTable(default_structure), ResponseTable(default_structure)
     wind = WindState(12.3, 1.1)

@@ -11,8 +11,8 @@ import scipy.signal
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from model.errors import AnalysisInputError
-from model.turbulence import (
+from moorwatch.model.errors import AnalysisInputError
+from moorwatch.model.turbulence import (
     WindState,
     dryden_longitudinal,
     dryden_transverse,

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import scipy.integrate
 
-from model import synthesis as syn
-from model.errors import AnalysisInputError
-from model.turbulence import WindState, dryden_longitudinal
-from model.wind import NS, SampleBatch, WindEstimator, batch_statistics
+from moorwatch.model import synthesis as syn
+from moorwatch.model.errors import AnalysisInputError
+from moorwatch.model.turbulence import WindState, dryden_longitudinal
+from moorwatch.model.wind import NS, SampleBatch, WindEstimator, batch_statistics
 
 RATE = 20.0
 

@@ -1,4 +1,4 @@
-"""Sinks: where the pipeline's inputs and outputs are written (MCAP; Zenoh in service.live).
+"""Sinks: where the pipeline's inputs and outputs are written (MCAP; Zenoh in moorwatch.service.live).
 
 A sink takes: accepted raw samples, rejected inputs with their reasons, and the pipeline's
 events (estimates, loads, alert transitions). Every record carries log_time = when the service
@@ -14,8 +14,15 @@ from typing import Any, Protocol
 
 from mcap.writer import CompressionType, Writer
 
-from service.pipeline import Events
-from service.protocol import SAMPLES, AlertMessage, EstimateMessage, LoadsMessage, SonicSample, schemas
+from moorwatch.service.pipeline.protocol import (
+    SAMPLES,
+    AlertMessage,
+    EstimateMessage,
+    LoadsMessage,
+    SonicSample,
+    schemas,
+)
+from moorwatch.service.pipeline.site import Events
 
 NS = 1_000_000_000
 

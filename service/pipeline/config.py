@@ -13,8 +13,8 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
-from model.errors import ModelError
-from service.modelfile import read_toml
+from moorwatch.model.errors import ModelError
+from moorwatch.service.pipeline.modelfile import read_toml
 
 DEFAULT_LIMITS_N = {
     # allowable magnitudes for the default model (N, N m): lines 120 kN breaking strength over a

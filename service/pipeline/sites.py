@@ -3,15 +3,15 @@ pipeline's tests build exactly what the live service builds without either."""
 
 from __future__ import annotations
 
-from service.config import DEFAULT_LIMITS_N, ServiceConfig, SiteConfig
-from service.modelfile import load_model
-from service.pipeline import AlertThresholds, SitePipeline, SiteSettings, table_key
+from moorwatch.service.pipeline.config import DEFAULT_LIMITS_N, ServiceConfig, SiteConfig
+from moorwatch.service.pipeline.modelfile import load_model
+from moorwatch.service.pipeline.site import AlertThresholds, SitePipeline, SiteSettings, table_key
 
 
 def site_settings(sc: SiteConfig, structures: dict | None = None) -> SiteSettings:
     """A site's pipeline settings. ``structures``: a cache of assembled models by model file,
     so that sites of one model share one structure (and one response table)."""
-    from model.analysis import prepare
+    from moorwatch.model.analysis import prepare
 
     if structures is not None and sc.model in structures:
         structure = structures[sc.model]

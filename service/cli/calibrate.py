@@ -4,7 +4,7 @@ The engineer with their own aerostat gives a model file (TOML, as the default mo
 parameters file (``[[parameters]]``: name, initial, lower, upper, scale, prior, prior_sigma and the
 ``set`` paths in the model file the value goes to) and a targets file (``[wind]``; ``[[modes]]``
 measured frequencies, damping ratios and descriptions; ``[[static]]`` loads; ``[[rms]]`` loads at
-a stated wind state; each with a tolerance). The fit is :func:`model.calibration.fit`; the
+a stated wind state; each with a tolerance). The fit is :func:`moorwatch.model.calibration.fit`; the
 calibrated model file is written out with the fitted values in place, and a fit report (target
 against fitted, parameters with their uncertainty and what the targets leave free) is printed
 and, with ``--report``, written as JSON.
@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from model.calibration import (
+from moorwatch.model.calibration import (
     CalibrationError,
     FitResult,
     Identifiability,
@@ -32,7 +32,7 @@ from model.calibration import (
     parse_targets,
     path_builder,
 )
-from model.errors import ModelError
+from moorwatch.model.errors import ModelError
 
 
 def _read(path: str, what: str) -> str:
@@ -130,7 +130,7 @@ def write_model(model: dict, out: Path, note: str) -> None:
 
 
 def run(args) -> int:
-    """The `moorwatch calibrate` command (arguments from :mod:`service.cli`)."""
+    """The `moorwatch calibrate` command (arguments from :mod:`moorwatch.service.cli.main`)."""
     from rich.console import Console
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
     from rich.table import Table

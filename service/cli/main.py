@@ -11,9 +11,9 @@ import sys
 # the core's matrices are small: one BLAS thread is faster than two fighting over 2 cores
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from model.errors import ModelError
-from model.turbulence import SPECTRUM_KINDS
-from service.config import rerun_override
+from moorwatch.model.errors import ModelError
+from moorwatch.model.turbulence import SPECTRUM_KINDS
+from moorwatch.service.pipeline.config import rerun_override
 
 
 def _positive(text: str) -> float:
@@ -161,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _wind_state(args: argparse.Namespace, speed: float):
-    from model.turbulence import WindState
+    from moorwatch.model.turbulence import WindState
 
     sigma_u = args.turbulence if args.intensity is None else args.intensity * speed
     if args.height is not None:
@@ -173,9 +173,9 @@ def _wind_state(args: argparse.Namespace, speed: float):
 def cmd_analyze(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from model.analysis import analyze, prepare
-    from service.analyze import render_sweep, render_tables, result_to_dict, write_plots
-    from service.modelfile import load_model
+    from moorwatch.model.analysis import analyze, prepare
+    from moorwatch.service.cli.analyze import render_sweep, render_tables, result_to_dict, write_plots
+    from moorwatch.service.pipeline.modelfile import load_model
 
     structure = prepare(load_model(args.model))
     kw = {"method": args.method, "n_modes": args.n_modes, "k_design": args.k_design, "spectrum": args.spectrum,
@@ -207,10 +207,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "analyze":
             return cmd_analyze(args)
         if args.command == "calibrate":
-            from service.calibrate import run
+            from moorwatch.service.cli.calibrate import run
 
             return run(args)
-        from service import commands
+        from moorwatch.service.cli import commands
 
         if args.command == "serve":
             return commands.serve(args.config, rerun_override(args.rerun))
@@ -224,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
             commands.demo(args.out, args.speed)
             return 0
         if args.command in ("replay", "compare", "report"):
-            from replay import commands as rc
+            from moorwatch.service.cli import replay as rc
 
             return {"replay": rc.run_replay, "compare": rc.run_compare, "report": rc.run_report}[args.command](args)
         if args.command == "recover":

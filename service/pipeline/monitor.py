@@ -1,9 +1,9 @@
 """The transport-free core of the service: messages in, the site pipelines, every sink out.
 
 :class:`Monitor` takes raw wind messages (key, payload, receive time) or parsed samples, runs
-each site's :class:`service.pipeline.SitePipeline`, counts what it accepts and rejects (with the
-reason) and writes everything through its sinks. The live service (``service.live``) feeds it
-from Zenoh; replay (``replay.run``) feeds it from MCAP logs. Never raises on bad input.
+each site's :class:`moorwatch.service.pipeline.site.SitePipeline`, counts what it accepts and rejects (with the
+reason) and writes everything through its sinks. The live service (``moorwatch.service.live``) feeds it
+from Zenoh; replay (``moorwatch.replay.run``) feeds it from MCAP logs. Never raises on bad input.
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.wind import SampleBatch
-from service.pipeline import Events, SitePipeline, compute_loads
-from service.protocol import RejectedInput, SonicSample, parse_wind
+from moorwatch.model.wind import SampleBatch
+from moorwatch.service.pipeline.protocol import RejectedInput, SonicSample, parse_wind
+from moorwatch.service.pipeline.site import Events, SitePipeline, compute_loads
 
 log = logging.getLogger("moorwatch.service")
 
@@ -114,7 +114,7 @@ class Monitor:
                   payloads: list[bytes] | None = None) -> list[Events]:
         """Valid samples of messages (site, samples, receive time ns), in the order received:
         every site's estimator first, then the loads of all their updates in one
-        :func:`service.pipeline.compute_loads` (the same numbers as one at a time), then per
+        :func:`moorwatch.service.pipeline.site.compute_loads` (the same numbers as one at a time), then per
         message its alerts and sinks, in order. A sample the estimator rejects is logged with
         its reason, the sample itself and its position in its message, so that a replay can
         rebuild the message exactly. An unexpected error in one message's estimator or sinks

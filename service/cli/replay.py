@@ -9,9 +9,9 @@ import time
 from datetime import UTC, datetime
 from pathlib import Path
 
-from model.errors import ModelError
-from replay.run import recorded_config, replay
-from replay.sources import FieldMapping, WindInput
+from moorwatch.model.errors import ModelError
+from moorwatch.replay.run import recorded_config, replay
+from moorwatch.replay.sources import FieldMapping, WindInput
 
 NS = 1_000_000_000
 
@@ -57,7 +57,7 @@ def _progress_bar():
 
 
 def _metadata(cfg, models: dict[str, str], sources: list[str]) -> dict[str, dict[str, str]]:
-    from service.modelfile import model_text
+    from moorwatch.service.pipeline.modelfile import model_text
 
     texts = {}
     for sc in cfg.sites:
@@ -83,8 +83,8 @@ def split_rerun_words(words: list[str] | None, logs: list[str]) -> tuple[list[st
 
 
 def run_replay(args) -> int:
-    from service.config import load_config
-    from service.sinks import McapSink
+    from moorwatch.service.pipeline.config import load_config
+    from moorwatch.service.pipeline.sinks import McapSink
 
     args.rerun, args.logs = split_rerun_words(args.rerun, list(args.logs))
     if not args.logs:
@@ -103,16 +103,16 @@ def run_replay(args) -> int:
     sinks: list = []
     if args.out:
         if eff is None:
-            from service.config import ServiceConfig, SiteConfig
+            from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig
 
             eff = ServiceConfig(sites=[SiteConfig(id=args.site[0] if args.site else "replay")])
         sinks.append(McapSink(args.out, metadata=_metadata(eff, models, files)))
     if args.rerun:
         import rerun as rr
 
-        from service.config import rerun_override
-        from service.rerun_sink import RerunSink
-        from service.sites import site_settings
+        from moorwatch.service.pipeline.config import rerun_override
+        from moorwatch.service.pipeline.sites import site_settings
+        from moorwatch.service.rerun_sink import RerunSink
 
         ov = rerun_override(args.rerun)
         if ov["mode"] != "off":
@@ -121,7 +121,7 @@ def run_replay(args) -> int:
              else rec.connect_grpc(), "save": lambda: rec.save(ov["path"])}[ov["mode"]]()
             structures = {}
             if eff is not None:
-                from replay.run import structures_from
+                from moorwatch.replay.run import structures_from
 
                 cache = structures_from(models)
                 structures = {sc.id: site_settings(sc, cache).structure for sc in eff.sites}
@@ -157,12 +157,10 @@ def _print_result(res, out: str | None) -> None:
 
 def _publish(files, args, mapping, start, end, speed) -> int:
     """Put the recorded samples back onto Zenoh as a live feed, at ``speed``."""
-    import zenoh
-
-    from replay.reader import Scan
-    from replay.run import Pacer, in_range, iter_inputs
-    from service.live import open_with_retry, zenoh_config
-    from service.signals import stop_on_signals
+    from moorwatch.replay.reader import Scan
+    from moorwatch.replay.run import Pacer, in_range, iter_inputs
+    from moorwatch.service.cli.signals import stop_on_signals
+    from moorwatch.service.live import blocking_publisher, open_with_retry, zenoh_config
 
     stop = stop_on_signals() if threading.current_thread() is threading.main_thread() else threading.Event()
     session = open_with_retry(zenoh_config("client", args.endpoint or ["tcp/127.0.0.1:7447"]), stop)
@@ -170,7 +168,7 @@ def _publish(files, args, mapping, start, end, speed) -> int:
         return 0
     n = 0
     try:
-        pubs: dict[str, zenoh.Publisher] = {}
+        pubs: dict = {}
         scans: list[Scan] = []
         pacer = Pacer(speed)
         for item in iter_inputs([Path(f) for f in files], scans, args.topic, (args.site or [None])[0], mapping):
@@ -183,8 +181,7 @@ def _publish(files, args, mapping, start, end, speed) -> int:
                 continue
             pacer.due(samples, stop.wait)
             if item.site not in pubs:
-                pubs[item.site] = session.declare_publisher(f"{args.prefix}/{item.site}/wind",
-                                                            congestion_control=zenoh.CongestionControl.BLOCK)
+                pubs[item.site] = blocking_publisher(session, f"{args.prefix}/{item.site}/wind")
             body = {"v": 1, "samples": [s.model_dump(exclude_none=True) for s in samples]}
             pubs[item.site].put(json.dumps(body).encode())
             n += 1
@@ -197,7 +194,7 @@ def _publish(files, args, mapping, start, end, speed) -> int:
 
 
 def run_compare(args) -> int:
-    from replay.report import compare_logs
+    from moorwatch.replay.report import compare_logs
 
     text, _ = compare_logs(args.a, args.b)
     print(text)
@@ -205,7 +202,7 @@ def run_compare(args) -> int:
 
 
 def run_report(args) -> int:
-    from replay.report import write_report
+    from moorwatch.replay.report import write_report
 
     out = write_report(args.log, args.out)
     print(f"wrote {out / 'report.html'} and its plots in {out}")

@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from model.analysis import AnalysisResult
-from model.assembly import Structure
+from moorwatch.model.analysis import AnalysisResult
+from moorwatch.model.assembly import Structure
 
 
 def _num(x: float) -> float | None:

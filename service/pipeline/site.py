@@ -15,15 +15,19 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.special
 
-from model.alerts import AlertBank, AlertRule, Transition
-from model.analysis import analyze, load_columns
-from model.assembly import Structure
-from model.exceedance import davenport_peak_factor, exceedance_probabilities, two_sided_exceedance_probabilities
-from model.moments import SpectralMoments, rice_rate_hz
-from model.table import ResponseTable
-from model.turbulence import PAPER_SCALES_M, WindState
-from model.wind import QualityConfig, SampleBatch, WindEstimate, WindEstimator
-from service.protocol import AlertMessage, ComponentLoad, EstimateMessage, LoadsMessage, none_if_nan
+from moorwatch.model.alerts import AlertBank, AlertRule, Transition
+from moorwatch.model.analysis import analyze, load_columns
+from moorwatch.model.assembly import Structure
+from moorwatch.model.exceedance import (
+    davenport_peak_factor,
+    exceedance_probabilities,
+    two_sided_exceedance_probabilities,
+)
+from moorwatch.model.moments import SpectralMoments, rice_rate_hz
+from moorwatch.model.table import ResponseTable
+from moorwatch.model.turbulence import PAPER_SCALES_M, WindState
+from moorwatch.model.wind import QualityConfig, SampleBatch, WindEstimate, WindEstimator
+from moorwatch.service.pipeline.protocol import AlertMessage, ComponentLoad, EstimateMessage, LoadsMessage, none_if_nan
 
 
 @dataclass(frozen=True)
@@ -45,9 +49,9 @@ class SiteSettings:
     (N or N m; overload is |load| beyond it); components that are tension-only also get slack
     rules. ``scales``: 'paper' uses the paper's 170/98/53 m integral scales, 'estimated' the
     estimator's L_u (with the paper's L_v/L_u and L_w/L_u ratios). ``response``: 'table' reuses
-    the response through :class:`model.table.ResponseTable` (within about 1e-4 of an exact
+    the response through :class:`moorwatch.model.table.ResponseTable` (within about 1e-4 of an exact
     rerun; it runs the exact analysis wherever the table does not apply), 'exact' reruns
-    :func:`model.analysis.analyze` at every update. ``grid_points``, ``peak_points``: the
+    :func:`moorwatch.model.analysis.analyze` at every update. ``grid_points``, ``peak_points``: the
     frequency grid of both (four times analyze's default: with twice it, line_2's RMS of the
     recalibrated model near 29.8 m/s moved by 8e-4 from one speed to the next, and a 4-sigma
     probability by 1.3 %; with four times, 2e-5)."""
@@ -125,10 +129,10 @@ def response_table(s: SiteSettings) -> ResponseTable:
 def point_and_peak(mean: np.ndarray, m0: np.ndarray, m2: np.ndarray, limit: np.ndarray,
                    exposure_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per component (arrays (o,)): the point-in-time probability of |load| beyond ``limit``,
-    1 - Phi(r_up) + Phi(-r_down) (:func:`model.exceedance.point_probability` both ways), that of
+    1 - Phi(r_up) + Phi(-r_down) (:func:`moorwatch.model.exceedance.point_probability` both ways), that of
     tension below zero, Phi(-mean/sigma), and Davenport's expected maximum over the exposure,
-    mean + g sigma (:func:`model.exceedance.davenport_peak_factor` of Rice's
-    :func:`model.moments.rice_rate_hz` times the exposure), all vectorised."""
+    mean + g sigma (:func:`moorwatch.model.exceedance.davenport_peak_factor` of Rice's
+    :func:`moorwatch.model.moments.rice_rate_hz` times the exposure), all vectorised."""
     with np.errstate(divide="ignore", invalid="ignore"):
         sigma = np.sqrt(m0)
         live = m0 > 0
@@ -269,7 +273,7 @@ class SitePipeline:
 def compute_loads(jobs: list[tuple[SitePipeline, WindEstimate]]) -> list[tuple[LoadsMessage, np.ndarray]]:
     """The loads message and the alert rules' probability vector of each (pipeline, estimate),
     in order: the modal random response at the estimate's wind state (the site's response
-    table, else :func:`model.analysis.analyze`), then the exceedance probabilities over the
+    table, else :func:`moorwatch.model.analysis.analyze`), then the exceedance probabilities over the
     exposure (overload: |load| beyond the limit, the two-sided first passage out of [-limit, limit];
     slack: tension below zero), the point-in-time probabilities and the expected maxima.
 

@@ -7,12 +7,10 @@ import threading
 import time
 from pathlib import Path
 
-import zenoh
-
-from service.config import ServiceConfig, SiteConfig, load_config
-from service.live import build_service, open_with_retry, zenoh_config
-from service.signals import stop_on_signals
-from service.sinks import McapSink, MemorySink
+from moorwatch.service.cli.signals import stop_on_signals
+from moorwatch.service.live import build_service, open_session, open_with_retry, zenoh_config
+from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig, load_config
+from moorwatch.service.pipeline.sinks import McapSink, MemorySink
 
 NS = 1_000_000_000
 
@@ -21,7 +19,7 @@ def log_metadata(cfg: ServiceConfig) -> dict[str, dict[str, str]]:
     """The MCAP metadata records of a run: ``configuration`` (the configuration as JSON) and
     ``models`` (each site's model file text by its ``model`` entry, '' for the embedded one), so
     that a replay reruns the same model even where the file is gone."""
-    from service.modelfile import model_text
+    from moorwatch.service.pipeline.modelfile import model_text
 
     models = {sc.model or "": model_text(sc.model) for sc in cfg.sites}
     return {"configuration": {"json": cfg.model_dump_json()}, "models": models}
@@ -36,7 +34,7 @@ def _sinks(cfg: ServiceConfig, structures: dict, extra: list | None = None) -> l
     if cfg.rerun.mode != "off":
         import rerun as rr
 
-        from service.rerun_sink import RerunSink
+        from moorwatch.service.rerun_sink import RerunSink
 
         rec = rr.RecordingStream("moorwatch")
         if cfg.rerun.mode == "spawn":
@@ -57,7 +55,7 @@ def serve(config_path: str | None, rerun: dict | None = None) -> int:
     if session is None:
         return 0
     try:
-        from service.sites import site_settings
+        from moorwatch.service.pipeline.sites import site_settings
 
         structures = {sc.id: site_settings(sc).structure for sc in cfg.sites}
         service = build_service(cfg, session, _sinks(cfg, structures))
@@ -74,7 +72,7 @@ def serve(config_path: str | None, rerun: dict | None = None) -> int:
 
 def router(listen: list[str]) -> int:
     stop = stop_on_signals()
-    with zenoh.open(zenoh_config("router", listen=listen)):
+    with open_session("router", listen=listen):
         print(f"moorwatch router listening on {', '.join(listen)}; Ctrl-C to stop", flush=True)
         stop.wait()
     return 0
@@ -82,7 +80,8 @@ def router(listen: list[str]) -> int:
 
 def simulate(site: str, scenario: str, rate_hz: float, speed: float | None, endpoints: list[str], prefix: str,
              seed: int) -> int:
-    from service.simulate import publish_blocks, scenario_blocks, scenario_by_name
+    from moorwatch.model.synthesis import scenario_blocks
+    from moorwatch.service.simulate import publish_blocks, scenario_by_name
 
     stop = stop_on_signals()
     sc = scenario_by_name(scenario)
@@ -112,9 +111,10 @@ def demo(out_dir: str = "demo-output", speed: float = 25.0, seed: int = 7, live:
     from rich.console import Console
     from rich.live import Live
 
-    from service.rerun_sink import RerunSink
-    from service.simulate import publish_blocks, scenario_blocks, scenario_by_name
-    from service.sites import site_settings
+    from moorwatch.model.synthesis import scenario_blocks
+    from moorwatch.service.pipeline.sites import site_settings
+    from moorwatch.service.rerun_sink import RerunSink
+    from moorwatch.service.simulate import publish_blocks, scenario_by_name
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -126,9 +126,8 @@ def demo(out_dir: str = "demo-output", speed: float = 25.0, seed: int = 7, live:
     console = Console()
     storm = scenario_by_name("storm")
     memory = MemorySink()
-    with zenoh.open(zenoh_config("router", listen=[endpoint])), \
-            zenoh.open(zenoh_config("client", [endpoint])) as svc_session, \
-            zenoh.open(zenoh_config("client", [endpoint])) as sim_session:
+    with open_session("router", listen=[endpoint]), open_session("client", [endpoint]) as svc_session, \
+            open_session("client", [endpoint]) as sim_session:
         settings = site_settings(cfg.sites[0])
         rec = rr.RecordingStream("moorwatch-demo")
         rec.save(str(rrd_path))

@@ -16,6 +16,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
+from moorwatch.model.wind import SampleBatch
+
 VERSION = 1
 MAX_MESSAGE_BYTES = 1_000_000
 MAX_SAMPLES = 20_000
@@ -227,3 +229,18 @@ def schemas() -> dict[str, dict]:
     """JSON Schemas of every message, by name (generated once: pydantic takes about 1.5 ms each
     time, which the MCAP sink used to pay on every update)."""
     return json.loads(_schemas())
+
+
+def batch_payload(b: SampleBatch, sensor: str | None = None) -> bytes:
+    """One logger block as a wind message (see docs/protocol.md)."""
+    samples = []
+    for i in range(len(b)):
+        s = {"time_ns": int(b.time_ns[i]), "u_m_s": float(b.u_m_s[i]), "v_m_s": float(b.v_m_s[i]),
+             "w_m_s": float(b.w_m_s[i])}
+        if b.temperature_k is not None:
+            s["temperature_k"] = float(b.temperature_k[i])
+        samples.append(s)
+    body = {"v": 1, "samples": samples}
+    if sensor:
+        body["sensor"] = sensor
+    return json.dumps(body).encode()

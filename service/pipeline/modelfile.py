@@ -7,8 +7,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from model.errors import ModelError
-from model.spec import ModelSpec, parse_model_toml
+from moorwatch.model.errors import ModelError
+from moorwatch.model.spec import ModelSpec, parse_model_toml
 
 DEFAULT_MODEL = "aerostat_50m"
 

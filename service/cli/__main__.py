@@ -1,0 +1,3 @@
+from moorwatch.service.cli.main import main
+
+raise SystemExit(main())
