@@ -23,11 +23,11 @@ from typing import Literal
 import numpy as np
 
 from moorwatch.model.errors import AnalysisInputError
+from moorwatch.model.timebase import NS
 
 StateName = Literal["normal", "pending", "firing", "recovering", "no_data"]
 Kind = Literal["overload", "slack"]
 Severity = Literal["warning", "critical"]
-NS = 1_000_000_000
 
 
 @dataclass(frozen=True)

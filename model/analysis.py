@@ -259,6 +259,13 @@ def static_solution(structure: Structure, speed_m_s: float, max_iter: int = 50) 
     return StaticSolution(speed_m_s, u, tensions, outputs, it), k
 
 
+def coulomb_gain(torque_n_m: float) -> float:
+    """c_eq sigma = sqrt(2/pi) T_c (N m): the product that stochastic linearisation of Coulomb
+    friction T_c sign(theta') holds fixed (see :func:`equivalent_coulomb_damping`); the
+    analysis and the response table solve c_eq = coulomb_gain / sigma(c_eq) with it."""
+    return math.sqrt(2.0 / math.pi) * torque_n_m
+
+
 def equivalent_coulomb_damping(torque_n_m: float, rate_rms_rad_s: float) -> float:
     """Stochastic linearisation of Coulomb friction T_c sign(theta'): for a Gaussian rate of
     RMS sigma, c_eq = E[theta' T_c sign(theta')]/E[theta'^2] = sqrt(2/pi) T_c / sigma
@@ -266,7 +273,7 @@ def equivalent_coulomb_damping(torque_n_m: float, rate_rms_rad_s: float) -> floa
     N m s/rad; infinite for sigma = 0."""
     if rate_rms_rad_s <= 0.0:
         return math.inf
-    return math.sqrt(2.0 / math.pi) * torque_n_m / rate_rms_rad_s
+    return coulomb_gain(torque_n_m) / rate_rms_rad_s
 
 
 def _frf(method: str, k: Array, m: Array, c: Array, modes: Modes, keep: Array, p: Array, q: Array,
@@ -368,7 +375,7 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
     if torque > 0.0 and has_bearing:
         sigma0 = rate_rms(0.0)
         if sigma0 > 0.0:
-            a = math.sqrt(2.0 / math.pi) * torque  # c_eq = sqrt(2/pi) T_c / sigma
+            a = coulomb_gain(torque)  # c_eq = a / sigma(c_eq)
 
             def g(x: float) -> float:  # root of log c - log(c_eq(sigma(c)))
                 return x - math.log(a / max(rate_rms(math.exp(x)), 1e-300))

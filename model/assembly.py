@@ -86,15 +86,55 @@ def _dof(name: str) -> int:
     return DOF_NAMES.index(name)
 
 
-def assemble(spec: ModelSpec) -> Structure:
-    """Assemble the model's constrained matrices. Raises :class:`ModelError` on a model that
-    cannot be assembled (a massless free DOF, say)."""
+@dataclass
+class _Frame:
+    """The constraint transform u_full = T q (``t``, (6 nodes, nq)) and how to read it: node
+    index and position (m), the slave -> master map of the rigid bodies, the independent DOFs
+    (node, dof) in column order."""
+
+    ids: tuple[str, ...]
+    index: dict[str, int]
+    pos: dict[str, Array]
+    master_of: dict[str, str]
+    indep: list[tuple[str, int]]
+    t: Array
+
+    @property
+    def nq(self) -> int:
+        return len(self.indep)
+
+    def rows(self, nid: str) -> Array:
+        """The six rows of T of a node (6, nq)."""
+        return self.t[6 * self.index[nid] : 6 * self.index[nid] + 6]
+
+    def element(self, a: str, b: str) -> Array:
+        """The rows of T of a two-node element's ends (12, nq)."""
+        return np.vstack([self.rows(a), self.rows(b)])
+
+    def dof_vector(self, node: str, node_j: str | None, dof: str) -> Array:
+        """The row of T of one DOF, less that of ``node_j``'s (a relative DOF) when given (nq,)."""
+        d = _dof(dof)
+        v = self.t[6 * self.index[node] + d].copy()
+        if node_j is not None:
+            v -= self.t[6 * self.index[node_j] + d]
+        return v
+
+
+@dataclass
+class _Matrices:
+    """K, M and C (nq, nq) as the element families add into them, in a fixed order (so that a
+    model's matrices are the same to the bit however the code is arranged)."""
+
+    k: Array
+    m: Array
+    c: Array
+
+
+def _constraints(spec: ModelSpec) -> _Frame:
+    """Rigid-body slaving, supports and the bearing (its five fixed DOFs): the transform T."""
     ids = tuple(n.id for n in spec.nodes)
     index = {nid: i for i, nid in enumerate(ids)}
     pos = {n.id: np.asarray(n.xyz_m, float) for n in spec.nodes}
-    n_full = 6 * len(ids)
-
-    # ---- constraint transform: full DOFs from independent DOFs ---------------------------
     master_of: dict[str, str] = {}
     for rb in spec.rigid_bodies:
         for s in rb.slaves:
@@ -114,7 +154,7 @@ def assemble(spec: ModelSpec) -> Structure:
                 continue
             col_of[(nid, d)] = len(indep)
             indep.append((nid, d))
-    t_full = np.zeros((n_full, len(indep)))
+    t_full = np.zeros((6 * len(ids), len(indep)))
     for nid in ids:
         r0 = 6 * index[nid]
         if nid in master_of:
@@ -130,90 +170,110 @@ def assemble(spec: ModelSpec) -> Structure:
                 c = col_of.get((nid, d))
                 if c is not None:
                     t_full[r0 + d, c] = 1.0
+    return _Frame(ids, index, pos, master_of, indep, t_full)
 
-    def rows(nid: str) -> slice:
-        return slice(6 * index[nid], 6 * index[nid] + 6)
 
-    def elem_t(a: str, b: str) -> Array:
-        return np.vstack([t_full[rows(a)], t_full[rows(b)]])
-
-    nq = len(indep)
-    k = np.zeros((nq, nq))
-    m = np.zeros((nq, nq))
-    c = np.zeros((nq, nq))
-    # masses
-    gravity_full = np.zeros(n_full)
+def _add_masses(spec: ModelSpec, fr: _Frame, mx: _Matrices) -> Array:
+    """Lumped masses into M; returns their weight on the full DOFs (N, +Z down)."""
+    gravity_full = np.zeros(fr.t.shape[0])
     g = spec.model.gravity_m_s2
     for ms in spec.masses:
         m6 = el.lumped_mass(ms.mass_kg, ms.axial_kg, ms.transverse_kg, np.array(ms.axis), np.array(ms.inertia_kg_m2))
-        tn = t_full[rows(ms.node)]
-        m += tn.T @ m6 @ tn
+        tn = fr.rows(ms.node)
+        mx.m += tn.T @ m6 @ tn
         if ms.gravity:
             # weight acts along +Z (down) on the translational mass: m_zz g
-            gravity_full[6 * index[ms.node] + 2] += m6[2, 2] * g
-    # trusses
-    truss_ids = tuple(t.id for t in spec.trusses)
+            gravity_full[6 * fr.index[ms.node] + 2] += m6[2, 2] * g
+    return gravity_full
+
+
+@dataclass
+class _Trusses:
+    geometric: Array  # (trusses, nq, nq) per unit tension
+    rows: Array  # (trusses, nq) tension per unit q
+    pretension_full: Array  # (6 nodes,) the installed tensions' pull on the nodes (N)
+
+
+def _add_trusses(spec: ModelSpec, fr: _Frame, mx: _Matrices) -> _Trusses:
+    """Mooring lines: elastic stiffness and mass into K and M; geometric stiffness per unit
+    tension, tension rows and the pretension's nodal forces kept apart."""
+    pos, nq = fr.pos, fr.nq
     geo = np.zeros((len(spec.trusses), nq, nq))
     truss_rows = np.zeros((len(spec.trusses), nq))
-    pre_full = np.zeros(n_full)
+    pre_full = np.zeros(fr.t.shape[0])
     for i, tr in enumerate(spec.trusses):
         a, b = tr.nodes
-        te = elem_t(a, b)
-        k += te.T @ el.truss_stiffness(pos[a], pos[b], tr.ea_n, 0.0) @ te
+        te = fr.element(a, b)
+        mx.k += te.T @ el.truss_stiffness(pos[a], pos[b], tr.ea_n, 0.0) @ te
         geo[i] = te.T @ (el.truss_stiffness(pos[a], pos[b], 0.0, 1.0)) @ te
-        m += te.T @ el.truss_mass(pos[a], pos[b], tr.mass_per_length_kg_m) @ te
+        mx.m += te.T @ el.truss_mass(pos[a], pos[b], tr.mass_per_length_kg_m) @ te
         truss_rows[i] = el.truss_tension_row(pos[a], pos[b], tr.ea_n) @ te
         if tr.pretension_n:
             nvec = (pos[b] - pos[a]) / np.linalg.norm(pos[b] - pos[a])
             # the installed tension pulls the two ends toward each other
-            pre_full[6 * index[a] : 6 * index[a] + 3] += tr.pretension_n * nvec
-            pre_full[6 * index[b] : 6 * index[b] + 3] -= tr.pretension_n * nvec
-    # beams
-    beam_k_local: dict[str, tuple[Array, Array]] = {}
-    beam_groups = []
+            pre_full[6 * fr.index[a] : 6 * fr.index[a] + 3] += tr.pretension_n * nvec
+            pre_full[6 * fr.index[b] : 6 * fr.index[b] + 3] -= tr.pretension_n * nvec
+    return _Trusses(geo, truss_rows, pre_full)
+
+
+def _add_beams(spec: ModelSpec, fr: _Frame, mx: _Matrices) -> list[tuple[str, Array, Array]]:
+    """Mast, boom and nose structure: stiffness, consistent mass and stiffness-proportional
+    damping into K, M and C; returns per beam (id, local stiffness (12, 12), local end
+    displacements per unit q (12, nq))."""
+    pos = fr.pos
+    groups = []
     for bm in spec.beams:
         a, b = bm.nodes
         length = float(np.linalg.norm(pos[b] - pos[a]))
         kl = el.beam_stiffness_local(length, bm.e_pa, bm.g_pa, bm.area_m2, bm.iy_m4, bm.iz_m4, bm.j_m4)
         ml = el.beam_mass_local(length, bm.mass_per_length_kg_m, (bm.iy_m4 + bm.iz_m4) / bm.area_m2)
         tt = el.beam_transform(pos[a], pos[b], np.array(bm.orientation))
-        te = elem_t(a, b)
+        te = fr.element(a, b)
         kq = te.T @ (tt.T @ kl @ tt) @ te
-        k += kq
-        m += te.T @ (tt.T @ ml @ tt) @ te
-        c += bm.stiffness_damping_s * kq
-        beam_k_local[bm.id] = (kl, tt @ te)
-        beam_groups.append((bm.id, kl, tt @ te))
-    # springs and dampers (global DOF)
-    def dof_vector(node: str, node_j: str | None, dof: str) -> Array:
-        d = _dof(dof)
-        v = t_full[6 * index[node] + d].copy()
-        if node_j is not None:
-            v -= t_full[6 * index[node_j] + d]
-        return v
+        mx.k += kq
+        mx.m += te.T @ (tt.T @ ml @ tt) @ te
+        mx.c += bm.stiffness_damping_s * kq
+        groups.append((bm.id, kl, tt @ te))
+    return groups
 
+
+def _add_springs_and_dampers(spec: ModelSpec, fr: _Frame, mx: _Matrices) -> tuple[dict[str, Array], Array]:
+    """Springs into K, dampers and the bearing's viscous damping into C; returns each spring's
+    force per unit q (nq,) and the bearing rotation's row of T (nq,; zeros without a bearing)."""
     spring_vec: dict[str, Array] = {}
     for sp in spec.springs:
-        v = dof_vector(sp.node, sp.node_j, sp.dof)
+        v = fr.dof_vector(sp.node, sp.node_j, sp.dof)
         spring_vec[sp.id] = sp.stiffness * v
-        k += sp.stiffness * np.outer(v, v)
+        mx.k += sp.stiffness * np.outer(v, v)
     for dp in spec.dampers:
-        v = dof_vector(dp.node, dp.node_j, dp.dof)
-        c += dp.damping * np.outer(v, v)
-    bearing_vec = np.zeros(nq)
-    rigid_yaw = np.zeros(nq)
+        v = fr.dof_vector(dp.node, dp.node_j, dp.dof)
+        mx.c += dp.damping * np.outer(v, v)
+    bearing_vec = np.zeros(fr.nq)
     if spec.bearing is not None:
-        bearing_vec = t_full[6 * index[spec.bearing.node] + 5].copy()
-        c += spec.bearing.viscous_n_m_s_rad * np.outer(bearing_vec, bearing_vec)
+        bearing_vec = fr.t[6 * fr.index[spec.bearing.node] + 5].copy()
+        mx.c += spec.bearing.viscous_n_m_s_rad * np.outer(bearing_vec, bearing_vec)
+    return spring_vec, bearing_vec
 
-    # ---- aerodynamics ------------------------------------------------------------------
+
+@dataclass
+class _Aero:
+    weathercock: Array  # (nq, nq) per U^2
+    damping: Array  # (nq, nq) per U
+    gust: Array  # (nq, 3) unit X, Y, Z forces at the centre of pressure
+    q_full: Array  # (6 nodes,) static aerodynamic load per unit dynamic pressure
+
+
+def _aerodynamics(spec: ModelSpec, fr: _Frame) -> _Aero:
+    """The paper's aerodynamic stiffness (the weathercock spring), the dampers of Eq. (8) without
+    gusts, the gust force inputs and the static aerodynamic load, all at the centre of pressure."""
     ae = spec.aero
-    cp, cb = ae.center_of_pressure, ae.center_of_buoyancy
+    cp = ae.center_of_pressure
     s, rho, lref = ae.reference_area_m2, ae.air_density_kg_m3, ae.reference_length_m
-    cp_rows = t_full[rows(cp)]
+    cp_rows = fr.rows(cp)
+    nq = fr.nq
     weathercock = np.zeros((nq, nq))
     if ae.weathercock_spring and spec.bearing is not None:
-        arm = math.hypot(*(pos[cp][:2] - pos[spec.bearing.node][:2]))
+        arm = math.hypot(*(fr.pos[cp][:2] - fr.pos[spec.bearing.node][:2]))
         if arm <= 0.0:
             raise ModelError("aero: the centre of pressure lies on the bearing axis; the weathercock arm is 0 m")
         vy = cp_rows[1]
@@ -227,56 +287,40 @@ def assemble(spec: ModelSpec) -> Structure:
     for d in range(3):
         aero_c += trans[d] * np.outer(cp_rows[d], cp_rows[d])
         aero_c += rot[d] * np.outer(cp_rows[3 + d], cp_rows[3 + d])
-    gust = cp_rows[0:3].T.copy()  # (nq, 3): unit X, Y, Z forces at the CP
+    gust = cp_rows[0:3].T.copy()
+    q_full = np.zeros(fr.t.shape[0])  # per unit dynamic pressure q (Pa)
+    q_full[6 * fr.index[cp] + 0] += s * ae.cx0
+    q_full[6 * fr.index[cp] + 2] += s * ae.cz0
+    q_full[6 * fr.index[cp] + 4] += s * lref * ae.cm0
+    return _Aero(weathercock, aero_c, gust, q_full)
 
-    # static loads: fixed part (gravity, buoyancy, pretension) and per-q part (U^2 scaled)
-    fixed_full = gravity_full + pre_full
-    fixed_full[6 * index[cb] + 2] -= ae.gross_lift_n  # buoyancy acts upward (-Z)
-    q_full = np.zeros(n_full)  # per unit dynamic pressure q (Pa)
-    q_full[6 * index[cp] + 0] += s * ae.cx0
-    q_full[6 * index[cp] + 2] += s * ae.cz0
-    q_full[6 * index[cp] + 4] += s * lref * ae.cm0
-    load_fixed = t_full.T @ fixed_full
-    load_q = t_full.T @ q_full
 
-    # ---- drop DOFs with neither stiffness nor mass ----------------------------------------
-    diag = np.abs(np.diag(k)) + np.abs(np.diag(m)) + np.abs(geo).sum(axis=(0, 1)) + np.abs(np.diag(weathercock))
-    keep = diag > 1e-12 * max(diag.max(), 1.0)
-    if spec.bearing is not None:
-        rigid_full = np.zeros(n_full)
-        origin = pos[spec.bearing.node]
-        for nid in ids:
-            r = pos[nid] - origin
-            # rotation about +Z through the bearing: u = e_z x r, theta = e_z
-            rigid_full[6 * index[nid] : 6 * index[nid] + 3] = np.cross([0.0, 0.0, 1.0], r)
-            rigid_full[6 * index[nid] + 5] = 1.0
-        rigid_yaw, *_ = np.linalg.lstsq(t_full, rigid_full, rcond=None)
-    sel = np.flatnonzero(keep)
-    labels = tuple(f"{indep[i][0]}.{DOF_NAMES[indep[i][1]]}" for i in sel)
+def _rigid_yaw(spec: ModelSpec, fr: _Frame) -> Array:
+    """q of a unit rotation of the whole system about +Z through the bearing (nq,)."""
+    rigid_full = np.zeros(fr.t.shape[0])
+    origin = fr.pos[spec.bearing.node]  # type: ignore[union-attr]
+    for nid in fr.ids:
+        r = fr.pos[nid] - origin
+        # rotation about +Z through the bearing: u = e_z x r, theta = e_z
+        rigid_full[6 * fr.index[nid] : 6 * fr.index[nid] + 3] = np.cross([0.0, 0.0, 1.0], r)
+        rigid_full[6 * fr.index[nid] + 5] = 1.0
+    rigid, *_ = np.linalg.lstsq(fr.t, rigid_full, rcond=None)
+    return rigid
 
-    def cut(a: Array) -> Array:
-        return a[np.ix_(sel, sel)]
 
-    mq = cut(m)
-    kq = cut(k)
-    dm = np.diag(mq)
-    massless = [labels[i] for i in range(len(sel)) if dm[i] <= 1e-12 * max(dm.max(), 1.0)]
-    if massless:
-        raise ModelError(
-            "free DOFs with stiffness but no mass: " + ", ".join(massless[:8])
-            + (" ..." if len(massless) > 8 else "")
-            + "; expected every free DOF to carry mass (give the element mass_per_length_kg_m or add a mass)"
-        )
-
-    # ---- outputs ------------------------------------------------------------------------
-    out_rows = np.zeros((len(spec.outputs), nq))
+def _outputs(spec: ModelSpec, fr: _Frame, trusses: _Trusses, spring_vec: dict[str, Array],
+             beam_groups: list[tuple[str, Array, Array]]) -> tuple[Array, Array]:
+    """Each output's row per unit q (outputs, nq) and its share of each line's pretension
+    (outputs, trusses): line tensions, spring forces, beam section resultants and nodal forces."""
+    out_rows = np.zeros((len(spec.outputs), fr.nq))
     out_offset = np.zeros((len(spec.outputs), len(spec.trusses)))
-    t_index = {tid: i for i, tid in enumerate(truss_ids)}
+    t_index = {tr.id: i for i, tr in enumerate(spec.trusses)}
     beams = {b.id: b for b in spec.beams}
+    beam_k_local = {bid: (kl, tte) for bid, kl, tte in beam_groups}
     for o_i, out in enumerate(spec.outputs):
         if out.kind == "tension":
             ti = t_index[out.element]
-            out_rows[o_i] = truss_rows[ti]
+            out_rows[o_i] = trusses.rows[ti]
             out_offset[o_i, ti] = 1.0
         elif out.kind == "spring":
             out_rows[o_i] = spring_vec[out.element]
@@ -291,41 +335,92 @@ def assemble(spec: ModelSpec) -> Structure:
             else:
                 ci = COMPONENT_INDEX[out.component]
                 bm = beams[out.element]
-                tt = el.beam_transform(pos[bm.nodes[0]], pos[bm.nodes[1]], np.array(bm.orientation))
+                tt = el.beam_transform(fr.pos[bm.nodes[0]], fr.pos[bm.nodes[1]], np.array(bm.orientation))
                 f_global = tt.T @ f_local  # forces nodes apply to the element, global axes
                 # the element exerts the opposite force on the node
                 out_rows[o_i] = -f_global[6 * end + ci]
-    pre = np.array([t.pretension_n for t in spec.trusses])
-    disp = t_full[rows(cb)][0:3]
+    return out_rows, out_offset
 
+
+def _hull(spec: ModelSpec, fr: _Frame, sel: NDArray[np.intp]) -> tuple[str | None, Array, Array]:
+    """The hull's rigid body: its master node (None if the centre of buoyancy is on none), the
+    master's rows of T on the kept coordinates (6, nq) and the hull's 6x6 mass about the master."""
+    cb = spec.aero.center_of_buoyancy
     hull_master = None
     for rb in spec.rigid_bodies:
         if cb in rb.slaves or cb == rb.master:
             hull_master = rb.master
-    hull_q = t_full[rows(hull_master)][:, sel] if hull_master else np.zeros((6, len(sel)))
+    hull_q = fr.rows(hull_master)[:, sel] if hull_master else np.zeros((6, len(sel)))
     hull_m6 = np.zeros((6, 6))
     if hull_master:
         for ms in spec.masses:
-            if ms.node == hull_master or master_of.get(ms.node) == hull_master:
+            if ms.node == hull_master or fr.master_of.get(ms.node) == hull_master:
                 m6 = el.lumped_mass(ms.mass_kg, ms.axial_kg, ms.transverse_kg, np.array(ms.axis),
                                     np.array(ms.inertia_kg_m2))
-                link = el.rigid_link(pos[ms.node] - pos[hull_master])
+                link = el.rigid_link(fr.pos[ms.node] - fr.pos[hull_master])
                 hull_m6 += link.T @ m6 @ link
+    return hull_master, hull_q, hull_m6
 
+
+def assemble(spec: ModelSpec) -> Structure:
+    """Assemble the model's constrained matrices, element family by family (masses, lines,
+    beams, springs and dampers, aerodynamics), then drop the DOFs with neither stiffness nor
+    mass. Raises :class:`ModelError` on a model that cannot be assembled (a massless free DOF,
+    say)."""
+    fr = _constraints(spec)
+    nq = fr.nq
+    mx = _Matrices(np.zeros((nq, nq)), np.zeros((nq, nq)), np.zeros((nq, nq)))
+    gravity_full = _add_masses(spec, fr, mx)
+    trusses = _add_trusses(spec, fr, mx)
+    beam_groups = _add_beams(spec, fr, mx)
+    spring_vec, bearing_vec = _add_springs_and_dampers(spec, fr, mx)
+    aero = _aerodynamics(spec, fr)
+    k, m, c, geo = mx.k, mx.m, mx.c, trusses.geometric
+
+    # static loads: fixed part (gravity, buoyancy, pretension) and per-q part (U^2 scaled)
+    cb = spec.aero.center_of_buoyancy
+    fixed_full = gravity_full + trusses.pretension_full
+    fixed_full[6 * fr.index[cb] + 2] -= spec.aero.gross_lift_n  # buoyancy acts upward (-Z)
+    load_fixed = fr.t.T @ fixed_full
+    load_q = fr.t.T @ aero.q_full
+
+    # ---- drop DOFs with neither stiffness nor mass ----------------------------------------
+    diag = np.abs(np.diag(k)) + np.abs(np.diag(m)) + np.abs(geo).sum(axis=(0, 1)) + np.abs(np.diag(aero.weathercock))
+    keep = diag > 1e-12 * max(diag.max(), 1.0)
+    rigid_yaw = _rigid_yaw(spec, fr) if spec.bearing is not None else np.zeros(nq)
+    sel = np.flatnonzero(keep)
+    labels = tuple(f"{fr.indep[i][0]}.{DOF_NAMES[fr.indep[i][1]]}" for i in sel)
+
+    def cut(a: Array) -> Array:
+        return a[np.ix_(sel, sel)]
+
+    mq = cut(m)
+    dm = np.diag(mq)
+    massless = [labels[i] for i in range(len(sel)) if dm[i] <= 1e-12 * max(dm.max(), 1.0)]
+    if massless:
+        raise ModelError(
+            "free DOFs with stiffness but no mass: " + ", ".join(massless[:8])
+            + (" ..." if len(massless) > 8 else "")
+            + "; expected every free DOF to carry mass (give the element mass_per_length_kg_m or add a mass)"
+        )
+
+    out_rows, out_offset = _outputs(spec, fr, trusses, spring_vec, beam_groups)
+    pre = np.array([t.pretension_n for t in spec.trusses])
+    hull_master, hull_q, hull_m6 = _hull(spec, fr, sel)
     return Structure(
         spec=spec,
-        node_ids=ids,
-        transform=t_full[:, sel],
+        node_ids=fr.ids,
+        transform=fr.t[:, sel],
         free_labels=labels,
-        k_struct=kq,
+        k_struct=cut(k),
         m=mq,
         c_struct=cut(c),
         geometric=np.ascontiguousarray(geo[:, sel][:, :, sel]),
-        weathercock=cut(weathercock),
-        aero_damping=cut(aero_c),
+        weathercock=cut(aero.weathercock),
+        aero_damping=cut(aero.damping),
         bearing_vector=bearing_vec[sel],
-        truss_ids=truss_ids,
-        truss_rows=truss_rows[:, sel],
+        truss_ids=tuple(t.id for t in spec.trusses),
+        truss_rows=trusses.rows[:, sel],
         pretension_n=pre,
         output_names=tuple(o.name for o in spec.outputs),
         output_units=tuple(o.unit for o in spec.outputs),
@@ -334,11 +429,11 @@ def assemble(spec: ModelSpec) -> Structure:
         output_tension_only=np.array([o.tension_only or o.kind == "tension" for o in spec.outputs]),
         load_static_fixed=load_fixed[sel],
         load_per_q=load_q[sel],
-        gust_inputs=gust[sel],
-        displacement_rows=disp[:, sel],
+        gust_inputs=aero.gust[sel],
+        displacement_rows=fr.rows(cb)[0:3][:, sel],
         rigid_yaw=rigid_yaw[sel] if spec.bearing is not None else np.zeros(len(sel)),
         hull_master_q=hull_q,
         hull_mass_6=hull_m6,
-        hull_cb_offset_m=(pos[cb] - pos[hull_master]) if hull_master else np.zeros(3),
+        hull_cb_offset_m=(fr.pos[cb] - fr.pos[hull_master]) if hull_master else np.zeros(3),
         beam_groups=tuple((bid, kl, tte[:, sel]) for bid, kl, tte in beam_groups),
     )

@@ -28,11 +28,6 @@ EULER_GAMMA = 0.5772156649015329
 BANDWIDTH_EXPONENT = 1.2
 
 
-def _phi(x: float) -> float:
-    """Standard normal CDF."""
-    return 0.5 * math.erfc(-x / math.sqrt(2.0))
-
-
 def _check(name: str, value: float, positive: bool = False) -> None:
     if not math.isfinite(value) or (value <= 0 if positive else value < 0):
         raise AnalysisInputError(f"{name} = {value!r}: expected a finite number {'> 0' if positive else '>= 0'}")
@@ -85,13 +80,27 @@ def crossing_rate_hz(p: Process, level: float, upper: bool = True) -> float:
     return p.nu0_hz * math.exp(-0.5 * r * r)  # Rice (1944), Eq. 3.3-11
 
 
+def point_probabilities(mean, m0, level, upper: bool = True) -> NDArray[np.float64]:
+    """Probability that a Gaussian load (``mean``, variance ``m0``; arrays that broadcast) is
+    beyond ``level`` at a given instant: 1 - Phi(r), r = (level - mean)/sigma above an upper
+    level, (mean - level)/sigma below a lower one; with no fluctuation (m0 = 0) 0 or 1 by
+    which side the mean is on (1 when it is exactly at the level). Element-wise; the one
+    definition (the pipeline's point-in-time probabilities and :func:`point_probability`).
+    With level = 0 and upper=False this is the paper's slack-line probability from static/RMS."""
+    mean, m0, level = np.asarray(mean, float), np.asarray(m0, float), np.asarray(level, float)
+    live = m0 > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sigma = np.sqrt(m0)
+        if upper:
+            r = np.where(live, (level - mean) / sigma, np.where(level > mean, np.inf, -np.inf))
+        else:
+            r = np.where(live, (mean - level) / sigma, np.where(level < mean, np.inf, -np.inf))
+    return scipy.special.ndtr(-r)
+
+
 def point_probability(p: Process, level: float, upper: bool = True) -> float:
-    """Probability that the load is beyond ``level`` at a given instant: 1 - Phi(r). With
-    level = 0 and upper=False this is the paper's slack-line probability from static/RMS."""
-    r = _reduced_level(p, level, upper)
-    if math.isinf(r):
-        return 0.0 if r > 0 else 1.0
-    return _phi(-r)
+    """:func:`point_probabilities` of one process."""
+    return float(point_probabilities(p.mean, p.m0, level, upper))
 
 
 def _exposure_and_method(exposure_s, method: str) -> np.ndarray:
@@ -223,11 +232,18 @@ def davenport_peak_factor(n) -> NDArray[np.float64]:
     return np.where(big, g + EULER_GAMMA / g, 1.0)
 
 
+def expected_maxima(mean, m0, m2, exposure_s) -> NDArray[np.float64]:
+    """Davenport's (1964) expected largest value over the exposure T (s): mean + g(nu0 T) sigma
+    (:func:`davenport_peak_factor`, Rice's :func:`moorwatch.model.moments.rice_rate_hz`), for
+    arrays that broadcast. Element-wise; the one definition."""
+    mean, m0 = np.asarray(mean, float), np.asarray(m0, float)
+    return mean + davenport_peak_factor(rice_rate_hz(m0, m2) * exposure_s) * np.sqrt(m0)
+
+
 def expected_maximum(p: Process, exposure_s: float) -> float:
-    """Davenport's (1964) expected largest value over T: mean + g(nu0 T) sigma
-    (:func:`davenport_peak_factor`)."""
+    """:func:`expected_maxima` of one process."""
     _check("exposure_s", exposure_s)
-    return p.mean + float(davenport_peak_factor(p.nu0_hz * exposure_s)) * p.sigma
+    return float(expected_maxima(p.mean, p.m0, p.m2, exposure_s))
 
 
 def design_level(p: Process, probability: float, exposure_s: float, upper: bool = True,
@@ -261,7 +277,9 @@ __all__ = [
     "davenport_peak_factor",
     "design_level",
     "exceedance_probability",
+    "expected_maxima",
     "expected_maximum",
+    "point_probabilities",
     "point_probability",
     "slack_probability",
 ]

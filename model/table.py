@@ -27,7 +27,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
-from moorwatch.model.analysis import LoadColumns, LoadResult, analyze, load_columns, load_results
+from moorwatch.model.analysis import LoadColumns, LoadResult, analyze, coulomb_gain, load_columns, load_results
 from moorwatch.model.assembly import Structure
 from moorwatch.model.errors import AnalysisInputError
 from moorwatch.model.moments import SpectralMoments
@@ -245,7 +245,7 @@ class ResponseTable:
         i.e. the root of c^2 (r0 + c r1) = a^2: Newton from the friction-free estimate."""
         if not (r0 > 0.0):
             return None
-        a2 = 2.0 / math.pi * self.torque_n_m**2
+        a2 = coulomb_gain(self.torque_n_m) ** 2
         c = math.sqrt(a2 / r0)
         for _ in range(50):
             f = c * c * (r0 + c * r1) - a2

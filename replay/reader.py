@@ -18,7 +18,7 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from moorwatch.model.errors import ModelError
+from moorwatch.replay.errors import LogError
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,7 @@ class Scan:
         try:
             self._fh = open(self.path, "rb")
         except OSError as exc:
-            raise ModelError(f"log {str(self.path)!r} cannot be opened: {exc}") from exc
+            raise LogError(f"log {str(self.path)!r} cannot be opened: {exc}") from exc
         try:
             try:
                 for rec in StreamReader(self._fh, skip_magic=False).records:
@@ -86,7 +86,7 @@ class Scan:
                         self.metadata[rec.name] = dict(rec.metadata)
             except (McapError, EOFError, ValueError, OSError) as exc:
                 if self._fh.tell() <= 8 and self.messages == 0 and not channels:
-                    raise ModelError(f"log {str(self.path)!r} is not an MCAP file: {exc}") from exc
+                    raise LogError(f"log {str(self.path)!r} is not an MCAP file: {exc}") from exc
                 self.truncated = True
                 self.error = f"{type(exc).__name__}: {exc}"
         finally:

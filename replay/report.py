@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from moorwatch.model.errors import ModelError
+from moorwatch.model.timebase import NS
+from moorwatch.replay.errors import LogError
 from moorwatch.replay.reader import Scan, read_metadata
 
-NS = 1_000_000_000
 U_EDGES = np.arange(0.0, 41.0, 1.0)
 TI_EDGES = np.arange(0.0, 0.52, 0.02)
 
@@ -145,7 +145,7 @@ class LogStats:
         self.truncated: list[str] = []
         for p in self.paths:
             if not p.is_file():
-                raise ModelError(f"log {str(p)!r} does not exist")
+                raise LogError(f"log {str(p)!r} does not exist")
         self.meta: dict = read_metadata(self.paths[0])
         self.thresholds = _thresholds(self.meta)
         for p in self.paths:
@@ -158,7 +158,7 @@ class LogStats:
             if scan.truncated:
                 self.truncated.append(str(p))
         if not self.sites:
-            raise ModelError(f"log(s) {', '.join(map(str, self.paths))}: no moorwatch channels (/<site>/...) found")
+            raise LogError(f"log(s) {', '.join(map(str, self.paths))}: no moorwatch channels (/<site>/...) found")
         for s in self.sites.values():
             for ep in s._open.values():
                 s.episodes.append({**ep, "ended_ns": None, "duration_s": (s.last_ns - ep["started_ns"]) / NS})

@@ -23,17 +23,17 @@ from typing import Any
 from pydantic import ValidationError
 
 from moorwatch.model.analysis import prepare
-from moorwatch.model.errors import ModelError
 from moorwatch.model.spec import parse_model_toml
+from moorwatch.model.timebase import NS
+from moorwatch.replay.errors import LogError
 from moorwatch.replay.reader import Scan, read_metadata
 from moorwatch.replay.sources import FieldMapping, Input, RecordedOutput, RejectInput, foreign_inputs, moorwatch_inputs
 from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig
-from moorwatch.service.pipeline.monitor import Monitor
+from moorwatch.service.pipeline.errors import ConfigError
+from moorwatch.service.pipeline.events import Events
+from moorwatch.service.pipeline.monitor import Monitor, SiteInput
 from moorwatch.service.pipeline.sinks import NullSink
-from moorwatch.service.pipeline.site import Events
 from moorwatch.service.pipeline.sites import build_pipelines
-
-NS = 1_000_000_000
 
 
 def recorded_config(path: str | Path) -> tuple[ServiceConfig | None, dict[str, str]]:
@@ -44,7 +44,7 @@ def recorded_config(path: str | Path) -> tuple[ServiceConfig | None, dict[str, s
         try:
             cfg = ServiceConfig.model_validate_json(meta["configuration"]["json"])
         except (ValidationError, KeyError) as exc:
-            raise ModelError(f"log {str(path)!r}: its recorded configuration is not valid: {exc}") from exc
+            raise LogError(f"log {str(path)!r}: its recorded configuration is not valid: {exc}") from exc
     return cfg, dict(meta.get("models", {}))
 
 
@@ -237,13 +237,13 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
     files = [Path(p) for p in paths]
     for p in files:
         if not p.is_file():
-            raise ModelError(f"log {str(p)!r} does not exist")
+            raise LogError(f"log {str(p)!r} does not exist")
     structures: dict = {}
     if config is None:
         cfg, models = (None, {}) if topic is not None else recorded_config(files[0])
         if cfg is None:
             if topic is None:
-                raise ModelError(f"log {str(files[0])!r} has no recorded configuration: give --config, or "
+                raise LogError(f"log {str(files[0])!r} has no recorded configuration: give --config, or "
                                  "--topic and --fields for a log from another recorder")
             cfg = ServiceConfig(sites=[SiteConfig(id=(sites or ["replay"])[0])], mcap={"path": None})
         structures = structures_from(models)
@@ -252,7 +252,7 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
     if sites:
         unknown = sorted(set(sites) - {s.id for s in cfg.sites})
         if unknown:
-            raise ModelError(f"--site {unknown}: not in the configuration; it has {[s.id for s in cfg.sites]}")
+            raise ConfigError(f"--site {unknown}: not in the configuration; it has {[s.id for s in cfg.sites]}")
         cfg = cfg.model_copy(update={"sites": [s for s in cfg.sites if s.id in sites]})
     pipelines = build_pipelines(cfg, structures)
     counter = _Counter()
@@ -282,19 +282,15 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
                 continue  # a rejection without an event time is placed by its log time
             n_inputs += 1
             if isinstance(item, RejectInput):
-                monitor.counts.received += 1
-                monitor.reject(item.site, item.reason, item.detail, item.time_ns, item.payload, item.recv_ns)
+                monitor.record_rejected(item.site, item.reason, item.detail, item.time_ns, item.payload, item.recv_ns)
                 continue
             samples = [s for s in item.samples if in_range(s.time_ns, start_ns, end_ns)]
             if not samples:
                 continue
             t = pacer.due(samples, time.sleep)
-            monitor.counts.received += 1
+            monitor.feed([SiteInput(item.site, samples, item.recv_ns)])
             if item.site not in pipelines:
-                monitor.reject(item.site, "unknown_site", f"site {item.site!r} is not configured", None, None,
-                               item.recv_ns)
                 continue
-            monitor.feed(item.site, samples, item.recv_ns)
             n_samples += len(samples)
             first = t if first is None else min(first, min(s.time_ns for s in samples))
             last = t if last is None else max(last, t)
@@ -315,7 +311,7 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
         seen = sorted(set().union(*(s.topics_seen for s in scans)))
         why = (f"{sum(s.messages for s in scans)} messages on {what} but no usable sample (rejected: "
                f"{dict(monitor.rejections)})" if any(s.messages for s in scans) else f"no messages on {what}")
-        raise ModelError(f"log(s) {', '.join(map(str, files))}: nothing usable: {why}; topics in the log: {seen}; "
+        raise LogError(f"log(s) {', '.join(map(str, files))}: nothing usable: {why}; topics in the log: {seen}; "
                          "for another recorder's log give --topic and --fields (see `moorwatch replay --help`)")
     return ReplayResult(
         files=[str(p) for p in files], truncated={str(s.path): s.error or "" for s in scans if s.truncated},

@@ -19,12 +19,12 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from moorwatch.model.errors import ModelError
+from moorwatch.model.timebase import NS
 from moorwatch.model.wind import REASONS
+from moorwatch.replay.errors import LogError
 from moorwatch.replay.reader import Record
 from moorwatch.service.pipeline.protocol import SonicSample
 
-NS = 1_000_000_000
 ESTIMATOR_REASONS = frozenset(REASONS)
 
 
@@ -164,7 +164,7 @@ class FieldMapping:
     def parse(cls, text: str | None, time_unit: str = "auto") -> FieldMapping:
         """From ``u=Ux,v=Uy,w=Uz,time=header.stamp`` (the names not given keep their defaults)."""
         if time_unit not in ("auto", "ns", "us", "ms", "s"):
-            raise ModelError(f"--time-unit {time_unit!r}: expected auto, ns, us, ms or s")
+            raise LogError(f"--time-unit {time_unit!r}: expected auto, ns, us, ms or s")
         vals: dict[str, Any] = {}
         for part in (text or "").split(","):
             if not part.strip():
@@ -172,7 +172,7 @@ class FieldMapping:
             key, sep, path = part.partition("=")
             key = key.strip()
             if not sep or key not in FIELDS or not path.strip():
-                raise ModelError(f"--fields {text!r}: item {part!r}: expected NAME=PATH with NAME one of "
+                raise LogError(f"--fields {text!r}: item {part!r}: expected NAME=PATH with NAME one of "
                                  f"{', '.join(FIELDS)}, for example u=Ux,v=Uy,w=Uz,time=header.stamp")
             vals[key] = path.strip()
         return cls(**vals, time_unit=time_unit)

@@ -5,8 +5,11 @@ the same code as `moorwatch serve`, without the network), with fixed receive tim
 is reproducible: a calm start, a ramp to 28 m/s that fires overload and slack alerts, and back
 down so that they clear. Faults in the stream: spikes, a NaN burst, a malformed message, an
 invalid sample and a message for an unknown site, so every path of the log is exercised.
-Regenerate it (and commit it) whenever a change to the pipeline changes its outputs on purpose;
-tests/test_replay.py then checks that replaying it reproduces what it recorded.
+Beside it, tests/data/golden.summary.json: the log's summary as `moorwatch report` computes it
+(counts, rejections by reason, alert episodes, highest probabilities), to read without tools.
+Regenerate both (and commit them) whenever a change to the pipeline changes its outputs on
+purpose; tests/test_replay.py then checks that replaying the log reproduces what it recorded and
+that its summary is the one written beside it.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from moorwatch.service.pipeline.sinks import McapSink
 from moorwatch.service.pipeline.sites import build_pipelines
 
 GOLDEN = Path(__file__).resolve().parents[1] / "tests" / "data" / "golden.mcap"
+SUMMARY = GOLDEN.with_suffix(".summary.json")
 SCENARIO = scenario_from_dict({"name": "golden", "segments": [
     {"duration_s": 120, "speed_m_s": 8.0, "intensity": 0.10},
     {"duration_s": 180, "speed_m_s": 8.0, "speed_end_m_s": 28.0, "intensity": 0.10, "intensity_end": 0.18},
@@ -70,12 +74,23 @@ def write(path: Path) -> dict:
     return {"accepted": mon.counts.accepted, "rejected": dict(mon.rejections)}
 
 
+def expected_summary(path: Path) -> dict:
+    """The log's summary (moorwatch.replay.report.LogStats), without the file names."""
+    from moorwatch.replay.report import LogStats
+
+    out = LogStats([path]).summary()
+    del out["files"]
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=GOLDEN)
     args = ap.parse_args()
     counts = write(args.out)
-    print(f"wrote {args.out} ({args.out.stat().st_size} bytes): {counts}")
+    summary = args.out.with_suffix(".summary.json")
+    summary.write_text(json.dumps(expected_summary(args.out), indent=1, sort_keys=True) + "\n")
+    print(f"wrote {args.out} ({args.out.stat().st_size} bytes): {counts}, and {summary}")
 
 
 if __name__ == "__main__":

@@ -1,11 +1,13 @@
 """The live service: Zenoh in, the pipeline, sinks and Zenoh out.
 
-Composition: :class:`Service` takes an open Zenoh session, the site pipelines and the sinks. A
-Zenoh callback only hands (key, payload, receive time) to a bounded queue and counts what it has
-to drop; one worker thread drains the queue in order, taking what has queued up as one batch
-(:meth:`moorwatch.service.pipeline.monitor.Monitor.handle_many`: the loads of a burst's updates are computed
-together), runs the pipelines and writes the Zenoh publications first and the log sinks after
-the burst. When idle it warms the response tables. Status queryables answer from a snapshot the
+Composition: :class:`Service` takes an open Zenoh session, the site pipelines and the sinks, and
+runs them through a :class:`moorwatch.service.pipeline.monitor.Monitor` of its own (the one
+replay uses), with the Zenoh publications as its immediate sink, the logs deferred to the end of
+a burst and failing sinks isolated (counted, logged, the service runs on). A Zenoh callback only
+hands (key, payload, receive time) to a bounded queue and counts what it has to drop; one worker
+thread drains the queue in order, taking what has queued up as one batch
+(:meth:`~moorwatch.service.pipeline.monitor.Monitor.handle_many`: the loads of a burst's updates
+are computed together). When idle it warms the response tables. Status queryables answer from a snapshot the
 worker keeps.
 """
 
@@ -21,13 +23,13 @@ import time
 import zenoh
 
 from moorwatch.service.pipeline.config import ServiceConfig
-from moorwatch.service.pipeline.monitor import Monitor
+from moorwatch.service.pipeline.events import Events
+from moorwatch.service.pipeline.monitor import ErrorPolicy, Monitor
 from moorwatch.service.pipeline.sinks import NullSink
-from moorwatch.service.pipeline.site import Events, SitePipeline
+from moorwatch.service.pipeline.site import SitePipeline
 from moorwatch.service.pipeline.sites import build_pipelines
 
 log = logging.getLogger("moorwatch.service")
-NS = 1_000_000_000
 
 
 def zenoh_config(mode: str, endpoints: list[str] | None = None, listen: list[str] | None = None,
@@ -97,19 +99,22 @@ class ZenohOutput(NullSink):
 MAX_BATCH = 256  # messages the worker takes at once from its queue
 
 
-class Service(Monitor):
-    """See the module docstring. ``pipelines``: site id -> pipeline; ``sinks``: MCAP, Rerun..."""
+class Service:
+    """See the module docstring. ``pipelines``: site id -> pipeline; ``sinks``: MCAP, Rerun...;
+    :attr:`monitor` holds the counts."""
 
     def __init__(self, session: zenoh.Session, pipelines: dict[str, SitePipeline], sinks: list, prefix: str,
                  queue_size: int = 10_000, config: dict | None = None):
         self.session = session
         self.prefix = prefix
-        super().__init__(pipelines, sinks, config, immediate=[ZenohOutput(session, prefix, list(pipelines))],
-                         defer=True)
+        self.pipelines = pipelines
+        self.monitor = Monitor(pipelines, sinks, config, immediate=[ZenohOutput(session, prefix, list(pipelines))],
+                               errors=ErrorPolicy.ISOLATE, defer_logs=True)
+        self.counts = self.monitor.counts  # the one Counts object, shared with the Zenoh callback
         self.q: queue.Queue = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
         self._snapshot: dict[str, bytes] = {}
-        self._alerts_cache: dict[str, tuple[int, bytes, float]] = {}  # version, JSON, when
+        self._alerts_cache: dict[str, tuple[int, list, bytes, float]] = {}  # version, alerts, JSON, when
         self._lock = threading.Lock()
         self.sub = session.declare_subscriber(f"{prefix}/*/wind", self._on_sample)
         self.queryables = [session.declare_queryable(f"{prefix}/status", self._on_query)]
@@ -120,11 +125,6 @@ class Service(Monitor):
         self._tables = list({id(p.table): p.table for p in pipelines.values() if p.table is not None}.values())
         self._worker = threading.Thread(target=self._run, name="moorwatch-pipeline", daemon=True)
         self._refresh_snapshot()
-        # what exists now (modules, models, pipelines) lives as long as the service: out of the
-        # garbage collector's full passes, which otherwise scan it all, 35 ms each at 200
-        # sites, in the middle of a burst (what is allocated later is still collected)
-        gc.collect()
-        gc.freeze()
         self._worker.start()
 
     # ---- Zenoh callbacks: hand off only -------------------------------------------------
@@ -142,6 +142,7 @@ class Service(Monitor):
 
     # ---- the worker ------------------------------------------------------------------------
     def _run(self) -> None:
+        mon = self.monitor
         last_flush = time.monotonic()
         gc_off_since: float | None = None
         while not self._stop.is_set() or not self.q.empty():
@@ -161,17 +162,17 @@ class Service(Monitor):
                 if gc_off_since is None:
                     gc.disable()
                     gc_off_since = time.monotonic()
-                self.handle_many(items)
+                mon.handle_many(items)
             now = time.monotonic()
             if gc_off_since is not None and (self.q.empty() or now - gc_off_since > 1.0):
                 gc.enable()
                 gc_off_since = None
             # outputs first: the logs are written once the burst is through (at most 0.25 s late)
-            if self.pending and (self.q.empty() or now - self.pending_since > 0.25):
-                self.drain()
+            if mon.pending and (self.q.empty() or now - mon.pending_since > 0.25):
+                mon.drain()
             # housekeeping once a second, between bursts (or when a second overdue)
             if now - last_flush >= 1.0 and (self.q.empty() or now - last_flush >= 2.0):
-                self.flush()
+                mon.flush()
                 self._refresh_snapshot()
                 last_flush = time.monotonic()
             # idle: fill the response tables around the wind speeds in use, a node (~8 ms) at a
@@ -179,7 +180,7 @@ class Service(Monitor):
             if self.q.empty() and not self._stop.is_set():
                 self._warm_tables()
         gc.enable()
-        self.drain()
+        mon.drain()
 
     def _warm_tables(self) -> None:
         for t in self._tables:
@@ -191,26 +192,26 @@ class Service(Monitor):
 
     def _refresh_snapshot(self) -> None:
         snap = {}
-        total = {"health": "ok", "counts": {"received": self.counts.received, "accepted": self.counts.accepted,
-                                            "dropped": self.counts.dropped, "rejected": dict(self.rejections),
-                                            "backlog": self.q.qsize(), "sink_errors": self.sink_errors},
-                 "sites": sorted(self.pipelines), "configuration": self.config}
+        mon = self.monitor
+        total = {"health": "ok", "counts": {"received": mon.counts.received, "accepted": mon.counts.accepted,
+                                            "dropped": mon.counts.dropped, "rejected": dict(mon.rejections),
+                                            "backlog": self.q.qsize(), "sink_errors": mon.sink_errors},
+                 "sites": sorted(self.pipelines), "configuration": mon.config}
         snap[f"{self.prefix}/status"] = json.dumps(total).encode()
         for site, pipe in self.pipelines.items():
             cached = self._alerts_cache.get(site)
-            if cached is None or cached[0] != pipe.alerts_version or time.monotonic() - cached[2] > 10.0:
+            if cached is None or cached[0] != pipe.alerts_version or time.monotonic() - cached[3] > 10.0:
                 # rebuilt when an alert state changed, and every 10 s for the peaks: 36 rules x 200
-                # sites each second was an eighth of the worker's time
+                # sites of pydantic dumps each second was an eighth of the worker's time
                 alerts = [a.model_dump() for a in pipe.current_alerts()]
-                cached = (pipe.alerts_version, json.dumps(alerts).encode(), time.monotonic())
+                cached = (pipe.alerts_version, alerts, json.dumps(alerts).encode(), time.monotonic())
                 self._alerts_cache[site] = cached
             est = pipe.last_estimate
             body = {"site": site, "health": "ok" if est is not None and est.sufficient else "no_data",
-                    "last_sample_ns": self.last_sample_ns[site], "counts": dict(self.site_counts[site]),
-                    "estimator_rejections": dict(pipe.estimator.rejections)}
-            # the alerts' JSON spliced in as it is cached, not encoded again each second
-            snap[f"{self.prefix}/{site}/status"] = json.dumps(body).encode()[:-1] + b', "alerts": ' + cached[1] + b"}"
-            snap[f"{self.prefix}/{site}/alerts"] = cached[1]
+                    "last_sample_ns": mon.last_sample_ns[site], "counts": dict(mon.site_counts[site]),
+                    "estimator_rejections": dict(pipe.estimator.rejections), "alerts": cached[1]}
+            snap[f"{self.prefix}/{site}/status"] = json.dumps(body).encode()
+            snap[f"{self.prefix}/{site}/alerts"] = cached[2]
         with self._lock:
             self._snapshot = snap
 
@@ -218,9 +219,9 @@ class Service(Monitor):
         """Block until the queue is drained (tests)."""
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            if self.q.empty() and not self.pending:
+            if self.q.empty() and not self.monitor.pending:
                 time.sleep(0.05)
-                if self.q.empty() and not self.pending:
+                if self.q.empty() and not self.monitor.pending:
                     return True
             time.sleep(0.02)
         return False
@@ -230,8 +231,7 @@ class Service(Monitor):
         self._stop.set()
         self._worker.join(timeout=30)
         self._refresh_snapshot()
-        gc.unfreeze()
-        for s in self.sinks:
+        for s in self.monitor.sinks:
             s.close()
         self.sub.undeclare()
         for qb in self.queryables:

@@ -14,9 +14,24 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from moorwatch.model.assembly import Structure
-from moorwatch.service.pipeline.site import Events
+from moorwatch.model.timebase import NS
+from moorwatch.service.pipeline.events import Events
 
-NS = 1_000_000_000
+
+def open_recording(app_id: str, mode: str, url: str | None = None, path: str | None = None) -> rr.RecordingStream:
+    """A recording of its own (never the global one) sent the way the configuration says:
+    ``mode`` 'spawn' (a local viewer), 'connect' (a viewer at ``url``, Rerun's default when
+    None) or 'save' (an .rrd file at ``path``)."""
+    rec = rr.RecordingStream(app_id)
+    if mode == "spawn":
+        rec.spawn()
+    elif mode == "connect":
+        rec.connect_grpc(url) if url else rec.connect_grpc()
+    elif mode == "save":
+        rec.save(path or f"{app_id}.rrd")
+    else:
+        raise ValueError(f"rerun mode {mode!r}: expected spawn, connect or save")  # the configuration checked it
+    return rec
 
 
 def blueprint(sites: list[str]) -> rrb.Blueprint:

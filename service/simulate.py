@@ -15,6 +15,7 @@ import zenoh
 from moorwatch.model.synthesis import SCENARIOS, Scenario, scenario_from_dict
 from moorwatch.model.wind import NS, SampleBatch
 from moorwatch.service.live import blocking_publisher
+from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.modelfile import read_toml
 from moorwatch.service.pipeline.protocol import batch_payload
 
@@ -55,4 +56,4 @@ def scenario_by_name(name: str) -> Scenario:
     path = Path(name)
     if path.suffix == ".toml":
         return scenario_from_dict(read_toml(path, "scenario file"), path.stem)
-    raise ValueError(f"scenario {name!r}: expected one of {sorted(SCENARIOS)} or a .toml file")
+    raise ConfigError(f"scenario {name!r}: expected one of {sorted(SCENARIOS)} or a .toml file")

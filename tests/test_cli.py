@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from moorwatch.service.cli.main import main
+from moorwatch.service.pipeline.errors import ConfigError
 
 
 def run(capsys, *argv):
@@ -49,12 +51,18 @@ def test_sweep_json_lists_each_speed(capsys):
     assert [d["turbulence_rms_m_s"] for d in data] == pytest.approx([1.0, 1.5, 2.0])
 
 
-def test_methods_agree_on_statics(capsys):
-    statics = {}
+def test_the_method_flag_reaches_the_analysis(capsys):
+    """--method selects the response method: the default (complex modal) is within 0.5 % of the
+    direct solve on every RMS (issue 2's criterion), and the paper's uncoupled method, which
+    ignores the non-proportional damping, is not."""
+    rms = {}
     for method in ("complex", "direct", "uncoupled"):
         _, out, _ = run(capsys, "analyze", "--json", "--method", method)
-        statics[method] = [ld["static"] for ld in json.loads(out)["loads"]]
-    assert statics["complex"] == statics["direct"] == statics["uncoupled"]
+        data = json.loads(out)
+        assert data["method"] == method
+        rms[method] = np.array([ld["rms"] for ld in data["loads"]])
+    assert np.abs(rms["complex"] / rms["direct"] - 1).max() < 0.005
+    assert np.abs(rms["uncoupled"] / rms["direct"] - 1).max() > 0.05
 
 
 def test_bad_model_file_is_a_clear_error(capsys, tmp_path):
@@ -79,7 +87,7 @@ def test_rerun_option_of_serve():
     assert rerun_override(["connect"]) == {"mode": "connect", "url": None}
     assert rerun_override(["spawn"]) == {"mode": "spawn"}
     assert rerun_override(None) is None
-    with pytest.raises(ValueError, match="expected spawn"):
+    with pytest.raises(ConfigError, match="expected spawn"):
         rerun_override(["save"])
 
 
@@ -96,5 +104,5 @@ def test_scenario_files(tmp_path):
     bad.write_text('[[segments]]\nduration_s = -5\nspeed_m_s = 10\n')
     with pytest.raises(AnalysisInputError, match="duration_s"):
         scenario_by_name(str(bad))
-    with pytest.raises(ValueError, match="expected one of"):
+    with pytest.raises(ConfigError, match="expected one of"):
         scenario_by_name("hurricane")

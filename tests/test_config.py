@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from moorwatch.model.errors import ModelError
 from moorwatch.service.pipeline.config import load_config
+from moorwatch.service.pipeline.errors import ConfigError
 
 
 def test_defaults_and_toml_and_environment(tmp_path, monkeypatch):
@@ -31,12 +31,12 @@ def test_defaults_and_toml_and_environment(tmp_path, monkeypatch):
 def test_bad_configuration_names_the_field(tmp_path, text, needle):
     f = tmp_path / "bad.toml"
     f.write_text(text)
-    with pytest.raises(ModelError, match=needle.replace("[", r"\[")):
+    with pytest.raises(ConfigError, match=needle.replace("[", r"\[")):
         load_config(f)
 
 
 def test_missing_file_is_an_error(tmp_path):
-    with pytest.raises(ModelError, match="does not exist"):
+    with pytest.raises(ConfigError, match="does not exist"):
         load_config(tmp_path / "nope.toml")
 
 

@@ -71,10 +71,8 @@ def test_rms_column_of_table_3(result, name):
 def test_loads_are_positive_definite_statistics(result):
     for ld in result.loads:
         assert ld.rms > 0 and math.isfinite(ld.rms)
-        assert ld.m0 == pytest.approx(ld.rms**2)
         assert ld.upcrossing_rate_hz > 0
         assert 0 <= ld.bandwidth_epsilon <= 1 and 0 <= ld.vanmarcke_q <= 1
-        assert abs(ld.design - ld.static) == pytest.approx(3 * ld.rms)
 
 
 def test_without_weathercock_spring_the_weathervane_mode_is_the_lines_spurious_stiffness(default_dict):

@@ -148,17 +148,27 @@ def test_crossing_rates_of_the_default_models_loads_match_monte_carlo(default_st
 @settings(max_examples=200, deadline=None)
 @given(mean=st.floats(-5e4, 5e4), sigma=st.floats(0.0, 2e4), rate=st.floats(1e-3, 5.0),
        limit=st.floats(1.0, 1e5), exposure=st.floats(1.0, 7200.0))
-def test_vectorised_point_probabilities_and_peaks_equal_the_scalar_ones(mean, sigma, rate, limit, exposure):
-    """The pipeline's vectorised point-in-time probabilities and expected maxima against the
-    scalar point_probability and expected_maximum, one component at a time."""
-    from moorwatch.model.exceedance import expected_maximum, point_probability
-    from moorwatch.service.pipeline.site import point_and_peak
+def test_point_probabilities_and_expected_maxima_against_their_closed_forms(mean, sigma, rate, limit, exposure):
+    """The vectorised point-in-time probabilities (the pipeline's) against the normal tail by
+    erfc, with the no-fluctuation limit (0 or 1 by the mean's side), and the expected maximum
+    against Davenport's formula written out, for a process whose Rice rate is ``rate``."""
+    from moorwatch.model.exceedance import expected_maxima, point_probabilities
 
     m0 = sigma**2
     m2 = (2 * math.pi * rate) ** 2 * m0
-    p = Process(mean, m0, 0.0, m2)
-    over, slack, peak = point_and_peak(np.array([mean]), np.array([m0]), np.array([m2]), np.array([limit]), exposure)
-    assert over[0] == pytest.approx(point_probability(p, limit) + point_probability(p, -limit, upper=False),
-                                    rel=1e-12, abs=1e-300)
-    assert slack[0] == pytest.approx(point_probability(p, 0.0, upper=False), rel=1e-12, abs=1e-300)
-    assert peak[0] == pytest.approx(expected_maximum(p, exposure), rel=1e-12, abs=1e-9)
+    over = point_probabilities([mean], [m0], [limit], True) + point_probabilities([mean], [m0], [-limit], False)
+    slack = point_probabilities([mean], [m0], 0.0, False)
+    if m0 > 0:
+        s = math.sqrt(m0)  # the value the function squares back (sigma**2 may round below 1e-308)
+        tail = lambda r: 0.5 * math.erfc(r / math.sqrt(2.0))  # noqa: E731
+        want_over = tail((limit - mean) / s) + tail((mean + limit) / s)
+        want_slack = tail(mean / s)
+        n = rate * exposure
+        g = math.sqrt(2 * math.log(n)) + 0.5772156649015329 / math.sqrt(2 * math.log(n)) if n > math.e else 1.0
+        assert expected_maxima([mean], [m0], [m2], exposure)[0] == pytest.approx(mean + g * s, rel=1e-9, abs=1e-9)
+    else:
+        want_over = float(abs(mean) >= limit)  # a load exactly at the level counts as beyond it
+        want_slack = float(mean <= 0)
+        assert expected_maxima([mean], [m0], [m2], exposure)[0] == mean
+    assert over[0] == pytest.approx(want_over, rel=1e-9, abs=1e-300)
+    assert slack[0] == pytest.approx(want_slack, rel=1e-9, abs=1e-300)

@@ -95,6 +95,8 @@ def test_the_bare_folder_names_are_not_importable_once_installed(tmp_path):
     names (model, service, replay) to the environment."""
     code = ("import importlib.util\n"
             "import moorwatch.model, moorwatch.service, moorwatch.replay, moorwatch.service.cli.main\n"
+            "from moorwatch.service.pipeline.modelfile import default_model_text\n"
+            "assert 'gross_lift_n' in default_model_text()  # the embedded model, found by the installed name\n"
             "print([n for n in ('model', 'service', 'replay') if importlib.util.find_spec(n) is not None])\n")
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr

@@ -120,7 +120,7 @@ def test_bad_messages_are_counted_and_good_samples_survive(router):
                    congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(1.0)
         deadline = time.monotonic() + 20
-        while time.monotonic() < deadline and service.counts.received < 6:
+        while time.monotonic() < deadline and service.monitor.counts.received < 6:
             time.sleep(0.05)
         service.wait_idle()
         reply = list(sender.get("moorwatch/site-a/status", timeout=5.0))
@@ -176,13 +176,13 @@ def test_a_failing_sink_is_counted_and_the_service_runs_on(router):
         time.sleep(0.5)
         publish_blocks(sim, "moorwatch/site-a/wind", blocks, None)
         deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and service.counts.received < len(blocks):
+        while time.monotonic() < deadline and service.monitor.counts.received < len(blocks):
             time.sleep(0.05)
         service.wait_idle()
         time.sleep(0.5)
         sub.undeclare()
         service.close()
-    assert service.counts.accepted == 20 * len(blocks)
-    assert service.sink_errors >= len(blocks) - 1  # every deferred write to it failed, counted
+    assert service.monitor.counts.accepted == 20 * len(blocks)
+    assert service.monitor.sink_errors >= len(blocks) - 1  # every deferred write to it failed, counted
     assert len(mem.samples_in) == 20 * len(blocks) and mem.loads  # the other sinks got everything
     assert len(loads) == len(mem.loads)  # and the outputs still went out

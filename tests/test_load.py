@@ -67,9 +67,9 @@ def test_hundred_sites_at_twenty_hertz_for_a_minute():
                 pubs[s].put(records[s][k])
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
-            done = service.counts.accepted + sum(
+            done = service.monitor.counts.accepted + sum(
                 sum(pipe.estimator.rejections.values()) for pipe in service.pipelines.values())
-            if done + service.counts.dropped >= published and service.q.empty():
+            if done + service.monitor.counts.dropped >= published and service.q.empty():
                 break
             time.sleep(0.2)
         stop.set()
@@ -78,8 +78,8 @@ def test_hundred_sites_at_twenty_hertz_for_a_minute():
             p.undeclare()
         service.close()
     rejected = sum(sum(pipe.estimator.rejections.values()) for pipe in service.pipelines.values())
-    assert service.counts.accepted + rejected + service.counts.dropped == published
-    assert service.counts.dropped == 0
-    assert service.counts.accepted >= 0.999 * published
+    assert service.monitor.counts.accepted + rejected + service.monitor.counts.dropped == published
+    assert service.monitor.counts.dropped == 0
+    assert service.monitor.counts.accepted >= 0.999 * published
     assert peak[0] - start_mb < 300  # MB: bounded by the windows, not by the stream
     assert all(pipe.last_loads is not None for pipe in service.pipelines.values())

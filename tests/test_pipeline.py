@@ -73,7 +73,7 @@ def test_a_burst_computes_each_site_to_the_bit_as_it_would_alone(tmp_path):
     from moorwatch.model.synthesis import SensorPose, sonic_record, split
     from moorwatch.model.turbulence import WindState
     from moorwatch.service.pipeline.modelfile import default_model_text
-    from moorwatch.service.pipeline.site import compute_loads
+    from moorwatch.service.pipeline.site import LoadJob, compute_loads
     from moorwatch.service.pipeline.sites import build_pipelines
 
     heavier = tmp_path / "heavier.toml"  # another model: 10 % more lift
@@ -97,10 +97,10 @@ def test_a_burst_computes_each_site_to_the_bit_as_it_would_alone(tmp_path):
         for sid in blocks:
             for pipes, out in ((burst, jobs), (alone, solo)):
                 pipe = pipes[sid]
-                out += [(pipe, e) for e in pipe.estimator.feed(blocks[sid][k]) if pipe.needs_loads(e)]
+                out += [LoadJob(pipe, e) for e in pipe.estimate(blocks[sid][k]).estimates if pipe.needs_loads(e)]
         together = compute_loads(jobs)
         for (pipe, e), (msg, probs) in zip(solo, together, strict=True):
-            msg1, probs1 = compute_loads([(pipe, e)])[0]
+            msg1, probs1 = compute_loads([LoadJob(pipe, e)])[0]
             assert msg1.model_dump_json() == msg.model_dump_json()
             assert probs1.tobytes() == probs.tobytes()
             compared += 1

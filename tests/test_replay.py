@@ -14,8 +14,8 @@ import zenoh
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from moorwatch.model.errors import ModelError
 from moorwatch.model.synthesis import Scenario, Segment, add_spikes, scenario_blocks
+from moorwatch.replay.errors import LogError
 from moorwatch.replay.reader import Scan
 from moorwatch.replay.run import replay
 from moorwatch.replay.sources import FieldMapping, time_ns_of
@@ -65,6 +65,19 @@ def test_golden_log_replays_to_its_recorded_outputs():
                             "unknown_site": 1}
 
 
+def test_the_golden_log_summary_is_the_one_written_beside_it():
+    """tests/data/golden.summary.json (written by scripts/make_golden_log.py with the log) is what
+    `moorwatch report` reads from the log: its counts, alert episodes and highest probabilities."""
+    from moorwatch.replay.report import LogStats
+
+    got = LogStats([GOLDEN]).summary()
+    del got["files"]
+    want = json.loads(GOLDEN.with_suffix(".summary.json").read_text())
+    assert json.loads(json.dumps(got)) == want
+    site = want["sites"]["golden"]
+    assert site["accepted"] == 7123 and site["alerts_fired"] >= 2 and site["alerts_cleared"] >= 1
+
+
 SC = Scenario("replay", (Segment(200.0, 14.0, 24.0, 0.12, 0.18), Segment(100.0, 24.0, None, 0.18)))
 
 
@@ -88,7 +101,7 @@ def _record_live(tmp_path: Path, cfg_kw: dict | None = None) -> tuple[Path, Memo
             if i % 50 == 3:
                 pub.put(b"not json")
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and service.counts.received < 306:
+        while time.monotonic() < deadline and service.monitor.counts.received < 306:
             time.sleep(0.1)
         service.wait_idle()
         pub.undeclare()
@@ -216,14 +229,14 @@ def test_a_foreign_log_replays_with_the_field_mapping(tmp_path):
     # and from the command line, with a clear error when the topic holds nothing
     assert main(["replay", str(path), "--topic", "/anemometer", "--fields", "u=Ux,v=Uy,w=Uz,time=header.stamp",
                  "--site", "replay"]) == 0
-    with pytest.raises(ModelError, match=r"nothing usable.*'/wind'.*topics in the log: \['/anemometer', '/gps'\]"):
+    with pytest.raises(LogError, match=r"nothing usable.*'/wind'.*topics in the log: \['/anemometer', '/gps'\]"):
         replay([path], [], cfg, topic="/wind", mapping=mapping)
-    with pytest.raises(ModelError, match="no usable sample"):
+    with pytest.raises(LogError, match="no usable sample"):
         replay([path], [], cfg, topic="/gps", mapping=mapping)
 
 
 def test_field_mapping_and_time_stamps_are_checked():
-    with pytest.raises(ModelError, match="item 'speed=Ux'"):
+    with pytest.raises(LogError, match="item 'speed=Ux'"):
         FieldMapping.parse("speed=Ux")
     assert time_ns_of({"sec": 3, "nsec": 5}) == 3 * 10**9 + 5
     assert time_ns_of(1_800_000_000.5) == 1_800_000_000_500_000_000
@@ -234,15 +247,15 @@ def test_field_mapping_and_time_stamps_are_checked():
 
 
 def test_replay_errors_name_the_problem(tmp_path):
-    with pytest.raises(ModelError, match="does not exist"):
+    with pytest.raises(LogError, match="does not exist"):
         replay([tmp_path / "nope.mcap"], [])
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"this is not an mcap file at all")
-    with pytest.raises(ModelError, match="not an MCAP file"):
+    with pytest.raises(LogError, match="not an MCAP file"):
         replay([junk], [])
     bare = tmp_path / "bare.mcap"
     _foreign_log(bare, [], bad=1)
-    with pytest.raises(ModelError, match="no recorded configuration"):
+    with pytest.raises(LogError, match="no recorded configuration"):
         replay([bare], [])
     assert main(["replay", str(bare)]) == 2
 
@@ -258,13 +271,14 @@ def test_publish_puts_the_recorded_samples_back_on_zenoh():
         time.sleep(0.3)
         assert main(["replay", str(GOLDEN), "--publish", "--endpoint", endpoint]) == 0
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and service.counts.accepted + sum(service.rejections.values()) < 7199:
+        mon = service.monitor
+        while time.monotonic() < deadline and mon.counts.accepted + sum(mon.rejections.values()) < 7199:
             time.sleep(0.1)
         service.wait_idle()
         service.close()
     # every sample the recording service saw, and the same verdicts on them
-    assert service.counts.accepted == 7123
-    assert dict(service.rejections) == {"spike": 72, "non_finite": 4}
+    assert service.monitor.counts.accepted == 7123
+    assert dict(service.monitor.rejections) == {"spike": 72, "non_finite": 4}
     assert transitions(mem.alerts) == transitions(recorded(GOLDEN, "alerts"))
 
 

@@ -41,7 +41,7 @@ def test_router_restart_mid_stream(tmp_path):
             for b in blocks[:100]:
                 tx.put("moorwatch/site-a/wind", batch_payload(b))
             time.sleep(1.0)
-            before = service.counts.accepted
+            before = service.monitor.counts.accepted
             router.close()
             time.sleep(1.0)
             for b in blocks[100:150]:  # lost: nobody routes them
@@ -49,7 +49,7 @@ def test_router_restart_mid_stream(tmp_path):
             router = zenoh.open(zenoh_config("router", listen=[endpoint]))
             deadline = time.monotonic() + 20
             sent_after = 0
-            while time.monotonic() < deadline and service.counts.accepted <= before:
+            while time.monotonic() < deadline and service.monitor.counts.accepted <= before:
                 if sent_after < 300:
                     tx.put("moorwatch/site-a/wind", batch_payload(blocks[150 + sent_after]))
                     sent_after += 1
@@ -62,7 +62,7 @@ def test_router_restart_mid_stream(tmp_path):
     finally:
         router.close()
     assert before >= 0.99 * 100 * 20  # all taken, but for a rare false spike
-    assert service.counts.accepted > before + 100 * 20  # it resumed after the restart
+    assert service.monitor.counts.accepted > before + 100 * 20  # it resumed after the restart
     times = sorted(s.time_ns for _, s in mem.samples_in)
     gaps = [b - a for a, b in zip(times[:-1], times[1:], strict=True) if b - a > 10**9]
     assert gaps and max(gaps) >= 40 * 10**9  # the log shows the gap (blocks 100..150 at least)

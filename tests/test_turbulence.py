@@ -20,7 +20,6 @@ from moorwatch.model.turbulence import (
     force_spectra,
     gaussian_series,
     gust_force_gains,
-    velocity_spectra,
     von_karman_longitudinal,
     von_karman_transverse,
 )
@@ -81,13 +80,15 @@ def test_bad_wind_state_names_the_field(field, value):
 
 
 def test_force_spectra_are_equation_9():
-    wind = WindState(20.0, 1.5)
-    w = np.geomspace(1e-3, 100, 50)
     g = gust_force_gains(20.0, 1.225, 337.0, 0.02, 1.3, 1.4)
     # consistent Eq. (8): X' = rho S U X0 u, Y' = rho S U Y_b v / 2, Z' = rho S U Z_a w / 2
     assert g == pytest.approx([1.225 * 337 * 20 * 0.02, 0.5 * 1.225 * 337 * 20 * 1.3, 0.5 * 1.225 * 337 * 20 * 1.4])
-    phi = force_spectra(w, wind, g)
-    np.testing.assert_allclose(phi, g[:, None] ** 2 * velocity_spectra(w, wind), rtol=1e-14)
+    # each force spectrum integrates to its gain squared times its component's variance (the
+    # Dryden spectra integrate to sigma^2 over 0..inf; the grid's tails hold under 1e-4 of it)
+    w = np.geomspace(1e-6, 1e5, 200_001)
+    phi = force_spectra(w, WindState(20.0, 1.5, 1.2, 0.9), g)
+    assert phi.shape == (3, w.size)
+    np.testing.assert_allclose(np.trapezoid(phi, w, axis=1), g**2 * np.array([1.5, 1.2, 0.9]) ** 2, rtol=1e-3)
 
 
 def test_synthesised_series_has_the_target_variance_and_spectrum():

@@ -7,11 +7,12 @@ import math
 import numpy as np
 import pytest
 import scipy.integrate
+from wind_reference import batch_statistics
 
 from moorwatch.model import synthesis as syn
 from moorwatch.model.errors import AnalysisInputError
 from moorwatch.model.turbulence import WindState, dryden_longitudinal
-from moorwatch.model.wind import NS, SampleBatch, WindEstimator, batch_statistics
+from moorwatch.model.wind import NS, SampleBatch, WindEstimator
 
 RATE = 20.0
 
@@ -34,7 +35,7 @@ def run(batch, heading, **kw):
     est = WindEstimator("s", RATE, heading_deg=heading, **kw)
     out = []
     for blk in syn.split(batch):
-        out += est.feed(blk)
+        out += est.feed(blk).estimates
     return est, out
 
 
@@ -179,7 +180,7 @@ def test_cup_and_vane_samples():
     d = 135.0 + rng.normal(0, 5.0, t.size)
     batch = SampleBatch.from_cup_and_vane(t, speed, d)
     est = WindEstimator("cup", 2.0)
-    out = est.feed(batch)
+    out = est.feed(batch).estimates
     e = out[-1]
     assert angle_diff(e.direction_deg, 135.0) < 1.0
     assert e.mean_speed_m_s == pytest.approx(10.0, rel=0.02)
@@ -205,7 +206,7 @@ def test_scale_recomputation_is_phased_by_site():
     changes = {}
     for site in ("alpha", "bravo"):
         est = WindEstimator(site, RATE, 0.0, window_s=60.0, scale_every_s=60.0)
-        out = [e for blk in syn.split(batch) for e in est.feed(blk)]
+        out = [e for blk in syn.split(batch) for e in est.feed(blk).estimates]
         every, phase = est.scale_every_ns, est.scale_phase_ns
         assert 0 <= phase < every and phase % est.cadence_ns == 0
         with_scale = [e for e in out if e.length_scale_u_m is not None]

@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
+import gc
 import socket
 import threading
 import time
 from pathlib import Path
 
+from moorwatch.model.timebase import NS
 from moorwatch.service.cli.signals import stop_on_signals
 from moorwatch.service.live import build_service, open_session, open_with_retry, zenoh_config
 from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig, load_config
 from moorwatch.service.pipeline.sinks import McapSink, MemorySink
-
-NS = 1_000_000_000
 
 
 def log_metadata(cfg: ServiceConfig) -> dict[str, dict[str, str]]:
@@ -32,17 +32,9 @@ def _sinks(cfg: ServiceConfig, structures: dict, extra: list | None = None) -> l
                               rotate_bytes=int(cfg.mcap.rotate_mb * 1e6) if cfg.mcap.rotate_mb else None,
                               rotate_s=cfg.mcap.rotate_s))
     if cfg.rerun.mode != "off":
-        import rerun as rr
+        from moorwatch.service.rerun_sink import RerunSink, open_recording
 
-        from moorwatch.service.rerun_sink import RerunSink
-
-        rec = rr.RecordingStream("moorwatch")
-        if cfg.rerun.mode == "spawn":
-            rec.spawn()
-        elif cfg.rerun.mode == "connect":
-            rec.connect_grpc(cfg.rerun.url) if cfg.rerun.url else rec.connect_grpc()
-        else:
-            rec.save(cfg.rerun.path or "moorwatch.rrd")
+        rec = open_recording("moorwatch", cfg.rerun.mode, cfg.rerun.url, cfg.rerun.path or "moorwatch.rrd")
         sinks.append(RerunSink(rec, structures))
     return sinks
 
@@ -59,6 +51,11 @@ def serve(config_path: str | None, rerun: dict | None = None) -> int:
 
         structures = {sc.id: site_settings(sc).structure for sc in cfg.sites}
         service = build_service(cfg, session, _sinks(cfg, structures))
+        # what exists now (modules, models, pipelines) lives as long as the process: out of the
+        # garbage collector's full passes, which otherwise scan it all, 35 ms each at 200 sites,
+        # in the middle of a burst (what is allocated later is still collected)
+        gc.collect()
+        gc.freeze()
         print(f"moorwatch: serving {', '.join(s.id for s in cfg.sites)} on {z.prefix}/*/wind; Ctrl-C to stop",
               flush=True)
         try:
@@ -200,8 +197,8 @@ def _table(pipe, service):
         po, ps = f"{over[0]:.3g} {over[1]}", f"{slack[0]:.3g} {slack[1]}"
     firing = sum(1 for s in pipe.bank.states if s.state in ("firing", "recovering"))
     nodata = " (no data)" if e is not None and not e.sufficient else ""
-    t.add_row(when + nodata, u, ti, po, ps, str(firing), str(service.counts.accepted),
-              str(sum(service.rejections.values())))
+    t.add_row(when + nodata, u, ti, po, ps, str(firing), str(service.monitor.counts.accepted),
+              str(sum(service.monitor.rejections.values())))
     return t
 
 

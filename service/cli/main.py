@@ -13,7 +13,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from moorwatch.model.errors import ModelError
 from moorwatch.model.turbulence import SPECTRUM_KINDS
+from moorwatch.replay.errors import LogError
+from moorwatch.service.cli.errors import UsageError
 from moorwatch.service.pipeline.config import rerun_override
+from moorwatch.service.pipeline.errors import ConfigError
 
 
 def _positive(text: str) -> float:
@@ -231,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
             n, dst = commands.recover(args.file, args.out)
             print(f"recovered {n} messages into {dst}")
             return 0
-    except (ModelError, ValueError) as exc:
+    except (ModelError, ConfigError, LogError, UsageError) as exc:  # a user's input; anything else is a bug
         print(f"moorwatch: error: {exc}", file=sys.stderr)
         return 2
     return 1

@@ -9,11 +9,10 @@ import time
 from datetime import UTC, datetime
 from pathlib import Path
 
-from moorwatch.model.errors import ModelError
+from moorwatch.model.timebase import NS
 from moorwatch.replay.run import recorded_config, replay
 from moorwatch.replay.sources import FieldMapping, WindInput
-
-NS = 1_000_000_000
+from moorwatch.service.cli.errors import UsageError
 
 
 def parse_time(text: str | None) -> int | None:
@@ -28,7 +27,7 @@ def parse_time(text: str | None) -> int | None:
     try:
         d = datetime.fromisoformat(text.replace("Z", "+00:00"))
     except ValueError:
-        raise ModelError(f"time {text!r}: expected ISO 8601 (2026-12-12T03:00:00Z) or seconds since the epoch") \
+        raise UsageError(f"time {text!r}: expected ISO 8601 (2026-12-12T03:00:00Z) or seconds since the epoch") \
             from None
     if d.tzinfo is None:
         d = d.replace(tzinfo=UTC)
@@ -88,14 +87,14 @@ def run_replay(args) -> int:
 
     args.rerun, args.logs = split_rerun_words(args.rerun, list(args.logs))
     if not args.logs:
-        raise ModelError("replay: expected at least one LOG.mcap")
+        raise UsageError("replay: expected at least one LOG.mcap")
     files = [str(f) for f in args.logs]
     mapping = FieldMapping.parse(args.fields, args.time_unit) if (args.fields or args.topic) else None
     cfg = load_config(args.config) if args.config else None
     start, end = parse_time(args.start), parse_time(args.end)
     speed = None if args.speed == "max" else float(args.speed)
     if speed is not None and not speed > 0:
-        raise ModelError(f"--speed {args.speed!r}: expected 'max' or a factor > 0")
+        raise UsageError(f"--speed {args.speed!r}: expected 'max' or a factor > 0")
     if args.publish:
         return _publish(files, args, mapping, start, end, speed)
     rec_cfg, models = (None, {}) if args.topic else recorded_config(files[0])
@@ -108,17 +107,13 @@ def run_replay(args) -> int:
             eff = ServiceConfig(sites=[SiteConfig(id=args.site[0] if args.site else "replay")])
         sinks.append(McapSink(args.out, metadata=_metadata(eff, models, files)))
     if args.rerun:
-        import rerun as rr
-
         from moorwatch.service.pipeline.config import rerun_override
         from moorwatch.service.pipeline.sites import site_settings
-        from moorwatch.service.rerun_sink import RerunSink
+        from moorwatch.service.rerun_sink import RerunSink, open_recording
 
         ov = rerun_override(args.rerun)
         if ov["mode"] != "off":
-            rec = rr.RecordingStream("moorwatch-replay")
-            {"spawn": lambda: rec.spawn(), "connect": lambda: rec.connect_grpc(ov.get("url")) if ov.get("url")
-             else rec.connect_grpc(), "save": lambda: rec.save(ov["path"])}[ov["mode"]]()
+            rec = open_recording("moorwatch-replay", ov["mode"], ov.get("url"), ov.get("path"))
             structures = {}
             if eff is not None:
                 from moorwatch.replay.run import structures_from

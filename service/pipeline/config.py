@@ -13,7 +13,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
-from moorwatch.model.errors import ModelError
+from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.modelfile import read_toml
 
 DEFAULT_LIMITS_N = {
@@ -104,10 +104,10 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> ServiceConf
         for err in exc.errors(include_url=False):
             loc = ".".join(str(x) for x in err["loc"])
             lines.append(f"{loc}: {err['msg']} (got {err.get('input')!r})")
-        raise ModelError(f"configuration {str(path) if path else '(defaults)'}: " + "; ".join(lines)) from exc
+        raise ConfigError(f"configuration {str(path) if path else '(defaults)'}: " + "; ".join(lines)) from exc
     ids = [s.id for s in cfg.sites]
     if len(set(ids)) != len(ids):
-        raise ModelError(f"configuration: duplicate site ids in {ids}")
+        raise ConfigError(f"configuration: duplicate site ids in {ids}")
     return cfg
 
 
@@ -122,4 +122,4 @@ def rerun_override(words: list[str] | None) -> dict | None:
         return {"mode": mode, "url": rest[0] if rest else None}
     if mode == "save" and len(rest) == 1:
         return {"mode": mode, "path": rest[0]}
-    raise ValueError(f"--rerun {' '.join(words)!r}: expected spawn, connect [URL], save FILE or off")
+    raise ConfigError(f"--rerun {' '.join(words)!r}: expected spawn, connect [URL], save FILE or off")

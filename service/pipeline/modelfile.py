@@ -9,13 +9,14 @@ from typing import Any
 
 from moorwatch.model.errors import ModelError
 from moorwatch.model.spec import ModelSpec, parse_model_toml
+from moorwatch.service.pipeline.errors import ConfigError
 
 DEFAULT_MODEL = "aerostat_50m"
 
 
 def default_model_text() -> str:
     """The TOML text of the embedded default model, the paper's 50 m aerostat."""
-    return (resources.files("model") / "data" / f"{DEFAULT_MODEL}.toml").read_text(encoding="utf-8")
+    return (resources.files("moorwatch.model") / "data" / f"{DEFAULT_MODEL}.toml").read_text(encoding="utf-8")
 
 
 def model_text(path: str | Path | None = None) -> str:
@@ -41,13 +42,14 @@ def load_model(path: str | Path | None = None) -> ModelSpec:
 
 def read_toml(path: str | Path, what: str) -> dict[str, Any]:
     """Read a TOML file; ``what`` names it in errors ('configuration file', 'scenario file').
-    Raises :class:`ModelError` when it is missing, unreadable or not TOML."""
+    Both are configuration: raises :class:`moorwatch.service.pipeline.errors.ConfigError` when
+    it is missing, unreadable or not TOML."""
     p = Path(path)
     if not p.exists():
-        raise ModelError(f"{what} {str(p)!r} does not exist")
+        raise ConfigError(f"{what} {str(p)!r} does not exist")
     try:
         return tomllib.loads(p.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError) as exc:
-        raise ModelError(f"{what} {str(p)!r} cannot be read: {exc}") from exc
+        raise ConfigError(f"{what} {str(p)!r} cannot be read: {exc}") from exc
     except tomllib.TOMLDecodeError as exc:
-        raise ModelError(f"{what} {str(p)!r} is not valid TOML: {exc}") from exc
+        raise ConfigError(f"{what} {str(p)!r} is not valid TOML: {exc}") from exc

@@ -16,6 +16,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
+from moorwatch.model.alerts import Kind, Severity, StateName
+from moorwatch.model.analysis import Method
 from moorwatch.model.wind import SampleBatch
 
 VERSION = 1
@@ -105,7 +107,7 @@ class LoadsMessage(_Msg):
     sigma_u_m_s: float
     sigma_v_m_s: float
     sigma_w_m_s: float
-    method: str
+    method: Method
     components: list[ComponentLoad]
 
 
@@ -117,10 +119,10 @@ class AlertMessage(_Msg):
     site: str
     identity: str
     component: str
-    kind: str
-    severity: str
-    from_state: str
-    to_state: str
+    kind: Kind
+    severity: Severity
+    from_state: StateName
+    to_state: StateName
     time_ns: int
     probability: float | None
     peak_probability: float

@@ -14,6 +14,8 @@ from typing import Any, Protocol
 
 from mcap.writer import CompressionType, Writer
 
+from moorwatch.model.timebase import NS
+from moorwatch.service.pipeline.events import Events
 from moorwatch.service.pipeline.protocol import (
     SAMPLES,
     AlertMessage,
@@ -22,9 +24,6 @@ from moorwatch.service.pipeline.protocol import (
     SonicSample,
     schemas,
 )
-from moorwatch.service.pipeline.site import Events
-
-NS = 1_000_000_000
 
 FOXGLOVE_LOG_SCHEMA = {
     "title": "foxglove.Log",

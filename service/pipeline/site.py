@@ -1,33 +1,43 @@
-"""The pipeline: wind samples in, estimates, loads, probabilities and alert transitions out.
+"""One site's pipeline: wind samples in, estimates, loads, probabilities and alert transitions out.
 
 One :class:`SitePipeline` per site, driven only by the samples' own timestamps (event time):
 the estimator publishes an estimate each cadence; each sufficient estimate reruns the modal
-random response at that wind state; exceedance probabilities over the exposure time feed the
-alert rules. It does no I/O: the live service feeds it from Zenoh and replay from MCAP, and both
-hand its events to the same sinks.
+random response at that wind state (:func:`compute_loads`, the one loads step, for one site or
+a burst of many); exceedance probabilities over the exposure time feed the alert rules. It does
+no I/O: the monitor (``moorwatch.service.pipeline.monitor``) runs it for the live service and
+for replay alike, and hands its events to the sinks.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal, NamedTuple
 
 import numpy as np
-import scipy.special
+from numpy.typing import NDArray
 
 from moorwatch.model.alerts import AlertBank, AlertRule, Transition
-from moorwatch.model.analysis import analyze, load_columns
+from moorwatch.model.analysis import Method, analyze, load_columns
 from moorwatch.model.assembly import Structure
 from moorwatch.model.exceedance import (
-    davenport_peak_factor,
     exceedance_probabilities,
+    expected_maxima,
+    point_probabilities,
     two_sided_exceedance_probabilities,
 )
-from moorwatch.model.moments import SpectralMoments, rice_rate_hz
+from moorwatch.model.moments import SpectralMoments
 from moorwatch.model.table import ResponseTable
 from moorwatch.model.turbulence import PAPER_SCALES_M, WindState
-from moorwatch.model.wind import QualityConfig, SampleBatch, WindEstimate, WindEstimator
-from moorwatch.service.pipeline.protocol import AlertMessage, ComponentLoad, EstimateMessage, LoadsMessage, none_if_nan
+from moorwatch.model.wind import Fed, QualityConfig, SampleBatch, WindEstimate, WindEstimator
+from moorwatch.service.pipeline.errors import ConfigError
+from moorwatch.service.pipeline.events import Events, alert_message, estimate_message
+from moorwatch.service.pipeline.protocol import AlertMessage, ComponentLoad, LoadsMessage
+
+#: 'table': the response through :class:`moorwatch.model.table.ResponseTable`; 'exact': a rerun
+ResponseMode = Literal["table", "exact"]
+#: 'paper': the paper's integral scales; 'estimated': the estimator's L_u with the paper's ratios
+Scales = Literal["paper", "estimated"]
 
 
 @dataclass(frozen=True)
@@ -65,55 +75,13 @@ class SiteSettings:
     cadence_s: float = 1.0
     exposure_s: float = 600.0
     k_design: float = 3.0
-    method: str = "complex"
-    scales: str = "paper"
-    response: str = "table"
+    method: Method = "complex"
+    scales: Scales = "paper"
+    response: ResponseMode = "table"
     grid_points: int = 640
     peak_points: int = 100
     thresholds: AlertThresholds = field(default_factory=AlertThresholds)
     quality: QualityConfig = field(default_factory=QualityConfig)
-
-
-@dataclass
-class Events:
-    """What one call produced, in event-time order within each list."""
-
-    estimates: list[EstimateMessage] = field(default_factory=list)
-    loads: list[LoadsMessage] = field(default_factory=list)
-    alerts: list[AlertMessage] = field(default_factory=list)
-    _json: dict[int, bytes] = field(default_factory=dict, repr=False, compare=False)
-
-    def extend(self, other: Events) -> None:
-        self.estimates += other.estimates
-        self.loads += other.loads
-        self.alerts += other.alerts
-
-    def encoded(self, msg: EstimateMessage | LoadsMessage | AlertMessage) -> bytes:
-        """A message's JSON, encoded once for every sink that sends it (MCAP, Zenoh)."""
-        key = id(msg)
-        out = self._json.get(key)
-        if out is None:
-            out = self._json[key] = msg.model_dump_json().encode()
-        return out
-
-
-def alert_message(site: str, tr: Transition, current: bool = False) -> AlertMessage:
-    r = tr.rule
-    return AlertMessage(site=site, identity=tr.identity, component=r.component, kind=r.kind, severity=r.severity,
-                        from_state=tr.from_state, to_state=tr.to_state, time_ns=tr.time_ns,
-                        probability=tr.probability, peak_probability=tr.peak_probability,
-                        started_ns=tr.started_ns, ended_ns=tr.ended_ns, current=current)
-
-
-def estimate_message(e: WindEstimate) -> EstimateMessage:
-    return EstimateMessage(
-        site=e.site, time_ns=e.time_ns, window_start_ns=e.start_ns, mean_speed_m_s=none_if_nan(e.mean_speed_m_s),
-        direction_deg=none_if_nan(e.direction_deg), sigma_u_m_s=none_if_nan(e.sigma_u_m_s),
-        sigma_v_m_s=none_if_nan(e.sigma_v_m_s), sigma_w_m_s=none_if_nan(e.sigma_w_m_s),
-        turbulence_intensity=none_if_nan(e.turbulence_intensity), count=e.count, availability=e.availability,
-        integral_time_s=e.integral_time_s, length_scale_u_m=e.length_scale_u_m,
-        length_scale_rel_uncertainty=e.length_scale_rel_uncertainty,
-        sigma_u_rel_uncertainty=e.sigma_u_rel_uncertainty, sufficient=e.sufficient, flags=list(e.flags))
 
 
 def table_key(s: SiteSettings) -> tuple:
@@ -126,34 +94,36 @@ def response_table(s: SiteSettings) -> ResponseTable:
                          peak_points=s.peak_points)
 
 
-def point_and_peak(mean: np.ndarray, m0: np.ndarray, m2: np.ndarray, limit: np.ndarray,
-                   exposure_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per component (arrays (o,)): the point-in-time probability of |load| beyond ``limit``,
-    1 - Phi(r_up) + Phi(-r_down) (:func:`moorwatch.model.exceedance.point_probability` both ways), that of
-    tension below zero, Phi(-mean/sigma), and Davenport's expected maximum over the exposure,
-    mean + g sigma (:func:`moorwatch.model.exceedance.davenport_peak_factor` of Rice's
-    :func:`moorwatch.model.moments.rice_rate_hz` times the exposure), all vectorised."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sigma = np.sqrt(m0)
-        live = m0 > 0
-        up = np.where(live, (limit - mean) / sigma, np.where(limit > mean, np.inf, -np.inf))
-        dn = np.where(live, (mean + limit) / sigma, np.where(-limit < mean, np.inf, -np.inf))
-        zero = np.where(live, mean / sigma, np.where(mean > 0, np.inf, -np.inf))
-        over = scipy.special.ndtr(-up) + scipy.special.ndtr(-dn)
-        slack = scipy.special.ndtr(-zero)
-        peak = davenport_peak_factor(rice_rate_hz(m0, m2) * exposure_s)
-    return over, slack, mean + peak * sigma
+class LoadJob(NamedTuple):
+    """One update whose loads are wanted: the site's pipeline and its estimate."""
+
+    pipeline: SitePipeline
+    estimate: WindEstimate
+
+
+class SiteLoads(NamedTuple):
+    """The loads of one update: its message and what the alert rules read, ``probabilities``
+    (2 o,) over the window's exposure: per component the overload probability (0 without a
+    limit), then per component the slack probability (0 where the component is not a line)."""
+
+    message: LoadsMessage
+    probabilities: NDArray[np.float64]
 
 
 class SitePipeline:
-    """Estimator, response, exceedance and alerts for one site (see the module docstring)."""
+    """Estimator, response, exceedance and alerts for one site (see the module docstring).
+
+    Per component (arrays (o,) in the model's output order, :attr:`components`): ``limits``
+    (N or N m; NaN without one), ``has_limit``, ``tension`` (tension-only: a line, with slack
+    rules); ``rule_index`` (rules,) maps each alert rule to its entry of
+    :attr:`SiteLoads.probabilities`."""
 
     def __init__(self, settings: SiteSettings, table: ResponseTable | None = None):
         """``table``: a response table to share with other sites of the same model, method,
         scales and design factor (see :func:`response_table`); made here when None."""
         self.settings = s = settings
         if s.response not in ("table", "exact"):
-            raise ValueError(f"site {s.site!r}: response = {s.response!r}: expected 'table' or 'exact'")
+            raise ConfigError(f"site {s.site!r}: response = {s.response!r}: expected 'table' or 'exact'")
         self.table = None
         if s.response == "table" and s.scales == "paper" and s.method != "uncoupled":
             self.table = table if table is not None else response_table(s)
@@ -162,84 +132,89 @@ class SitePipeline:
         names = list(s.structure.output_names)
         unknown = sorted(set(s.limits) - set(names))
         if unknown:
-            raise ValueError(f"site {s.site!r}: limits name components {unknown} that the model does not "
-                             f"have; expected some of {names}")
+            raise ConfigError(f"site {s.site!r}: limits name components {unknown} that the model does not "
+                              f"have; expected some of {names}")
         self.components = names
         tension = dict(zip(names, s.structure.output_tension_only.tolist(), strict=True))
         th = s.thresholds
         rules: list[AlertRule] = []
-        self._rule_index: list[int] = []  # index into the probability vector per rule
-        self.limit_vec = np.array([s.limits.get(n, math.nan) for n in names])
+        index: list[int] = []
         for i, n in enumerate(names):
             if n in s.limits:
                 for sev, thr in (("warning", th.overload_warning), ("critical", th.overload_critical)):
                     rules.append(AlertRule(s.site, n, "overload", sev, thr, th.for_s, th.clear_s, th.hysteresis))
-                    self._rule_index.append(i)
+                    index.append(i)
             if tension[n]:
                 for sev, thr in (("warning", th.slack_warning), ("critical", th.slack_critical)):
                     rules.append(AlertRule(s.site, n, "slack", sev, thr, th.for_s, th.clear_s, th.hysteresis))
-                    self._rule_index.append(len(names) + i)
+                    index.append(len(names) + i)
+        self.rule_index = np.array(index, dtype=np.intp)
+        self.limits = np.array([s.limits.get(n, math.nan) for n in names])
+        self.has_limit = np.isfinite(self.limits)
         self.tension = np.array([tension[n] for n in names])
-        # per update constants: the limits and the flags as lists
-        has = np.isfinite(self.limit_vec)
-        self._has_limit = has
-        self._limit0 = np.where(has, self.limit_vec, 0.0)
-        self._has_list, self._tension_list = has.tolist(), self.tension.tolist()
-        self._limit_list = self.limit_vec.tolist()
+        # the same as lists, for the messages' per-component loop
+        self._has_list, self._tension_list = self.has_limit.tolist(), self.tension.tolist()
+        self._limit_list = self.limits.tolist()
         self.bank = AlertBank(rules)
         self.alerts_version = 0  # counts the updates that changed an alert state (for status caches)
         self.last_loads: LoadsMessage | None = None
-        self.last_estimate: EstimateMessage | None = None
+        self.last_estimate = None
 
-    # ---- inputs --------------------------------------------------------------------------
-    def feed(self, batch: SampleBatch) -> Events:
-        return self.complete(self.estimator.feed(batch))
+    # ---- the steps -----------------------------------------------------------------------
+    def estimate(self, batch: SampleBatch) -> Fed:
+        """Step 1: the estimator takes ``batch``; the estimates it published and each sample's
+        verdict."""
+        return self.estimator.feed(batch)
 
-    def advance(self, time_ns: int) -> Events:
-        """Event time has reached ``time_ns`` with no further samples (end of a log)."""
-        return self.complete(self.estimator.advance(time_ns))
-
-    # ---- per estimate --------------------------------------------------------------------
     def needs_loads(self, e: WindEstimate) -> bool:
-        """An insufficient or calm estimate is never used for probabilities (alerts go no_data)."""
+        """Step 2 applies: an insufficient or calm estimate is never used for probabilities
+        (alerts go no_data)."""
         return bool(e.sufficient and e.mean_speed_m_s > 0.5)
 
-    def complete(self, estimates: list[WindEstimate], loads: list | None = None) -> Events:
-        """The events of ``estimates`` (in order): their messages, loads and alert transitions.
-        ``loads``: the :func:`compute_loads` results of those that :meth:`needs_loads`, in
-        order, when the caller computed them with other sites' (computed here when None)."""
-        if loads is None:
-            loads = compute_loads([(self, e) for e in estimates if self.needs_loads(e)])
+    def complete(self, estimates: list[WindEstimate], loads: list[SiteLoads]) -> Events:
+        """Step 3: the events of ``estimates`` (in order): their messages, loads and alert
+        transitions. ``loads``: the :func:`compute_loads` results of those that
+        :meth:`needs_loads`, in order."""
         ev = Events()
         it = iter(loads)
+        site = self.settings.site
         for e in estimates:
             msg = estimate_message(e)
             self.last_estimate = msg
             ev.estimates.append(msg)
             if not self.needs_loads(e):
-                ev.alerts += [alert_message(self.settings.site, t) for t in self.bank.update(None, e.time_ns)]
+                ev.alerts += [alert_message(site, t) for t in self.bank.update(None, e.time_ns)]
                 continue
             lmsg, probs = next(it)
             self.last_loads = lmsg
             ev.loads.append(lmsg)
-            ev.alerts += [alert_message(self.settings.site, t)
-                          for t in self.bank.update(probs[self._rule_index], e.time_ns)]
+            ev.alerts += [alert_message(site, t) for t in self.bank.update(probs[self.rule_index], e.time_ns)]
         if ev.alerts:
             self.alerts_version += 1
         return ev
 
+    def feed(self, batch: SampleBatch) -> Events:
+        """The three steps for this site alone (what the monitor does for a burst of sites)."""
+        estimates = self.estimate(batch).estimates
+        return self.complete(estimates, compute_loads([LoadJob(self, e) for e in estimates if self.needs_loads(e)]))
+
+    def advance(self, time_ns: int) -> Events:
+        """Event time has reached ``time_ns`` with no further samples (end of a log)."""
+        estimates = self.estimator.advance(time_ns)
+        return self.complete(estimates, compute_loads([LoadJob(self, e) for e in estimates if self.needs_loads(e)]))
+
+    # ---- pieces ----------------------------------------------------------------------------
     def wind_state(self, e: WindEstimate) -> WindState:
-        su = e.sigma_u_m_s
-        sv = e.sigma_v_m_s
-        sw = e.sigma_w_m_s if e.sigma_w_m_s is not None else None
+        """The wind state the response is computed at: the estimate's mean speed and sigmas, and
+        the integral scales by :attr:`SiteSettings.scales`."""
         if self.settings.scales == "estimated" and e.length_scale_u_m:
             lu = e.length_scale_u_m
             lv, lw = lu * PAPER_SCALES_M[1] / PAPER_SCALES_M[0], lu * PAPER_SCALES_M[2] / PAPER_SCALES_M[0]
         else:
             lu, lv, lw = PAPER_SCALES_M
-        return WindState(e.mean_speed_m_s, su, sv, sw, lu, lv, lw)
+        return WindState(e.mean_speed_m_s, e.sigma_u_m_s, e.sigma_v_m_s, e.sigma_w_m_s, lu, lv, lw)
 
-    def _message(self, e: WindEstimate, wind: WindState, row: dict[str, list]) -> LoadsMessage:
+    def loads_message(self, e: WindEstimate, wind: WindState, row: dict[str, list]) -> LoadsMessage:
         """The loads message of one update from its row of :func:`compute_loads`'s arrays (as
         lists)."""
         s = self.settings
@@ -270,24 +245,25 @@ class SitePipeline:
         return out
 
 
-def compute_loads(jobs: list[tuple[SitePipeline, WindEstimate]]) -> list[tuple[LoadsMessage, np.ndarray]]:
-    """The loads message and the alert rules' probability vector of each (pipeline, estimate),
-    in order: the modal random response at the estimate's wind state (the site's response
-    table, else :func:`moorwatch.model.analysis.analyze`), then the exceedance probabilities over the
-    exposure (overload: |load| beyond the limit, the two-sided first passage out of [-limit, limit];
-    slack: tension below zero), the point-in-time probabilities and the expected maxima.
+def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
+    """The loads of each update, in order: the modal random response at the estimate's wind
+    state (the site's response table, else :func:`moorwatch.model.analysis.analyze`), then over
+    the exposure the exceedance probabilities (overload: |load| beyond the limit, the two-sided
+    first passage out of [-limit, limit]; slack: tension below zero), the point-in-time
+    probabilities (:func:`moorwatch.model.exceedance.point_probabilities`) and the expected
+    maxima (:func:`moorwatch.model.exceedance.expected_maxima`).
 
-    The sites of one model go through each step together, as arrays (sites, outputs), by
+    The updates of one model go through each step together, as arrays (updates, outputs), by
     element-wise operations only: a site's numbers are the same to the bit whether it is
     computed alone (replay, one message at a time) or in a burst with others (the live
     service), which tests/test_pipeline.py checks."""
     out: list = [None] * len(jobs)
     groups: dict[int, list[int]] = {}
-    for i, (pipe, _) in enumerate(jobs):
-        groups.setdefault(id(pipe.settings.structure), []).append(i)
+    for i, job in enumerate(jobs):
+        groups.setdefault(id(job.pipeline.settings.structure), []).append(i)
     for idx in groups.values():
-        pipes = [jobs[i][0] for i in idx]
-        winds = [p.wind_state(jobs[i][1]) for p, i in zip(pipes, idx, strict=True)]
+        pipes = [jobs[i].pipeline for i in idx]
+        winds = [p.wind_state(jobs[i].estimate) for p, i in zip(pipes, idx, strict=True)]
         structure = pipes[0].settings.structure
         n, o = len(idx), len(structure.output_names)
         static, mom = np.zeros((n, o)), np.zeros((n, 4, o))
@@ -301,7 +277,7 @@ def compute_loads(jobs: list[tuple[SitePipeline, WindEstimate]]) -> list[tuple[L
             static[ks], mom[ks], done[ks] = got.static, got.moments, got.ok
         for k in np.flatnonzero(~done):  # no table, or outside it: the exact analysis
             s = pipes[k].settings
-            res = analyze(s.structure, winds[k], s.method, k_design=s.k_design, describe_modes=0,  # type: ignore[arg-type]
+            res = analyze(s.structure, winds[k], s.method, k_design=s.k_design, describe_modes=0,
                           grid_points=s.grid_points, peak_points=s.peak_points)
             m = res.moments
             static[k], mom[k] = res.static.outputs, (m.m0, m.m1, m.m2, m.m4)
@@ -310,21 +286,23 @@ def compute_loads(jobs: list[tuple[SitePipeline, WindEstimate]]) -> list[tuple[L
         moments = SpectralMoments(mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3])
         cols = load_columns(structure, static, moments, k_design)
         m0, m1, m2 = moments.m0, moments.m1, moments.m2
-        limits = np.stack([p._limit0 for p in pipes])
-        has = np.stack([p._has_limit for p in pipes])
+        has = np.stack([p.has_limit for p in pipes])
+        limits = np.where(has, np.stack([p.limits for p in pipes]), 0.0)
         # overload: |load| beyond the limit, the band [-limit, limit] left at least once (two-sided)
         p_over = np.where(has, two_sided_exceedance_probabilities(static, m0, m1, m2, limits, -limits, exposure),
                           np.nan)
         p_low = exceedance_probabilities(static, m0, m1, m2, 0.0, exposure, False)  # tension below zero
         p_slack = np.where(pipes[0].tension, p_low, np.nan)
-        now_over, now_slack, emax = point_and_peak(static, m0, m2, limits, exposure)
+        now_over = point_probabilities(static, m0, limits, True) + point_probabilities(static, m0, -limits, False)
+        now_slack = point_probabilities(static, m0, 0.0, False)
+        emax = expected_maxima(static, m0, m2, exposure)
         lists = {"static": static.tolist(), "rms": cols.rms.tolist(), "design": cols.design.tolist(),
                  "ups": cols.upcrossing_rate_hz.tolist(), "valid": cols.linear_valid.tolist(),
                  "p_over": p_over.tolist(), "p_slack": p_slack.tolist(), "now_over": now_over.tolist(),
                  "now_slack": now_slack.tolist(), "emax": emax.tolist()}
-        # what the alert rules read: one probability per (component, kind), overloads first, then
-        # slack, as SitePipeline._rule_index expects
+        # what the alert rules read (SiteLoads.probabilities): overloads first, then slack
         probs = np.nan_to_num(np.concatenate([p_over, p_slack], axis=1), nan=0.0)
         for k, (p, i) in enumerate(zip(pipes, idx, strict=True)):
-            out[i] = (p._message(jobs[i][1], winds[k], {key: val[k] for key, val in lists.items()}), probs[k])
+            row = {key: val[k] for key, val in lists.items()}
+            out[i] = SiteLoads(p.loads_message(jobs[i].estimate, winds[k], row), probs[k])
     return out

@@ -1,17 +1,5 @@
-"""Wind samples from sonic (or cup-and-vane) anemometers and the streaming wind estimator.
-
-Sensor frame of a sonic anemometer: x along the sensor's reference mark, whose compass bearing
-is ``heading_deg`` (clockwise from true north); z up along the sensor's axis; y = z x x, i.e.
-90 degrees anticlockwise from x seen from above (to the left of x). u, v, w (m/s) are the
-components of the air's velocity (where the air goes) along x, y, z. A sensor may be tilted:
-the estimator applies the double rotation (mean v = 0, then mean w = 0) to the window's mean
-vector and covariance matrix, so no levelling is needed.
-
-Cup-and-vane sensors give a horizontal speed and the direction the wind comes from; they are
-turned into u, v (w = 0) in a frame with x to true north (heading 0).
-
-Time: integer nanoseconds since the Unix epoch, the sensor's own sample time (event time).
-"""
+"""The streaming wind estimator of one site: accepted samples in, an estimate of the mean wind
+and its turbulence each cadence of event time out (see :class:`WindEstimator`)."""
 
 from __future__ import annotations
 
@@ -19,108 +7,31 @@ import math
 import zlib
 from collections import Counter
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
-import scipy.fft
 from numpy.typing import NDArray
 
 from moorwatch.model.errors import AnalysisInputError
-
-Array = NDArray[np.float64]
-NS = 1_000_000_000
-#: the spike test's reference statistics are renewed every this many intervals
-SPIKE_REFRESH = 5
-#: rejection reasons, in the order the checks run
-REASONS = ("non_finite", "out_of_range", "sensor_invalid", "diagnostic", "temperature", "late", "duplicate",
-           "stuck", "spike")
-
-
-@dataclass(frozen=True)
-class SampleBatch:
-    """A block of samples (a logger often sends one block a second).
-
-    ``time_ns`` (n,) int64; ``u_m_s``, ``v_m_s``, ``w_m_s`` (n,) float64 in the sensor frame;
-    optional ``temperature_k`` (n,) sonic temperature; ``diagnostic`` (n,) the vendor's raw
-    diagnostic word (0 = good); ``valid`` (n,) bool, the sensor's own validity flag.
-    ``horizontal_only``: w was not measured (cup and vane), sigma_w is not estimated."""
-
-    time_ns: NDArray[np.int64]
-    u_m_s: Array
-    v_m_s: Array
-    w_m_s: Array
-    temperature_k: Array | None = None
-    diagnostic: NDArray[np.int64] | None = None
-    valid: NDArray[np.bool_] | None = None
-    horizontal_only: bool = False
-
-    def __post_init__(self) -> None:
-        n = len(self.time_ns)
-        for name in ("u_m_s", "v_m_s", "w_m_s", "temperature_k", "diagnostic", "valid"):
-            arr = getattr(self, name)
-            if arr is not None and len(arr) != n:
-                raise AnalysisInputError(
-                    f"sample batch field {name} has {len(arr)} values, expected {n} (one per time)")
-
-    def __len__(self) -> int:
-        return len(self.time_ns)
-
-    @classmethod
-    def of(cls, time_ns, u, v, w, temperature_k=None, diagnostic=None, valid=None) -> SampleBatch:
-        """Build from sequences, converting types."""
-        return cls(np.asarray(time_ns, dtype=np.int64), np.asarray(u, float), np.asarray(v, float),
-                   np.asarray(w, float), None if temperature_k is None else np.asarray(temperature_k, float),
-                   None if diagnostic is None else np.asarray(diagnostic, dtype=np.int64),
-                   None if valid is None else np.asarray(valid, dtype=bool))
-
-    @classmethod
-    def from_cup_and_vane(cls, time_ns, speed_m_s, direction_from_deg, valid=None) -> SampleBatch:
-        """Horizontal speed (m/s) and the direction the wind comes from (degrees clockwise
-        from true north) -> u (toward north), v (toward west), w = 0, in a frame with heading 0."""
-        s = np.asarray(speed_m_s, float)
-        d = np.radians(np.asarray(direction_from_deg, float))
-        # the air moves toward d + 180: north component -s cos d, east -s sin d; y points west
-        return cls(np.asarray(time_ns, dtype=np.int64), -s * np.cos(d), s * np.sin(d), np.zeros_like(s),
-                   valid=None if valid is None else np.asarray(valid, dtype=bool), horizontal_only=True)
+from moorwatch.model.timebase import NS
+from moorwatch.model.wind.quality import (
+    REASONS,
+    SPIKE_REFRESH,
+    QualityConfig,
+    Reason,
+    instrument_checks,
+    inverse_3x3,
+    mahalanobis_outliers,
+    mark,
+    run_lengths,
+    verdict_labels,
+)
+from moorwatch.model.wind.samples import Array, SampleBatch, rotation_to_mean_wind
+from moorwatch.model.wind.scales import integral_scale
+from moorwatch.model.wind.window import IntervalBins, RunningWindow
 
 
-def rotation_to_mean_wind(mean: Array) -> Array:
-    """3x3 rotation R (double rotation) with R @ mean = (|mean|, 0, 0): first about z by
-    atan2(v, u), then about the new y by atan2(w, sqrt(u^2 + v^2)); written out, with
-    cos and sin taken from the components: R = [[cp ct, cp st, sp], [-st, ct, 0],
-    [-sp ct, -sp st, cp]]."""
-    u, v, w = mean.tolist()
-    h = math.hypot(u, v)
-    m = math.sqrt(h * h + w * w)
-    ct, st = (u / h, v / h) if h > 0 else (1.0, 0.0)
-    cp, sp = (h / m, w / m) if m > 0 else (1.0, 0.0)
-    return np.array([[cp * ct, cp * st, sp], [-st, ct, 0.0], [-sp * ct, -sp * st, cp]])
-
-
-def direction_from_deg(mean: Array, heading_deg: float) -> float:
-    """The direction the mean wind comes from, degrees clockwise from north, for a sensor whose
-    +x points to ``heading_deg``: the air goes toward heading - atan2(v, u)."""
-    toward = heading_deg - math.degrees(math.atan2(float(mean[1]), float(mean[0])))
-    return (toward + 180.0) % 360.0
-
-
-@dataclass(frozen=True)
-class QualityConfig:
-    """Data-quality limits. Speeds in m/s, temperatures in K, times in s."""
-
-    max_component_m_s: float = 75.0
-    min_temperature_k: float = 200.0
-    max_temperature_k: float = 350.0
-    spike_sigmas: float = 5.5  # Mahalanobis radius; Vickers and Mahrt (1997) use 3.5 sigma per component
-    spike_window_s: float = 300.0  # V&M's 5-min window
-    spike_max_consecutive: int = 3  # longer runs are a real change, not spikes (V&M)
-    spike_min_sigma_m_s: float = 0.1
-    stuck_samples: int = 20  # identical consecutive samples that mark a stuck sensor
-    lateness_s: float = 0.5  # how late a sample may come before its update is published
-    min_availability: float = 0.8
-
-
-class WindEstimate(NamedTuple):
+@dataclass(frozen=True, slots=True, kw_only=True)
+class WindEstimate:
     """The wind over the window [start_ns, end_ns); ``time_ns`` = end_ns, the update time.
 
     ``mean_speed_m_s``: the streamwise mean |mean vector| (double rotation); direction the wind
@@ -128,8 +39,9 @@ class WindEstimate(NamedTuple):
     intensity sigma_u/U; ``count`` accepted samples; ``availability`` = count / (window x rate);
     integral time (s) and length (m, Taylor: L = U T) scales of u with relative uncertainty;
     ``sigma_u_rel_uncertainty`` = sqrt(T/(2 W)) from the effective number of independent samples;
-    ``sufficient``: enough data to act on; ``flags``: the quality flags raised. Immutable (a
-    named tuple: one is made every second per site, and its construction is cheap)."""
+    ``sufficient``: enough data to act on; ``flags``: the quality flags raised;
+    ``mean_sensor_m_s``: the mean vector in the sensor frame (m/s); ``tilt_deg``: its angle
+    above the sensor's horizontal plane. Built by keyword."""
 
     site: str
     time_ns: int
@@ -152,93 +64,18 @@ class WindEstimate(NamedTuple):
     tilt_deg: float
 
 
-class _Bins:
-    """Per-cadence-interval sums in a ring of arrays: count, sum of (x - ref) (3,) and sum of
-    (x - ref)(x - ref)^T (3, 3), with ``ref`` a fixed reference velocity (the first sample)
-    so that the window's covariance S2/n - d d^T loses no digits to a large mean wind."""
+@dataclass(frozen=True)
+class Fed:
+    """What one :meth:`WindEstimator.feed` produced: the estimates it published, in event-time
+    order, and ``verdicts`` (n,) int8 per sample of the batch in its input order (0 accepted,
+    else a :class:`Reason`)."""
 
-    def __init__(self, size: int):
-        self.size = size
-        self.index = np.full(size, -(2**62), dtype=np.int64)  # which interval each slot holds
-        self.n = np.zeros(size)
-        self.s1 = np.zeros((size, 3))
-        self.s2 = np.zeros((size, 3, 3))
-        self.ref: Array | None = None
-        self.max_index = -(2**62)
-        self.windows: list[_Running] = []
+    estimates: list[WindEstimate]
+    verdicts: NDArray[np.int8]
 
-    def _slot(self, b: int) -> int:
-        k = b % self.size
-        if self.index[k] != b:
-            self.index[k] = b
-            self.n[k] = 0.0
-            self.s1[k] = 0.0
-            self.s2[k] = 0.0
-        return k
-
-    def add(self, b: int, xs: Array) -> None:
-        """Add samples xs (m, 3) of interval b (and to every running window that holds b)."""
-        if self.ref is None:
-            self.ref = xs[0].copy()
-        k = self._slot(b)
-        d = xs - self.ref
-        m, s1, s2 = float(xs.shape[0]), d.sum(axis=0), d.T @ d
-        self.n[k] += m
-        self.s1[k] += s1
-        self.s2[k] += s2
-        self.max_index = max(self.max_index, b)
-        for win in self.windows:
-            if win.first is not None and b >= win.first:
-                win.n += m
-                win.s1 += s1
-                win.s2 += s2
-
-
-class _Running:
-    """Running sums over intervals [first, newest] of a :class:`_Bins`, so that a window costs
-    O(1) per update: intervals are added as their samples arrive and subtracted as they leave.
-    Every ``exact_every`` queries the sums are recomputed from the bins (no drift)."""
-
-    def __init__(self, bins: _Bins, exact_every: int = 600):
-        self.bins = bins
-        self.first: int | None = None
-        self.n = 0.0
-        self.s1 = np.zeros(3)
-        self.s2 = np.zeros((3, 3))
-        self.exact_every = exact_every
-        self._queries = 0
-        bins.windows.append(self)
-
-    def _exact(self, first: int) -> None:
-        b = self.bins
-        sel = (b.index >= first).astype(float)
-        self.first = first
-        self.n = float(sel @ b.n)
-        self.s1 = sel @ b.s1
-        self.s2 = (sel @ b.s2.reshape(b.size, 9)).reshape(3, 3)
-
-    def query(self, first: int, last: int) -> tuple[int, Array, Array]:
-        """(count, mean (3,), scatter about the mean (3, 3)) of intervals first..last."""
-        b = self.bins
-        self._queries += 1
-        if self.first is None or first < self.first or first - self.first > 8 or self._queries % self.exact_every == 0:
-            self._exact(first)
-        while self.first < first:
-            k = self.first % b.size
-            if b.index[k] == self.first:
-                self.n -= b.n[k]
-                self.s1 = self.s1 - b.s1[k]
-                self.s2 = self.s2 - b.s2[k]
-            self.first += 1
-        n, s1, s2 = self.n, self.s1, self.s2
-        for extra in range(last + 1, b.max_index + 1):  # intervals newer than the window
-            k = extra % b.size
-            if b.index[k] == extra:
-                n, s1, s2 = n - b.n[k], s1 - b.s1[k], s2 - b.s2[k]
-        if n <= 0 or b.ref is None:
-            return 0, np.zeros(3), np.zeros((3, 3))
-        dm = s1 / n
-        return int(round(n)), b.ref + dm, s2 - n * np.outer(dm, dm)
+    def labels(self) -> list[str]:
+        """The verdicts as labels: '' for accepted, else the reason's label."""
+        return verdict_labels(self.verdicts)
 
 
 class WindEstimator:
@@ -289,9 +126,9 @@ class WindEstimator:
         self.scale_phase_ns = (zlib.crc32(site.encode()) % periods) * self.cadence_ns
         self.quality = q = quality or QualityConfig()
         self.spike_bins = max(1, round(q.spike_window_s * NS / self.cadence_ns))
-        self._bins = _Bins(self.n_bins + self.spike_bins + 4)
-        self._main = _Running(self._bins)
-        self._spike_win = _Running(self._bins)
+        self._bins = IntervalBins(self.n_bins + self.spike_bins + 4)
+        self._main = RunningWindow(self._bins)
+        self._spike_win = RunningWindow(self._bins)
         self.rejections: Counter[str] = Counter()
         self.accepted = 0
         self.gaps = 0
@@ -314,7 +151,6 @@ class WindEstimator:
         self._pending_bin = 0
         self._pending_due = 0
         self._pending_has_temp = False
-        self.last_verdicts = np.zeros(0, dtype=np.int8)
         self._scale: tuple[float | None, float | None, float | None] = (None, None, None)
         self._scale_at: int | None = None
         self.stuck_seen = 0
@@ -337,14 +173,12 @@ class WindEstimator:
             else:
                 floor = self.quality.spike_min_sigma_m_s**2
                 cov = scatter / (n - 1) + floor * np.eye(3)
-                self._spike_ref = (key, mean, _inverse_3x3(cov))
+                self._spike_ref = (key, mean, inverse_3x3(cov))
         _, mean, icov = self._spike_ref
         return None if mean is None else (mean, icov)
 
     def _is_outlier(self, x: Array, ref: tuple[Array, Array]) -> NDArray[np.bool_]:
-        mean, icov = ref
-        d = np.atleast_2d(x) - mean
-        return ((d @ icov) * d).sum(axis=1) > self.quality.spike_sigmas**2
+        return mahalanobis_outliers(x, ref[0], ref[1], self.quality.spike_sigmas)
 
     def _remember(self, times: NDArray[np.int64]) -> None:
         times = times[-self._seen.size:]
@@ -411,20 +245,20 @@ class WindEstimator:
                                 np.array(cols[3], float), np.array(cols[4], float) if self._pending_has_temp else None,
                                 np.array(cols[5], dtype=np.int64), np.array(cols[6], dtype=bool))
             self._pending_has_temp = False
-            out = self.feed(batch)
+            out = self.feed(batch).estimates
         if until_ns is not None:
             out.extend(self._publish_until(int(until_ns)))
         return out
 
     # ---- batches ------------------------------------------------------------------------
-    def feed(self, batch: SampleBatch) -> list[WindEstimate]:
+    def feed(self, batch: SampleBatch) -> Fed:
         """Take a batch (in any order; it is sorted by time first); returns the estimates it
-        caused to be published. Equivalent to :meth:`feed_one` on each sample in time order:
+        caused to be published and each sample's verdict. Equivalent to :meth:`feed_one` on each sample in time order:
         within a sorted batch no sample can be late for an update its own batch triggers, and
         the spike reference of an interval ends one interval earlier."""
         n = len(batch)
         if n == 0:
-            return []
+            return Fed([], np.zeros(0, dtype=np.int8))
         if batch.horizontal_only:
             self._horizontal_only = True
         in_order = n == 1 or bool((batch.time_ns[1:] >= batch.time_ns[:-1]).all())
@@ -439,62 +273,23 @@ class WindEstimator:
         out = self._publish_until(int(t[0]))
         bad = self._feed_sorted(batch, order, t, x, t // self.cadence_ns)
         if in_order:
-            self.last_verdicts = bad
+            verdicts = bad
         else:
-            verdict = np.empty(n, dtype=np.int8)
-            verdict[order] = bad
-            self.last_verdicts = verdict
+            verdicts = np.empty(n, dtype=np.int8)
+            verdicts[order] = bad
         out.extend(self._publish_until(int(t[-1])))
-        return out
-
-    def verdicts(self) -> list[str]:
-        """Per sample of the last :meth:`feed`, in its input order: '' for accepted, else the
-        rejection reason."""
-        return ["" if k == 0 else REASONS[k - 1] for k in self.last_verdicts.tolist()]
+        return Fed(out, verdicts)
 
     def _feed_sorted(self, batch: SampleBatch, idx, t, x, bins) -> NDArray[np.int8]:
+        """The checks, in :class:`Reason`'s order, of a batch sorted by time (``idx`` its order,
+        ``t`` (n,) ns, ``x`` (n, 3) m/s, ``bins`` (n,) interval indices); the accepted samples go
+        into the window. Returns the verdicts (n,) in sorted order (0 = accepted)."""
         q = self.quality
         n = len(t)
-        bad = np.zeros(n, dtype=np.int8)  # 0 = good, else the index of the reason + 1
-        reasons = REASONS
-
-        def mark(mask, k):
-            bad[mask & (bad == 0)] = k + 1
-
-        # one cheap test for the usual clean block: |x| <= limit is False for NaN too
-        with np.errstate(invalid="ignore"):
-            clean = bool((np.abs(x).max(axis=1) <= q.max_component_m_s).all())
-        if clean and batch.valid is not None:
-            clean = bool(batch.valid[idx].all())
-        if clean and batch.diagnostic is not None:
-            clean = not batch.diagnostic[idx].any()
-        if clean and batch.temperature_k is not None:
-            tk = batch.temperature_k[idx]
-            clean = bool(((tk >= q.min_temperature_k) & (tk <= q.max_temperature_k)).all())
-        if not clean:
-            finite = np.isfinite(x).all(axis=1)
-            if not finite.all():
-                mark(~finite, 0)
-            with np.errstate(invalid="ignore"):
-                big = (np.abs(x) > q.max_component_m_s).any(axis=1)
-            if big.any():
-                mark(big, 1)
-            if batch.valid is not None:
-                v = batch.valid[idx]
-                if not v.all():
-                    mark(~v.astype(bool), 2)
-            if batch.diagnostic is not None:
-                dg = batch.diagnostic[idx] != 0
-                if dg.any():
-                    mark(dg, 3)
-            if batch.temperature_k is not None:
-                tk = batch.temperature_k[idx]
-                with np.errstate(invalid="ignore"):
-                    badt = ~((tk >= q.min_temperature_k) & (tk <= q.max_temperature_k))
-                if badt.any():
-                    mark(badt, 4)
+        bad = np.zeros(n, dtype=np.int8)
+        instrument_checks(batch, idx, x, q, bad)
         if self._published_upto is not None and bins[0] <= self._published_upto:
-            mark(bins <= self._published_upto, 5)
+            mark(bad, bins <= self._published_upto, Reason.LATE)
         # duplicates: a time already taken, or repeated within the batch (sorted: equal neighbours)
         if self._last_time is not None and t[0] <= self._last_time:
             dup = np.isin(t, self._seen)
@@ -505,19 +300,19 @@ class WindEstimator:
             if rep.any():
                 dup |= np.concatenate([[False], rep]) & (bad == 0)
         if dup.any():
-            mark(dup, 6)
+            mark(bad, dup, Reason.DUPLICATE)
         good = np.flatnonzero(bad == 0)
         if good.size:
             xs = x[good]
             prev = np.array(self._last_value if self._last_value is not None else (np.nan,) * 3)
             same = np.all(xs == np.vstack([prev, xs[:-1]]), axis=1)
             if same.any() or self._same_run:
-                run = _run_lengths(same, self._same_run)
+                run = run_lengths(same, self._same_run)
                 self._same_run = int(run[-1])
                 stuck = run >= q.stuck_samples
                 if stuck.any():
                     self.stuck_seen += int(stuck.sum())
-                    bad[good[stuck]] = 8
+                    bad[good[stuck]] = Reason.STUCK
                     good = good[~stuck]
             else:
                 self._same_run = 0
@@ -546,18 +341,18 @@ class WindEstimator:
             if outl.any() or self._outlier_run:
                 # runs of outliers among the checked samples; unchecked ones leave the run alone
                 c_idx = np.flatnonzero(checked)
-                orun = _run_lengths(outl[c_idx], self._outlier_run)
+                orun = run_lengths(outl[c_idx], self._outlier_run)
                 if c_idx.size:
                     self._outlier_run = int(orun[-1])
                 spike = np.zeros(good.size, bool)
                 spike[c_idx] = outl[c_idx] & (orun <= q.spike_max_consecutive)
-                bad[good[spike]] = 9
+                bad[good[spike]] = Reason.SPIKE
                 good = good[~spike]
         if good.size != n:
-            counts = np.bincount(bad, minlength=len(reasons) + 1)
+            counts = np.bincount(bad, minlength=len(REASONS) + 1)
             for k, c in enumerate(counts[1:]):
                 if c:
-                    self.rejections[reasons[k]] += int(c)
+                    self.rejections[REASONS[k]] += int(c)
         if good.size == 0:
             return bad
         if good.size == n:
@@ -617,9 +412,12 @@ class WindEstimator:
         if self.stuck_seen:
             flags.append("stuck_sensor_seen")
         if n < 3:
-            return WindEstimate(self.site, end_ns, start_ns, math.nan, math.nan, math.nan, math.nan, None,
-                                math.nan, n, availability, None, None, None, None, False,
-                                tuple([*flags, "no_data"]), (math.nan,) * 3, math.nan)
+            return WindEstimate(
+                site=self.site, time_ns=end_ns, start_ns=start_ns, mean_speed_m_s=math.nan, direction_deg=math.nan,
+                sigma_u_m_s=math.nan, sigma_v_m_s=math.nan, sigma_w_m_s=None, turbulence_intensity=math.nan,
+                count=n, availability=availability, integral_time_s=None, length_scale_u_m=None,
+                length_scale_rel_uncertainty=None, sigma_u_rel_uncertainty=None, sufficient=False,
+                flags=(*flags, "no_data"), mean_sensor_m_s=(math.nan,) * 3, tilt_deg=math.nan)
         cov = scatter / (n - 1)
         r = rotation_to_mean_wind(mean)
         # variances along the rotated axes: diag(R C R^T), row by row
@@ -640,88 +438,9 @@ class WindEstimator:
             flags.append("calm")
         sufficient = availability >= self.quality.min_availability and speed > 0
         direction = (self.heading_deg - math.degrees(math.atan2(my, mx)) + 180.0) % 360.0  # as direction_from_deg
-        return WindEstimate(self.site, end_ns, start_ns, speed, direction, su, sv, sw,
-                            su / speed if speed > 0 else math.nan, n, availability, t_int, l_u, l_unc, sig_unc,
-                            sufficient, tuple(flags), (mx, my, mz), tilt)
-
-
-def _inverse_3x3(a: Array) -> Array:
-    """Inverse of a symmetric positive definite 3x3 matrix by its adjugate (a covariance:
-    numpy's general inverse costs more in call overhead than in arithmetic at this size)."""
-    (a00, a01, a02), (_, a11, a12), (_, _, a22) = a.tolist()
-    c00 = a11 * a22 - a12 * a12
-    c01 = a02 * a12 - a01 * a22
-    c02 = a01 * a12 - a02 * a11
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    c11 = a00 * a22 - a02 * a02
-    c12 = a01 * a02 - a00 * a12
-    c22 = a00 * a11 - a01 * a01
-    return np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]) / det
-
-
-def _run_lengths(flags: NDArray[np.bool_], carry: int) -> NDArray[np.int64]:
-    """Position of each element within its run of consecutive True values (1, 2, ...; 0 where
-    False), the first run continuing a previous run of length ``carry``."""
-    f = flags.astype(np.int64)
-    idx = np.arange(len(f))
-    last_false = np.maximum.accumulate(np.where(f == 0, idx, -1))
-    run = idx - last_false
-    run = np.where(f == 1, run, 0)
-    head = last_false < 0  # still in the run that started before this block
-    run = np.where(head & (f == 1), run + carry, run)
-    return run
-
-
-def integral_scale(t: NDArray[np.int64], xyz: Array, rotation: Array, speed_m_s: float, rate_hz: float,
-                   window_s: float) -> tuple[float | None, float | None, float | None]:
-    """Integral time scale (s) of the streamwise fluctuation, its length scale U T (m, Taylor's
-    hypothesis) and an approximate relative uncertainty.
-
-    T = integral of the autocorrelation up to its first zero crossing, on a uniform grid at the
-    nominal rate (gaps left empty and excluded pair by pair). Uncertainty ~ sqrt(2 T0 / W), T0
-    the integration limit, W the record length: the random error of an average over W of a
-    process with correlation time T0 (in the style of Lenschow, Mann and Kristensen 1994)."""
-    if len(t) < 64 or speed_m_s <= 0:
-        return (None, None, None)
-    dt_ns = NS / rate_hz
-    idx = np.round((t - t.min()) / dt_ns).astype(np.int64)
-    m = int(idx.max()) + 1
-    us = xyz @ rotation[0]
-    x = np.zeros(m)
-    have = np.zeros(m)
-    x[idx] = us
-    have[idx] = 1.0
-    x -= (x * have).sum() / have.sum() * have
-    maxlag = m // 2
-    nfft = scipy.fft.next_fast_len(m + maxlag, real=True)  # no wrap-around up to maxlag
-    fx = scipy.fft.rfft(x, nfft)
-    num = scipy.fft.irfft(fx * np.conj(fx), nfft)[:maxlag]
-    if len(t) == m:  # no gaps: the number of pairs at lag k is m - k
-        pairs = m - np.arange(maxlag, dtype=float)
-    else:
-        fh = scipy.fft.rfft(have, nfft)
-        pairs = scipy.fft.irfft(fh * np.conj(fh), nfft)[:maxlag]
-    acf = num / np.maximum(pairs, 1.0)
-    acf = acf / acf[0]
-    below = np.flatnonzero(acf <= 0.0)
-    if below.size == 0:
-        return (None, None, None)
-    k0 = int(below[0])
-    t_int = float(np.trapezoid(acf[: k0 + 1], dx=1.0 / rate_hz))
-    if t_int <= 0:
-        return (None, None, None)
-    unc = math.sqrt(2.0 * (k0 / rate_hz) / window_s)
-    return (t_int, t_int * speed_m_s, unc)
-
-
-def batch_statistics(time_ns: NDArray[np.int64], xyz: Array, start_ns: int, end_ns: int, heading_deg: float = 0.0):
-    """Batch reference for tests: (count, U, direction, sigma_u, sigma_v, sigma_w) of the samples with
-    start <= t < end, computed directly (mean and covariance of the samples, double rotation)."""
-    sel = (time_ns >= start_ns) & (time_ns < end_ns)
-    x = xyz[sel]
-    mean = x.mean(axis=0)
-    cov = np.cov(x.T, ddof=1)
-    r = rotation_to_mean_wind(mean)
-    rc = r @ cov @ r.T
-    return (int(sel.sum()), float(np.linalg.norm(mean)), direction_from_deg(mean, heading_deg),
-            math.sqrt(rc[0, 0]), math.sqrt(rc[1, 1]), math.sqrt(rc[2, 2]))
+        return WindEstimate(
+            site=self.site, time_ns=end_ns, start_ns=start_ns, mean_speed_m_s=speed, direction_deg=direction,
+            sigma_u_m_s=su, sigma_v_m_s=sv, sigma_w_m_s=sw, turbulence_intensity=su / speed if speed > 0 else math.nan,
+            count=n, availability=availability, integral_time_s=t_int, length_scale_u_m=l_u,
+            length_scale_rel_uncertainty=l_unc, sigma_u_rel_uncertainty=sig_unc, sufficient=sufficient,
+            flags=tuple(flags), mean_sensor_m_s=(mx, my, mz), tilt_deg=tilt)

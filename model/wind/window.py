@@ -1,0 +1,97 @@
+"""The running window: per-interval sums of the accepted samples and running totals over a
+window of intervals, so that an update costs O(1) whatever the window's length."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from moorwatch.model.wind.samples import Array
+
+
+class IntervalBins:
+    """Per-cadence-interval sums in a ring of arrays: count, sum of (x - ref) (3,) and sum of
+    (x - ref)(x - ref)^T (3, 3), with ``ref`` a fixed reference velocity (the first sample)
+    so that the window's covariance S2/n - d d^T loses no digits to a large mean wind."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self.index = np.full(size, -(2**62), dtype=np.int64)  # which interval each slot holds
+        self.n = np.zeros(size)
+        self.s1 = np.zeros((size, 3))
+        self.s2 = np.zeros((size, 3, 3))
+        self.ref: Array | None = None
+        self.max_index = -(2**62)
+        self.windows: list[RunningWindow] = []
+
+    def _slot(self, b: int) -> int:
+        k = b % self.size
+        if self.index[k] != b:
+            self.index[k] = b
+            self.n[k] = 0.0
+            self.s1[k] = 0.0
+            self.s2[k] = 0.0
+        return k
+
+    def add(self, b: int, xs: Array) -> None:
+        """Add samples xs (m, 3) of interval b (and to every running window that holds b)."""
+        if self.ref is None:
+            self.ref = xs[0].copy()
+        k = self._slot(b)
+        d = xs - self.ref
+        m, s1, s2 = float(xs.shape[0]), d.sum(axis=0), d.T @ d
+        self.n[k] += m
+        self.s1[k] += s1
+        self.s2[k] += s2
+        self.max_index = max(self.max_index, b)
+        for win in self.windows:
+            if win.first is not None and b >= win.first:
+                win.n += m
+                win.s1 += s1
+                win.s2 += s2
+
+
+class RunningWindow:
+    """Running sums over intervals [first, newest] of a :class:`IntervalBins`, so that a window costs
+    O(1) per update: intervals are added as their samples arrive and subtracted as they leave.
+    Every ``exact_every`` queries the sums are recomputed from the bins (no drift)."""
+
+    def __init__(self, bins: IntervalBins, exact_every: int = 600):
+        self.bins = bins
+        self.first: int | None = None
+        self.n = 0.0
+        self.s1 = np.zeros(3)
+        self.s2 = np.zeros((3, 3))
+        self.exact_every = exact_every
+        self._queries = 0
+        bins.windows.append(self)
+
+    def _exact(self, first: int) -> None:
+        b = self.bins
+        sel = (b.index >= first).astype(float)
+        self.first = first
+        self.n = float(sel @ b.n)
+        self.s1 = sel @ b.s1
+        self.s2 = (sel @ b.s2.reshape(b.size, 9)).reshape(3, 3)
+
+    def query(self, first: int, last: int) -> tuple[int, Array, Array]:
+        """(count, mean (3,), scatter about the mean (3, 3)) of intervals first..last."""
+        b = self.bins
+        self._queries += 1
+        if self.first is None or first < self.first or first - self.first > 8 or self._queries % self.exact_every == 0:
+            self._exact(first)
+        while self.first < first:
+            k = self.first % b.size
+            if b.index[k] == self.first:
+                self.n -= b.n[k]
+                self.s1 = self.s1 - b.s1[k]
+                self.s2 = self.s2 - b.s2[k]
+            self.first += 1
+        n, s1, s2 = self.n, self.s1, self.s2
+        for extra in range(last + 1, b.max_index + 1):  # intervals newer than the window
+            k = extra % b.size
+            if b.index[k] == extra:
+                n, s1, s2 = n - b.n[k], s1 - b.s1[k], s2 - b.s2[k]
+        if n <= 0 or b.ref is None:
+            return 0, np.zeros(3), np.zeros((3, 3))
+        dm = s1 / n
+        return int(round(n)), b.ref + dm, s2 - n * np.outer(dm, dm)
