@@ -91,7 +91,7 @@ class AnalysisResult:
     many the modal methods kept."""
 
     wind: WindState
-    method: str
+    method: Method
     k_design: float
     static: StaticSolution
     modes: Modes

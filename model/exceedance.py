@@ -103,7 +103,7 @@ def point_probability(p: Process, level: float, upper: bool = True) -> float:
     return float(point_probabilities(p.mean, p.m0, level, upper))
 
 
-def _exposure_and_method(exposure_s, method: str) -> np.ndarray:
+def _exposure_and_method(exposure_s, method: Method) -> np.ndarray:
     """The exposures as an array (s), checked finite and >= 0, and the method checked."""
     ex = np.asarray(exposure_s, float)
     if not (np.all(np.isfinite(ex)) and np.all(ex >= 0)):

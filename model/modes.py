@@ -9,6 +9,7 @@ modal damping matrix; the coupled methods use the whole matrix).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import scipy.linalg
@@ -26,6 +27,9 @@ Array = NDArray[np.float64]
 # with it on: 1e-9 took that real 0.18 rad/s mode for a free weathervane up to 6.2 m/s (found by
 # the response table's comparison with the exact rerun); 2e-10 does so only below 2.7 m/s.
 ZERO_TOL = 2e-10
+
+#: LAPACK's generalized symmetric eigensolvers: divide and conquer (fast) or QR
+EigenDriver = Literal["gvd", "gv"]
 
 
 @dataclass(frozen=True)
@@ -47,7 +51,7 @@ class Modes:
         return self.omega_rad_s / (2 * np.pi)
 
 
-def solve_modes(k: Array, m: Array, driver: str = "gvd") -> tuple[Array, Array]:
+def solve_modes(k: Array, m: Array, driver: EigenDriver = "gvd") -> tuple[Array, Array]:
     """Eigenvalues w^2 (ascending, (n,)) and mass-normalised shapes (n, n) of (K, M).
     ``driver``: LAPACK's divide and conquer 'gvd' (fast) or QR 'gv' (more accurate high modes,
     which matter when every mode is summed). Raises :class:`ModelError` when M is not positive
@@ -133,7 +137,7 @@ def refine_low_modes(k: Array, m: Array, lam: Array, phi: Array, count: int) -> 
 
 
 def modes_of(structure: Structure, k: Array, c: Array, n_describe: int = 16,
-             refine_below_rad_s: float | None = 200.0, driver: str = "gvd") -> Modes:
+             refine_below_rad_s: float | None = 200.0, driver: EigenDriver = "gvd") -> Modes:
     """Modes of the system with stiffness ``k`` and damping ``c`` (both (n, n), free coords).
     The lowest ``n_describe`` modes get a description, the others an empty string. Modes below
     ``refine_below_rad_s`` are refined (see :func:`refine_low_modes`).

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from moorwatch.model.errors import AnalysisInputError
-from moorwatch.model.turbulence import WindState, fft_omegas, gaussian_series, velocity_spectra
+from moorwatch.model.turbulence import SpectrumKind, WindState, fft_omegas, gaussian_series, velocity_spectra
 from moorwatch.model.wind import NS, SampleBatch
 
 Array = NDArray[np.float64]
@@ -51,7 +51,7 @@ def wind_to_earth(direction_from_deg: float) -> Array:
 
 
 def turbulence(wind: WindState, rate_hz: float, duration_s: float, rng: np.random.Generator,
-               spectrum: str = "dryden") -> Array:
+               spectrum: SpectrumKind = "dryden") -> Array:
     """(3, n) zero-mean u, v, w fluctuations (m/s) in the mean-wind frame, n = duration x rate,
     with one-sided spectra of ``spectrum`` ('dryden' or 'von_karman') at ``wind``."""
     if not (rate_hz > 0 and duration_s > 0):
@@ -64,7 +64,7 @@ def turbulence(wind: WindState, rate_hz: float, duration_s: float, rng: np.rando
 
 def sonic_record(wind: WindState, direction_from_deg: float, rate_hz: float, duration_s: float,
                  rng: np.random.Generator, sensor: SensorPose | None = None, start_ns: int = 0,
-                 spectrum: str = "dryden", temperature_k: float | None = 288.15) -> tuple[SampleBatch, Array]:
+                 spectrum: SpectrumKind = "dryden", temperature_k: float | None = 288.15) -> tuple[SampleBatch, Array]:
     """A stationary record seen by ``sensor``: returns the batch and the true wind (n, 3) in the
     mean-wind frame (for tests)."""
     sensor = sensor or SensorPose()

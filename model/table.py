@@ -27,7 +27,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
-from moorwatch.model.analysis import LoadColumns, LoadResult, analyze, coulomb_gain, load_columns, load_results
+from moorwatch.model.analysis import LoadColumns, LoadResult, Method, analyze, coulomb_gain, load_columns, load_results
 from moorwatch.model.assembly import Structure
 from moorwatch.model.errors import AnalysisInputError
 from moorwatch.model.moments import SpectralMoments
@@ -92,7 +92,7 @@ class ResponseTable:
     grid's relative spacing in U; ``k_design``, ``grid_points`` and ``peak_points`` (the
     frequency grid) as in :func:`moorwatch.model.analysis.analyze`."""
 
-    def __init__(self, structure: Structure, method: str = "complex", scales_m: tuple[float, float, float] =
+    def __init__(self, structure: Structure, method: Method = "complex", scales_m: tuple[float, float, float] =
                  PAPER_SCALES_M, k_design: float = 3.0, rel_step: float = 0.01, friction_tolerance: float = 0.01,
                  u_ref_m_s: float = 1.0, grid_points: int = 160, peak_points: int = 25):
         if not (0.0 < rel_step <= 0.1):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -138,10 +139,12 @@ def dryden_transverse_hdbk(omega_rad_s: Array, sigma_m_s: float, length_m: float
 
 #: Spectrum kinds: 'dryden' (Eq. 7 with MIL-F-8785C's L/pi on v and w, the default repair),
 #: 'dryden_hdbk' (Eq. 7 with its printed 2L/pi and MIL-HDBK-1797's shape), 'von_karman'.
-SPECTRUM_KINDS: tuple[str, ...] = ("dryden", "dryden_hdbk", "von_karman")
+#: the turbulence spectra: the paper's Dryden (Eq. 7 as repaired), MIL-HDBK-1797's Dryden, von Karman
+SpectrumKind = Literal["dryden", "dryden_hdbk", "von_karman"]
+SPECTRUM_KINDS: tuple[str, ...] = get_args(SpectrumKind)
 
 
-def velocity_spectra(omega_rad_s: Array, wind: WindState, kind: str = "dryden") -> Array:
+def velocity_spectra(omega_rad_s: Array, wind: WindState, kind: SpectrumKind = "dryden") -> Array:
     """(3, n) array of S_u, S_v, S_w at ``omega_rad_s`` (rad/s); ``kind`` one of
     :data:`SPECTRUM_KINDS`."""
     if kind == "dryden":
@@ -167,7 +170,7 @@ def gust_force_gains(speed_m_s: float, air_density_kg_m3: float, reference_area_
     return np.array([2.0 * h * cx0, h * y_beta, h * z_alpha])
 
 
-def force_spectra(omega_rad_s: Array, wind: WindState, gains_n_per_m_s: Array, kind: str = "dryden",
+def force_spectra(omega_rad_s: Array, wind: WindState, gains_n_per_m_s: Array, kind: SpectrumKind = "dryden",
                   inertia_kg: Array | None = None, averaging_length_m: float = 0.0) -> Array:
     """(3, n) one-sided force spectra Phi_X, Phi_Y, Phi_Z in N^2/(rad/s): Eq. (9), the squared
     gains of Eq. (8) times the velocity spectra of Eq. (7).

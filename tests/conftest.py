@@ -6,7 +6,7 @@ import copy
 import os
 import tomllib
 
-# one BLAS thread, as the moorwatch command sets it (service/cli.py): the service subprocesses the
+# one BLAS thread, as the moorwatch command sets it (service/cli/main.py): the service subprocesses the
 # tests start and this process then round alike, and replays compare bit for bit
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 

@@ -106,3 +106,25 @@ def test_scenario_files(tmp_path):
         scenario_by_name(str(bad))
     with pytest.raises(ConfigError, match="expected one of"):
         scenario_by_name("hurricane")
+
+
+def test_only_input_errors_become_one_line_messages(monkeypatch, capsys):
+    """A user's bad input (a package's root error) is one line and exit code 2; anything else is
+    a bug and keeps its traceback."""
+    import moorwatch.service.cli.main as cli
+    from moorwatch.model.errors import ModelError
+    from moorwatch.replay.errors import LogError
+    from moorwatch.service.cli.errors import UsageError
+
+    for exc in (ModelError("model file 'x.toml': node 'n9' does not exist"), ConfigError("site 'a': bad"),
+                LogError("log 'y.mcap' does not exist"), UsageError("--speed 'fast': expected 'max' or a factor")):
+        monkeypatch.setattr(cli, "cmd_analyze", lambda args, exc=exc: (_ for _ in ()).throw(exc))
+        assert cli.main(["analyze"]) == 2
+        err = capsys.readouterr().err
+        assert err == f"moorwatch: error: {exc}\n"
+    monkeypatch.setattr(cli, "cmd_analyze", lambda args: {}["missing"])
+    with pytest.raises(KeyError):
+        cli.main(["analyze"])
+    monkeypatch.setattr(cli, "cmd_analyze", lambda args: int("not a number"))
+    with pytest.raises(ValueError):  # a ValueError from a bug is not a user's error
+        cli.main(["analyze"])

@@ -5,12 +5,13 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from moorwatch.model.synthesis import SensorPose, sonic_record, split
 from moorwatch.model.turbulence import WindState
 from moorwatch.service.pipeline.config import load_config
-from moorwatch.service.pipeline.monitor import Monitor
-from moorwatch.service.pipeline.protocol import batch_payload
+from moorwatch.service.pipeline.monitor import ErrorPolicy, Monitor, SiteInput
+from moorwatch.service.pipeline.protocol import batch_payload, parse_wind
 from moorwatch.service.pipeline.sinks import MemorySink
 from moorwatch.service.pipeline.sites import build_pipelines
 
@@ -74,3 +75,44 @@ def test_an_unexpected_error_in_one_message_spoils_only_that_message():
     per_site = {s: sum(1 for x in mem.loads if x.site == s) for s in blocks}
     assert per_site["m0"] == per_site["m2"] > per_site["m1"]
     assert mon.counts.accepted == sum(len(json.loads(b)["samples"]) for v in blocks.values() for b in v) - 40
+
+
+class _FailingSink(MemorySink):
+    def events(self, site, ev, recv_ns) -> None:
+        raise OSError("no space left on device")
+
+
+def test_the_error_policy_decides_what_a_failing_sink_does():
+    """ISOLATE (the live service): a failing sink is counted and the others still get every
+    event; RAISE (replay): the run stops with the sink's error."""
+    cfg, blocks = _setup(1)
+    good = MemorySink()
+    mon = Monitor(build_pipelines(cfg), [_FailingSink(), good], errors=ErrorPolicy.ISOLATE)
+    for k in range(14):
+        mon.handle("moorwatch/m0/wind", blocks["m0"][k], k)
+    assert mon.sink_errors == 14 and len(good.estimates) > 0 and mon.rejections["internal_error"] == 0
+    strict = Monitor(build_pipelines(cfg), [_FailingSink()], errors=ErrorPolicy.RAISE)
+    with pytest.raises(OSError, match="no space left"):
+        for k in range(14):
+            strict.handle("moorwatch/m0/wind", blocks["m0"][k], k)
+
+
+def test_feed_returns_what_each_input_produced():
+    """The one entry: per input its estimates, each sample's verdict and the events the sinks
+    got; an input for a site that is not configured is rejected and produces nothing."""
+    cfg, blocks = _setup(1)
+    mem = MemorySink()
+    mon = Monitor(build_pipelines(cfg), [mem])
+    results = []
+    for k in range(14):
+        _, samples, _ = parse_wind(blocks["m0"][k])
+        samples = list(samples)
+        samples[3] = samples[3].model_copy(update={"u_m_s": float("nan")})
+        results += mon.feed([SiteInput("m0", samples, k), SiteInput("nowhere", samples, k)])
+    mine = [r for r in results if r.site == "m0"]
+    assert all(r.verdicts[3] == "non_finite" and r.verdicts.count("") == len(r.verdicts) - 1 for r in mine)
+    assert sum(len(r.estimates) for r in mine) == len(mem.estimates) > 0
+    assert [m.time_ns for r in mine for m in r.events.estimates] == [e.time_ns for r in mine for e in r.estimates]
+    assert all(not r.estimates for r in results if r.site == "nowhere")
+    assert mon.rejections["unknown_site"] == 14 and mon.rejections["non_finite"] == 14
+    assert mon.counts.received == 28

@@ -9,7 +9,8 @@ import matplotlib.image as mpimg
 import pytest
 from mcap.reader import make_reader
 
-from moorwatch.replay.report import _Bins, write_report
+from moorwatch.replay.report import write_report
+from moorwatch.replay.stats import _Bins
 from moorwatch.service.cli.commands import demo
 
 pytestmark = pytest.mark.timeout(300)

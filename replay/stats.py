@@ -1,0 +1,263 @@
+"""What a log says, in numbers: :class:`LogStats` reads a log once (linear scan, constant memory:
+the time series are kept in bins whose width doubles whenever there are more than ``max_bins``)
+and gathers duration and availability, the distributions of mean wind speed and turbulence
+intensity, the alert episodes with their durations, the highest probability per component and
+the time spent above each alert threshold, and the probabilities against wind speed."""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from moorwatch.model.timebase import NS
+from moorwatch.replay.errors import LogError
+from moorwatch.replay.reader import Scan, read_metadata
+
+U_EDGES = np.arange(0.0, 41.0, 1.0)
+TI_EDGES = np.arange(0.0, 0.52, 0.02)
+
+
+@dataclass
+class _Bins:
+    """Time series in bins of ``width_ns`` (doubled to stay under ``max_bins``): per bin the
+    mean of each named value and the max of each named maximum."""
+
+    max_bins: int = 2000
+    width_ns: int = 10 * NS
+    t0: int | None = None
+    sums: dict = field(default_factory=dict)  # bin -> {name: [sum, n]}
+    maxs: dict = field(default_factory=dict)  # bin -> {name: max}
+
+    def add(self, t: int, means: dict[str, float], maxima: dict[str, float]) -> None:
+        if self.t0 is None:
+            self.t0 = t
+        b = (t - self.t0) // self.width_ns
+        while b >= self.max_bins:
+            self._halve()
+            b = (t - self.t0) // self.width_ns
+        s = self.sums.setdefault(b, {})
+        for k, v in means.items():
+            if v is not None and math.isfinite(v):
+                acc = s.setdefault(k, [0.0, 0])
+                acc[0] += v
+                acc[1] += 1
+        m = self.maxs.setdefault(b, {})
+        for k, v in maxima.items():
+            if v is not None and math.isfinite(v):
+                m[k] = max(m.get(k, -math.inf), v)
+
+    def _halve(self) -> None:
+        sums, maxs = {}, {}
+        for b, s in self.sums.items():
+            d = sums.setdefault(b // 2, {})
+            for k, (a, n) in s.items():
+                acc = d.setdefault(k, [0.0, 0])
+                acc[0] += a
+                acc[1] += n
+        for b, m in self.maxs.items():
+            d = maxs.setdefault(b // 2, {})
+            for k, v in m.items():
+                d[k] = max(d.get(k, -math.inf), v)
+        self.sums, self.maxs = sums, maxs
+        self.width_ns *= 2
+
+    def series(self, name: str, kind: str = "mean") -> tuple[np.ndarray, np.ndarray]:
+        """(times in s since the first record, values) of one named series."""
+        src = self.sums if kind == "mean" else self.maxs
+        keys = sorted(b for b in src if name in src[b])
+        t = np.array([(b + 0.5) * self.width_ns / NS for b in keys])
+        if kind == "mean":
+            v = np.array([src[b][name][0] / src[b][name][1] for b in keys])
+        else:
+            v = np.array([src[b][name] for b in keys])
+        return t, v
+
+
+@dataclass
+class SiteStats:
+    site: str
+    first_ns: int | None = None
+    last_ns: int | None = None
+    accepted: int = 0
+    rejected: Counter = field(default_factory=Counter)
+    estimates: int = 0
+    sufficient: int = 0
+    availability_sum: float = 0.0
+    u_hist: np.ndarray = field(default_factory=lambda: np.zeros(U_EDGES.size - 1))
+    ti_hist: np.ndarray = field(default_factory=lambda: np.zeros(TI_EDGES.size - 1))
+    loads: int = 0
+    highest: dict = field(default_factory=dict)  # (component, kind) -> (p, time_ns, wind, linear_valid)
+    above_s: dict = field(default_factory=dict)  # (component, kind, severity) -> seconds
+    nonlinear_s: dict = field(default_factory=dict)  # component -> seconds outside the linear model
+    p_vs_u: dict = field(default_factory=dict)  # (component, kind) -> {u bin: max p}
+    episodes: list = field(default_factory=list)  # dicts: identity, started, ended, duration_s, peak
+    fired: int = 0
+    cleared: int = 0
+    bins: _Bins = field(default_factory=_Bins)
+    _last_loads_ns: int | None = None
+    _open: dict = field(default_factory=dict)
+
+    @property
+    def duration_s(self) -> float:
+        return 0.0 if self.first_ns is None else (self.last_ns - self.first_ns) / NS
+
+    @property
+    def availability(self) -> float:
+        return self.availability_sum / self.estimates if self.estimates else 0.0
+
+
+def _thresholds(meta: dict) -> dict[str, dict[str, float]]:
+    """Per site: the alert thresholds the recording used (defaults where none is recorded)."""
+    from moorwatch.service.pipeline.config import AlertConfig, ServiceConfig
+
+    out: dict[str, dict[str, float]] = {}
+    cfg = None
+    if "configuration" in meta:
+        try:
+            cfg = ServiceConfig.model_validate_json(meta["configuration"]["json"])
+        except Exception:  # noqa: BLE001 - a report of an odd log still renders, with the defaults
+            cfg = None
+    sites = {s.id: s.alerts for s in cfg.sites} if cfg else {}
+    default = AlertConfig()
+    for site in sites or {}:
+        out[site] = sites[site].model_dump()
+    out["*"] = default.model_dump()
+    return out
+
+
+class LogStats:
+    """Everything :func:`write_report` shows, from one scan of ``paths`` (see the module docstring)."""
+
+    def __init__(self, paths: list[str | Path]):
+        self.paths = [Path(p) for p in paths]
+        self.sites: dict[str, SiteStats] = {}
+        self.truncated: list[str] = []
+        for p in self.paths:
+            if not p.is_file():
+                raise LogError(f"log {str(p)!r} does not exist")
+        self.meta: dict = read_metadata(self.paths[0])
+        self.thresholds = _thresholds(self.meta)
+        for p in self.paths:
+            scan = Scan(p)
+            for rec in scan:
+                parts = rec.topic.strip("/").split("/")
+                if len(parts) != 2:
+                    continue
+                self._record(parts[0], parts[1], rec)
+            if scan.truncated:
+                self.truncated.append(str(p))
+        if not self.sites:
+            raise LogError(f"log(s) {', '.join(map(str, self.paths))}: no moorwatch channels (/<site>/...) found")
+        for s in self.sites.values():
+            for ep in s._open.values():
+                s.episodes.append({**ep, "ended_ns": None, "duration_s": (s.last_ns - ep["started_ns"]) / NS})
+
+    def _site(self, site: str) -> SiteStats:
+        if site not in self.sites:
+            self.sites[site] = SiteStats(site)
+        return self.sites[site]
+
+    def _record(self, site: str, kind: str, rec) -> None:
+        if kind == "wind":
+            s = self._site(site)
+            d = rec.json()
+            times = [x["time_ns"] for x in d["samples"]]
+            s.accepted += len(times)
+            lo, hi = min(times), max(times)
+            s.first_ns = lo if s.first_ns is None else min(s.first_ns, lo)
+            s.last_ns = hi if s.last_ns is None else max(s.last_ns, hi)
+        elif kind == "rejected":
+            self._site(site).rejected[rec.json().get("reason", "?")] += 1
+        elif kind == "estimate":
+            s = self._site(site)
+            d = rec.json()
+            s.estimates += 1
+            s.availability_sum += d["availability"]
+            if d["sufficient"]:
+                s.sufficient += 1
+                u, ti = d["mean_speed_m_s"], d["turbulence_intensity"]
+                if u is not None:
+                    s.u_hist += np.histogram([min(u, U_EDGES[-1] - 1e-9)], U_EDGES)[0]
+                if ti is not None:
+                    s.ti_hist += np.histogram([min(ti, TI_EDGES[-1] - 1e-9)], TI_EDGES)[0]
+                s.bins.add(d["time_ns"], {"U": u, "TI": ti, "sigma_u": d["sigma_u_m_s"], "sigma_v": d["sigma_v_m_s"],
+                                          "sigma_w": d["sigma_w_m_s"]}, {})
+        elif kind == "loads":
+            self._loads(self._site(site), rec.json())
+        elif kind == "alerts":
+            self._alert(self._site(site), rec.json())
+
+    def _loads(self, s: SiteStats, d: dict) -> None:
+        s.loads += 1
+        t = d["time_ns"]
+        dt = 0.0 if s._last_loads_ns is None else min((t - s._last_loads_ns) / NS, 60.0)
+        s._last_loads_ns = t
+        th = self.thresholds_for(s.site)
+        means, maxima = {}, {}
+        ubin = math.floor(d["wind_m_s"] * 2) / 2
+        for c in d["components"]:
+            means[f"rms/{c['component']}"] = c["rms"]
+            valid = c.get("linear_valid", True)
+            if not valid:
+                s.nonlinear_s[c["component"]] = s.nonlinear_s.get(c["component"], 0.0) + dt
+            for kind in ("overload", "slack"):
+                p = c.get(f"p_{kind}")
+                if p is None:
+                    continue
+                key = (c["component"], kind)
+                if p > s.highest.get(key, (-1.0,))[0]:
+                    s.highest[key] = (p, t, d["wind_m_s"], valid)
+                maxima[f"p_{kind}/{c['component']}"] = p
+                pv = s.p_vs_u.setdefault(key, {})
+                pv[ubin] = max(pv.get(ubin, 0.0), p)
+                for sev in ("warning", "critical"):
+                    limit = th[f"{kind}_{sev}"]
+                    if p >= limit:
+                        s.above_s[(c["component"], kind, sev)] = s.above_s.get((c["component"], kind, sev), 0.0) + dt
+        s.bins.add(t, means, maxima)
+
+    def thresholds_for(self, site: str) -> dict[str, float]:
+        return self.thresholds.get(site, self.thresholds["*"])
+
+    def _alert(self, s: SiteStats, d: dict) -> None:
+        ident = d["identity"]
+        if d["to_state"] == "firing" and d["from_state"] == "pending":
+            s.fired += 1
+            s._open[ident] = {"identity": ident, "component": d["component"], "kind": d["kind"],
+                              "severity": d["severity"], "started_ns": d.get("started_ns") or d["time_ns"],
+                              "peak": d.get("peak_probability") or 0.0}
+        elif d["to_state"] == "normal" and d["from_state"] == "recovering":
+            s.cleared += 1
+            ep = s._open.pop(ident, None)
+            if ep is not None:
+                end = d.get("ended_ns") or d["time_ns"]
+                s.episodes.append({**ep, "ended_ns": end, "duration_s": (end - ep["started_ns"]) / NS,
+                                   "peak": max(ep["peak"], d.get("peak_probability") or 0.0)})
+        elif ident in s._open and d.get("peak_probability"):
+            s._open[ident]["peak"] = max(s._open[ident]["peak"], d["peak_probability"])
+
+    def summary(self) -> dict:
+        """The report's numbers as plain data (also written as report.json)."""
+        out = {"files": [str(p) for p in self.paths], "truncated": self.truncated, "sites": {}}
+        for s in self.sites.values():
+            out["sites"][s.site] = {
+                "first_ns": s.first_ns, "last_ns": s.last_ns, "duration_s": s.duration_s,
+                "accepted": s.accepted, "rejected": dict(s.rejected), "estimates": s.estimates,
+                "sufficient_fraction": s.sufficient / s.estimates if s.estimates else 0.0,
+                "mean_availability": s.availability, "loads": s.loads,
+                "wind_speed_histogram": {"edges_m_s": U_EDGES.tolist(), "counts": s.u_hist.astype(int).tolist()},
+                "turbulence_intensity_histogram": {"edges": TI_EDGES.round(2).tolist(),
+                                                   "counts": s.ti_hist.astype(int).tolist()},
+                "alerts_fired": s.fired, "alerts_cleared": s.cleared,
+                "episodes": sorted(s.episodes, key=lambda e: e["started_ns"]),
+                "highest": {f"{c}/{k}": {"p": p, "time_ns": t, "wind_m_s": u, "linear_valid": ok}
+                            for (c, k), (p, t, u, ok) in sorted(s.highest.items())},
+                "time_outside_linear_model_s": dict(sorted(s.nonlinear_s.items())),
+                "time_above_s": {f"{c}/{k}/{sev}": v for (c, k, sev), v in sorted(s.above_s.items())},
+                "thresholds": self.thresholds_for(s.site),
+            }
+        return out
