@@ -196,6 +196,16 @@ def step(rule: AlertRule, state: AlertState, probability: float | None,
     return acc.state, acc.out
 
 
+def fired(from_state: str, to_state: str) -> bool:
+    """A transition that starts an alert episode (pending -> firing)."""
+    return from_state == "pending" and to_state == "firing"
+
+
+def cleared(from_state: str, to_state: str) -> bool:
+    """A transition that ends an alert episode (recovering -> normal)."""
+    return from_state == "recovering" and to_state == "normal"
+
+
 class AlertBank:
     """Every rule of a site, advanced together: :meth:`update` takes one probability per rule
     (or None for no data) and returns the transitions. Rules whose state cannot change at this

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from moorwatch.model.alerts import cleared, fired
 from moorwatch.model.timebase import NS
 from moorwatch.replay.errors import LogError
 from moorwatch.replay.reader import Scan, read_metadata
@@ -225,12 +226,12 @@ class LogStats:
 
     def _alert(self, s: SiteStats, d: dict) -> None:
         ident = d["identity"]
-        if d["to_state"] == "firing" and d["from_state"] == "pending":
+        if fired(d["from_state"], d["to_state"]):
             s.fired += 1
             s._open[ident] = {"identity": ident, "component": d["component"], "kind": d["kind"],
                               "severity": d["severity"], "started_ns": d.get("started_ns") or d["time_ns"],
                               "peak": d.get("peak_probability") or 0.0}
-        elif d["to_state"] == "normal" and d["from_state"] == "recovering":
+        elif cleared(d["from_state"], d["to_state"]):
             s.cleared += 1
             ep = s._open.pop(ident, None)
             if ep is not None:

@@ -99,6 +99,10 @@ class ZenohOutput(NullSink):
 MAX_BATCH = 256  # messages the worker takes at once from its queue
 
 
+def _encoded(body: bytes | dict) -> bytes:
+    return body if isinstance(body, bytes) else json.dumps(body).encode()
+
+
 class Service:
     """See the module docstring. ``pipelines``: site id -> pipeline; ``sinks``: MCAP, Rerun...;
     :attr:`monitor` holds the counts."""
@@ -113,15 +117,15 @@ class Service:
         self.counts = self.monitor.counts  # the one Counts object, shared with the Zenoh callback
         self.q: queue.Queue = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
-        self._snapshot: dict[str, bytes] = {}
+        self._snapshot: dict[str, bytes | dict] = {}
         self._alerts_cache: dict[str, tuple[int, list, bytes, float]] = {}  # version, alerts, JSON, when
         self._lock = threading.Lock()
         self.sub = session.declare_subscriber(f"{prefix}/*/wind", self._on_sample)
-        self.queryables = [session.declare_queryable(f"{prefix}/status", self._on_query)]
+        keys = [f"{prefix}/status"]
         for site in pipelines:
-            self.queryables.append(session.declare_queryable(f"{prefix}/{site}/status", self._on_query))
             # a late joiner asks the alerts key itself for the current state of every rule
-            self.queryables.append(session.declare_queryable(f"{prefix}/{site}/alerts", self._on_query))
+            keys += [f"{prefix}/{site}/status", f"{prefix}/{site}/alerts"]
+        self.queryables = [session.declare_queryable(k, lambda q, k=k: self._on_query(q, k)) for k in keys]
         self._tables = list({id(p.table): p.table for p in pipelines.values() if p.table is not None}.values())
         self._worker = threading.Thread(target=self._run, name="moorwatch-pipeline", daemon=True)
         self._refresh_snapshot()
@@ -134,11 +138,14 @@ class Service:
         except queue.Full:
             self.counts.dropped += 1
 
-    def _on_query(self, q: zenoh.Query) -> None:
-        key = str(q.key_expr)
+    def _on_query(self, q: zenoh.Query, key: str) -> None:
+        """The queryable on ``key`` answers under its own key from the worker's latest snapshot,
+        so that a wildcard query (``<prefix>/*/status``) gets one reply per site. A site's
+        status is encoded here, on demand (its parts are never changed once in a snapshot):
+        the worker does not encode 200 sites' statuses every second."""
         with self._lock:
             body = self._snapshot.get(key, b"{}")
-        q.reply(q.key_expr, body)
+        q.reply(key, _encoded(body))
 
     # ---- the worker ------------------------------------------------------------------------
     def _run(self) -> None:
@@ -191,7 +198,7 @@ class Service:
                 log.exception("warming a response table failed")
 
     def _refresh_snapshot(self) -> None:
-        snap = {}
+        snap: dict[str, bytes | dict] = {}
         mon = self.monitor
         total = {"health": "ok", "counts": {"received": mon.counts.received, "accepted": mon.counts.accepted,
                                             "dropped": mon.counts.dropped, "rejected": dict(mon.rejections),
@@ -207,10 +214,11 @@ class Service:
                 cached = (pipe.alerts_version, alerts, json.dumps(alerts).encode(), time.monotonic())
                 self._alerts_cache[site] = cached
             est = pipe.last_estimate
-            body = {"site": site, "health": "ok" if est is not None and est.sufficient else "no_data",
-                    "last_sample_ns": mon.last_sample_ns[site], "counts": dict(mon.site_counts[site]),
-                    "estimator_rejections": dict(pipe.estimator.rejections), "alerts": cached[1]}
-            snap[f"{self.prefix}/{site}/status"] = json.dumps(body).encode()
+            # encoded when asked (_on_query): a fresh dict each time, the cached alerts list as is
+            snap[f"{self.prefix}/{site}/status"] = {
+                "site": site, "health": "ok" if est is not None and est.sufficient else "no_data",
+                "last_sample_ns": mon.last_sample_ns[site], "counts": dict(mon.site_counts[site]),
+                "estimator_rejections": dict(pipe.estimator.rejections), "alerts": cached[1]}
             snap[f"{self.prefix}/{site}/alerts"] = cached[2]
         with self._lock:
             self._snapshot = snap

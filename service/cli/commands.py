@@ -8,6 +8,7 @@ import threading
 import time
 from pathlib import Path
 
+from moorwatch.model.alerts import cleared, fired
 from moorwatch.model.timebase import NS
 from moorwatch.service.cli.signals import stop_on_signals
 from moorwatch.service.live import build_service, open_session, open_with_retry, zenoh_config
@@ -168,15 +169,15 @@ def demo(out_dir: str = "demo-output", speed: float = 25.0, seed: int = 7, live:
 
 
 def _summary(mem: MemorySink) -> dict:
-    fired = sum(1 for a in mem.alerts if a.to_state == "firing" and a.from_state == "pending")
-    cleared = sum(1 for a in mem.alerts if a.to_state == "normal" and a.from_state == "recovering")
+    n_fired = sum(1 for a in mem.alerts if fired(a.from_state, a.to_state))
+    n_cleared = sum(1 for a in mem.alerts if cleared(a.from_state, a.to_state))
     highest: dict[tuple[str, str], float] = {}
     for ld in mem.loads:
         for c in ld.components:
             for kind, p in (("overload", c.p_overload), ("slack", c.p_slack)):
                 if p is not None:
                     highest[(c.component, kind)] = max(highest.get((c.component, kind), 0.0), p)
-    return {"fired": fired, "cleared": cleared, "highest": highest, "estimates": len(mem.estimates),
+    return {"fired": n_fired, "cleared": n_cleared, "highest": highest, "estimates": len(mem.estimates),
             "loads": len(mem.loads), "alerts": [a.model_dump() for a in mem.alerts]}
 
 
