@@ -40,7 +40,8 @@ from moorwatch.service.pipeline.protocol import batch_payload
 
 ROOT = Path(__file__).resolve().parents[1]
 RATE = 20.0
-T0 = 1_800_000_000 * 10**9
+# an hour back, on a whole second: the service rejects samples stamped ahead of their receive time
+T0 = (time.time_ns() // 10**9 - 3600) * 10**9
 
 
 def free_port() -> int:

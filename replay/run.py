@@ -196,8 +196,9 @@ def in_range(t: int, start_ns: int | None, end_ns: int | None) -> bool:
 
 
 class Pacer:
-    """Paces a replay against the wall clock: ``speed`` event seconds per wall second (None: as
-    fast as possible). :meth:`wait` returns how long to wait before the input at event time t."""
+    """Paces a replay against the wall clock: ``speed`` recorded seconds per wall second (None:
+    as fast as possible), by the inputs' recorded receive times (a sensor's clock, however
+    wrong, cannot stall it). :meth:`wait` returns how long to wait before the input at t."""
 
     def __init__(self, speed: float | None):
         self.speed = speed
@@ -210,14 +211,11 @@ class Pacer:
             self._origin = (t_ns, time.perf_counter())
         return max(0.0, (t_ns - self._origin[0]) / NS / self.speed - (time.perf_counter() - self._origin[1]))
 
-    def due(self, samples: list, sleep: Callable[[float], object]) -> int:
-        """Wait with ``sleep`` (seconds) until the block of ``samples`` is due, by its last
-        sample's event time, which it returns (ns)."""
-        t = max(s.time_ns for s in samples)
-        ahead = self.wait(t)
+    def due(self, recv_ns: int, sleep: Callable[[float], object]) -> None:
+        """Wait with ``sleep`` (seconds) until an input received at ``recv_ns`` is due."""
+        ahead = self.wait(recv_ns)
         if ahead > 0:
             sleep(ahead)
-        return t
 
 
 def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = None, *,
@@ -287,13 +285,16 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
             samples = [s for s in item.samples if in_range(s.time_ns, start_ns, end_ns)]
             if not samples:
                 continue
-            t = pacer.due(samples, time.sleep)
-            monitor.feed([SiteInput(item.site, samples, item.recv_ns)])
+            pacer.due(item.recv_ns, time.sleep)
+            (result,) = monitor.feed([SiteInput(item.site, samples, item.recv_ns)])
             if item.site not in pipelines:
                 continue
             n_samples += len(samples)
-            first = t if first is None else min(first, min(s.time_ns for s in samples))
-            last = t if last is None else max(last, t)
+            taken = [s.time_ns for s, v in zip(samples, result.verdicts, strict=True) if not v] if result.verdicts \
+                else []  # no verdicts: an internal error, counted by the monitor
+            if taken:  # the event span of the accepted samples (a wrong clock's samples do not stretch it)
+                first = min(taken) if first is None else min(first, min(taken))
+                last = max(taken) if last is None else max(last, max(taken))
             if progress is not None and time.perf_counter() - last_report > 0.1:
                 last_report = time.perf_counter()
                 pos = scans[-1].position if scans else 0

@@ -20,6 +20,17 @@ from moorwatch.service.pipeline.modelfile import read_toml
 from moorwatch.service.pipeline.protocol import batch_payload
 
 
+def first_sample_ns(duration_s: float, speed: float | None, now_ns: int | None = None) -> int:
+    """The event time (ns) to stamp a simulated record's first sample with: now for a run at real
+    time or slower; for a faster one (``speed`` > 1, or None: as fast as possible) now less the
+    record's duration, so that no sample is ever stamped ahead of the wall clock (the service
+    rejects samples from the future: ``max_future_s``)."""
+    now = time.time_ns() if now_ns is None else now_ns
+    if speed is not None and speed <= 1.0:
+        return now
+    return now - round(duration_s * NS)
+
+
 def publish_blocks(session: zenoh.Session, key: str, blocks: list[SampleBatch], speed: float | None,
                    stop: threading.Event | None = None, on_block=None) -> int:
     """Put each block on ``key``; ``speed`` None publishes as fast as possible, else at

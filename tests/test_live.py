@@ -10,6 +10,7 @@ import time
 import pytest
 import zenoh
 from mcap.reader import make_reader
+from recent import RECENT_T0
 
 from moorwatch.model.synthesis import Scenario, Segment, scenario_blocks
 from moorwatch.service.live import build_service, zenoh_config
@@ -60,7 +61,7 @@ def test_simulator_router_service_subscriber_end_to_end(router, tmp_path):
         loads, sub1 = collect(watcher, "moorwatch/site-a/loads")
         ests, sub2 = collect(watcher, "moorwatch/site-a/estimate")
         time.sleep(0.5)
-        blocks = scenario_blocks(SHORT, 20.0, seed=3, start_ns=1_800_000_000 * 10**9)
+        blocks = scenario_blocks(SHORT, 20.0, seed=3, start_ns=RECENT_T0)
         publish_blocks(sim, "moorwatch/site-a/wind", blocks, speed=None)
         deadline = time.monotonic() + 30
         while len(ests) < len(blocks) - 2 and time.monotonic() < deadline:
@@ -104,7 +105,7 @@ def test_bad_messages_are_counted_and_good_samples_survive(router):
     with client(endpoint) as svc_session, client(endpoint) as sender:
         service = build_service(cfg, svc_session, [mem])
         time.sleep(0.5)
-        t0 = 1_800_000_000 * 10**9
+        t0 = RECENT_T0
         good = [{"time_ns": t0 + i * 50_000_000, "u_m_s": 10.0 + 0.01 * i, "v_m_s": 0.1, "w_m_s": 0.0}
                 for i in range(40)]
         mixed = {"v": 1, "samples": [*good[:20], {"time_ns": t0 + 5, "u_m_s": "fast", "v_m_s": 0, "w_m_s": 0},
@@ -169,7 +170,7 @@ def test_a_failing_sink_is_counted_and_the_service_runs_on(router):
     endpoint, _ = router
     cfg = load_config(None, sites=[{"id": "site-a", "window_s": 30.0}], zenoh={"endpoints": [endpoint]})
     mem = MemorySink()
-    blocks = scenario_blocks(SHORT, 20.0, 4, 1_800_000_000 * 10**9)[:60]
+    blocks = scenario_blocks(SHORT, 20.0, 4, RECENT_T0)[:60]
     with client(endpoint) as svc_session, client(endpoint) as sim, client(endpoint) as watcher:
         service = build_service(cfg, svc_session, [_BrokenSink(), mem])
         loads, sub = collect(watcher, "moorwatch/site-a/loads")

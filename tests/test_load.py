@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
+from recent import RECENT_T0
 
 from moorwatch.model.synthesis import SensorPose, sonic_record, split
 from moorwatch.model.turbulence import WindState
@@ -34,7 +35,7 @@ def test_hundred_sites_at_twenty_hertz_for_a_minute():
     sites = [f"s{i:03d}" for i in range(SITES)]
     cfg = load_config(None, sites=[{"id": s, "window_s": 30.0} for s in sites], zenoh={"endpoints": [endpoint]})
     rng = np.random.default_rng(0)
-    t0 = 1_800_000_000 * 10**9
+    t0 = RECENT_T0
     records = {}
     for i, s in enumerate(sites):
         batch, _ = sonic_record(WindState(8.0 + 0.1 * i, 1.0), 270.0, RATE, SECONDS, rng, SensorPose(0.0), t0)

@@ -84,3 +84,38 @@ def test_unusable_messages(payload, reason):
     with pytest.raises(RejectedInput) as exc:
         parse_wind(payload)
     assert exc.value.reason == reason
+
+
+def _sample(**changes):
+    s = {"time_ns": 5, "u_m_s": 15.0, "v_m_s": 0.0, "w_m_s": 0.0}
+    s.update(changes)
+    return s
+
+
+@pytest.mark.parametrize("field, value", [("u_m_s", True), ("u_m_s", "15.0"), ("time_ns", "1797000000000000000"),
+                                          ("time_ns", 5.0), ("valid", "yes"), ("valid", 1), ("diagnostic", 2**70),
+                                          ("diagnostic", -1), ("temperature_k", "300")])
+def test_a_wrong_type_is_an_invalid_sample_and_costs_no_other_sample(field, value):
+    """Strict wire types (docs/protocol.md): true is not 1.0 m/s, "15.0" is not a number, "yes" is
+    not a flag, a diagnostic word is an int64; the sample is invalid, its neighbour survives."""
+    payload = json.dumps({"v": 1, "samples": [_sample(**{field: value}), _sample(time_ns=6)]}).encode()
+    _, good, bad = parse_wind(payload)
+    assert [s.time_ns for s in good] == [6]
+    assert bad[0][0] == 0 and f"samples[0].{field}" in bad[0][1]
+
+
+def test_integers_are_numbers_and_nan_is_allowed():
+    _, good, bad = parse_wind(b'{"v": 1, "samples": [{"time_ns": 5, "u_m_s": 15, "v_m_s": NaN, "w_m_s": -Infinity}]}')
+    assert not bad and good[0].u_m_s == 15.0 and math.isnan(good[0].v_m_s) and good[0].w_m_s == -math.inf
+
+
+@pytest.mark.parametrize("payload, reason", [
+    (b'{"v": true, "samples": [{"time_ns": 5, "u_m_s": 1, "v_m_s": 0, "w_m_s": 0}]}', "invalid_message"),
+    (b'{"v": 1, "samples": [' + b"[" * 1000 + b"]" * 1000 + b"]}", "malformed_json"),
+    (b'{"v": 1, "samples": [{"time_ns": 1' + b"0" * 5000 + b', "u_m_s": 1, "v_m_s": 0, "w_m_s": 0}]}',
+     "malformed_json"),
+])
+def test_hostile_messages_get_their_reason_not_an_internal_error(payload, reason):
+    with pytest.raises(RejectedInput) as exc:
+        parse_wind(payload)
+    assert exc.value.reason == reason

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import math
 import signal
 import time
 from pathlib import Path
@@ -13,6 +14,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
+from recent import RECENT_T0
 
 from moorwatch.model.synthesis import Scenario, Segment, add_spikes, scenario_blocks
 from moorwatch.replay.errors import LogError
@@ -33,7 +35,8 @@ from tests.test_robustness import _feed, _serve, _wait_accepted
 
 pytestmark = pytest.mark.timeout(240)
 GOLDEN = Path(__file__).parent / "data" / "golden.mcap"
-T0 = 1_800_000_000 * 10**9
+T0 = RECENT_T0
+GOLDEN_T0 = 1_800_000_000 * 10**9  # the golden log's first sample (2027-01-15T08:00:00Z)
 
 
 def recorded(path: Path, kind: str) -> list[dict]:
@@ -262,7 +265,9 @@ def test_replay_errors_name_the_problem(tmp_path):
 
 def test_publish_puts_the_recorded_samples_back_on_zenoh():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = load_config(None, sites=[{"id": "golden", "rate_hz": 10.0, "window_s": 120.0,
+    # the golden log's samples are stamped in 2027: a service that takes them as live input has to
+    # be told not to reject samples from the future (max_future_s = inf)
+    cfg = load_config(None, sites=[{"id": "golden", "rate_hz": 10.0, "window_s": 120.0, "max_future_s": math.inf,
                                     "alerts": {"clear_s": 30.0}}], zenoh={"endpoints": [endpoint]})
     mem = MemorySink()
     with zenoh.open(zenoh_config("router", listen=[endpoint])), \
@@ -296,7 +301,7 @@ def test_replay_to_rerun_with_a_time_range(tmp_path):
     from rerun.chunk import RrdReader
 
     rrd = tmp_path / "replay.rrd"
-    start, end = T0 + 100 * 10**9, T0 + 250 * 10**9
+    start, end = GOLDEN_T0 + 100 * 10**9, GOLDEN_T0 + 250 * 10**9
     assert main(["replay", str(GOLDEN), "--rerun", "save", str(rrd), "--start", "1800000100",
                  "--end", "2027-01-15T08:04:10Z", "--out", str(tmp_path / "part.mcap")]) == 0
     entities = {ch.entity_path for ch in RrdReader(str(rrd)).stream()}
@@ -383,3 +388,30 @@ def test_rerun_words_do_not_swallow_the_logs():
     assert split_rerun_words(["connect", "rerun+http://h:9876/proxy"], ["a.mcap"]) == (
         ["connect", "rerun+http://h:9876/proxy"], ["a.mcap"])
     assert main(["replay"]) == 2
+
+
+def test_a_log_with_a_sensor_clock_gone_wrong_replays_identically_and_paced(tmp_path):
+    """Samples from the future (an hour ahead, int64's end) are rejected as 'future' by their
+    recorded receive times, so the replay gives the same verdicts and outputs; a paced replay
+    follows the receive times and does not wait for the year 2262."""
+    from moorwatch.service.pipeline.monitor import Monitor
+    from moorwatch.service.pipeline.sites import build_pipelines
+
+    cfg = load_config(None, sites=[{"id": "m", "window_s": 30.0}], mcap={"path": None})
+    path = tmp_path / "clock.mcap"
+    live = MemorySink()
+    mon = Monitor(build_pipelines(cfg), [live, McapSink(path, metadata=log_metadata(cfg))])
+    for i, b in enumerate(scenario_blocks(Scenario("c", (Segment(60.0, 14.0, None, 0.12),)), 20.0, 6, T0)):
+        body = json.loads(batch_payload(b))
+        if i in (20, 40):
+            body["samples"][3]["time_ns"] = 2**63 - 1 if i == 40 else body["samples"][3]["time_ns"] + 3600 * 10**9
+        mon.handle("moorwatch/m/wind", json.dumps(body).encode(), T0 + (i + 1) * 10**9)
+    mon.close()
+    assert mon.rejections["future"] == 2 and live.loads
+    mem = MemorySink()
+    t = time.monotonic()
+    res = replay([path], [mem], compare=True, speed=200.0)
+    assert time.monotonic() - t < 10.0  # 60 s of receive times at 200x
+    assert res.comparison["identical"], res.comparison["examples"]
+    assert res.rejected == {"future": 2} and res.event_span_s < 61.0
+    assert [x.model_dump() for x in mem.loads] == [x.model_dump() for x in live.loads]

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import zenoh
 from mcap.reader import make_reader
+from recent import RECENT_T0
 
 from moorwatch.model.synthesis import Scenario, Segment, scenario_blocks
 from moorwatch.service.cli.commands import recover
@@ -23,7 +24,7 @@ from tests.test_live import free_port
 
 pytestmark = pytest.mark.timeout(180)
 SC = Scenario("r", (Segment(600.0, 16.0, None, 0.1),))
-T0 = 1_800_000_000 * 10**9
+T0 = RECENT_T0
 
 
 def test_router_restart_mid_stream(tmp_path):

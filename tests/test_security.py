@@ -9,6 +9,7 @@ import time
 
 import pytest
 import zenoh
+from recent import RECENT_T0
 
 from moorwatch.service.live import build_service, zenoh_config
 from moorwatch.service.pipeline.config import load_config
@@ -16,7 +17,7 @@ from moorwatch.service.pipeline.sinks import MemorySink
 from tests.test_live import free_port
 
 pytestmark = pytest.mark.timeout(60)
-SAMPLE = json.dumps({"v": 1, "samples": [{"time_ns": 1_800_000_000 * 10**9 + i * 50_000_000, "u_m_s": 9.0,
+SAMPLE = json.dumps({"v": 1, "samples": [{"time_ns": RECENT_T0 + i * 50_000_000, "u_m_s": 9.0,
                                           "v_m_s": 0.1 * (i % 3), "w_m_s": 0.0} for i in range(10)]}).encode()
 
 

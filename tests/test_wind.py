@@ -140,6 +140,7 @@ def test_faults_are_rejected_counted_and_estimates_stay_in_bounds():
     b = syn.drop(b, 0.10, rng)
     b = syn.nan_bursts(b, 5, 40, rng)
     b = syn.stuck(b, 20_000, 200)
+    stuck_at = int(b.time_ns[20_000])  # about 1115 s (a tenth of the samples dropped before it)
     b = syn.flag_diagnostics(b, 0.002, rng)
     b = syn.duplicate(b, 0.01, rng)
     b = syn.reorder(b, 0.01, rng)
@@ -156,7 +157,10 @@ def test_faults_are_rejected_counted_and_estimates_stay_in_bounds():
         assert e.mean_speed_m_s == pytest.approx(u_true, rel=0.02)
         assert e.sigma_u_m_s == pytest.approx(su_true, rel=0.10)
         assert angle_diff(e.direction_deg, 250.0) < 2.0
-    assert "stuck_sensor_seen" in out[-1].flags
+    # the stuck run (samples 20,000 to 20,200, about 10 s) is flagged while a window holds it
+    holding = [e for e in out if e.start_ns <= stuck_at + 10 * NS and e.time_ns > stuck_at + 20 * NS]
+    assert holding and all("stuck_sensor_seen" in e.flags for e in holding)
+    assert "stuck_sensor_seen" not in out[-1].flags  # the last window, [1200, 1800) s, holds none
 
 
 def test_late_samples_beyond_tolerance_are_rejected_and_gaps_marked():
@@ -217,3 +221,76 @@ def test_scale_recomputation_is_phased_by_site():
         assert at == expected and len(at) >= 3
         changes[site] = at
     assert changes["alpha"][0] % (60 * 10**9) != changes["bravo"][0] % (60 * 10**9)
+
+
+# ---- clocks gone wrong ----------------------------------------------------------------------
+T0 = 1_800_000_000 * NS
+
+
+def _blocks(seconds: int, start_ns: int = T0, seed: int = 3):
+    rng = np.random.default_rng(seed)
+    batch, _ = syn.sonic_record(WindState(12.0, 1.2), 270.0, RATE, seconds, rng, syn.SensorPose(0.0), start_ns)
+    return syn.split(batch)
+
+
+def _with_sample_at(b: SampleBatch, i: int, time_ns: int) -> SampleBatch:
+    t = b.time_ns.copy()
+    t[i] = time_ns
+    return SampleBatch(t, b.u_m_s, b.v_m_s, b.w_m_s)
+
+
+@pytest.mark.parametrize("ahead_ns", [3600 * NS, 2**63 - 1 - T0 - 100 * NS])
+def test_a_sample_from_the_future_is_rejected_and_blinds_nothing(ahead_ns):
+    """One sample stamped an hour (or int64's end) after its message was received is rejected
+    as 'future' and moves no clock: every later good sample is accepted and the updates go on
+    each second. Without the receive time there is no check (and the same sample would have
+    made every later one 'late')."""
+    est = WindEstimator("s", RATE, window_s=60.0)
+    estimates, verdicts = [], []
+    for k, b in enumerate(_blocks(120)):
+        if k == 70:
+            b = _with_sample_at(b, 5, int(b.time_ns[-1]) + ahead_ns)
+        fed = est.feed(b, received_ns=int(b.time_ns[-1]) + 200_000_000)
+        estimates += fed.estimates
+        verdicts += fed.labels()
+    assert est.rejections == {"future": 1}
+    assert verdicts.count("future") == 1 and verdicts.count("") == 120 * 20 - 1
+    times = [e.time_ns for e in estimates]
+    assert np.all(np.diff(times) == NS) and times[-1] >= T0 + 118 * NS
+    assert estimates[-1].sufficient
+
+
+def test_a_sensor_clock_that_jumps_back_recovers_by_itself():
+    """A clock reset an hour back makes every sample 'late'. After resync_s (30 s) of that the
+    window starts afresh from the new clock: the site is sufficient again once a new window has
+    filled, and says 'clock_reset' until then."""
+    est = WindEstimator("s", RATE, window_s=60.0)
+    for b in _blocks(100):
+        est.feed(b)
+    after: list = []
+    for b in _blocks(150, T0 + 100 * NS - 3600 * NS, seed=4):
+        after += est.feed(b).estimates
+    assert est.clock_resets == 1
+    assert 29 * 20 <= est.rejections["late"] <= 31 * 20
+    flagged = [e for e in after if "clock_reset" in e.flags]
+    assert flagged and all(e.time_ns < T0 - 3500 * NS + 100 * NS for e in flagged)
+    assert after[-1].sufficient and "clock_reset" not in after[-1].flags
+    assert after[-1].time_ns > T0 + 200 * NS - 3600 * NS
+
+
+def test_the_stuck_flag_and_availability_say_what_the_window_holds():
+    """'stuck_sensor_seen' while a stuck run lies within the window, not for ever after; more
+    samples than the configured rate gives are flagged and counted as full availability."""
+    est = WindEstimator("s", RATE, window_s=30.0)
+    blocks = _blocks(100)
+    for k, b in enumerate(blocks):
+        if 10 <= k < 12:  # two seconds of one repeated value
+            b = SampleBatch(b.time_ns, np.full(len(b), 9.0), np.full(len(b), 1.0), np.full(len(b), 0.5))
+        out = est.feed(b).estimates
+        if k == 20:
+            assert "stuck_sensor_seen" in out[-1].flags
+    assert est.stuck_seen > 0 and "stuck_sensor_seen" not in out[-1].flags
+    fast = WindEstimator("f", RATE / 2, window_s=30.0)  # configured at 10 Hz, fed at 20 Hz
+    for b in blocks[:40]:
+        got = fast.feed(b).estimates
+    assert got[-1].availability == 1.0 and "rate_above_configured" in got[-1].flags

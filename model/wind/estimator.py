@@ -96,12 +96,15 @@ class WindEstimator:
     (200 sites with 600 s windows would put about 100 ms of extra work into one update a minute).
 
     Checks, in order, each with its rejection reason: non_finite, out_of_range,
-    sensor_invalid (the validity flag), diagnostic (non-zero vendor word), temperature, late,
+    sensor_invalid (the validity flag), diagnostic (non-zero vendor word), temperature, future
+    (stamped over ``max_future_s`` after its receive time, when :meth:`feed` is given it), late,
     duplicate (a time already taken), stuck (the same three values ``stuck_samples`` times in a
     row), spike (a Mahalanobis distance beyond ``spike_sigmas`` from the previous
     ``spike_window_s`` of accepted data, after Vickers and Mahrt 1997; a run longer than
     ``spike_max_consecutive`` is a real change and is accepted). :meth:`feed` (batches,
     vectorised) and :meth:`feed_one` (one sample) apply the same rules and give the same result.
+    After ``resync_s`` of samples all late the window starts afresh (a sensor clock that jumped
+    back; counted in ``clock_resets``, flagged 'clock_reset' until a new window has filled).
     """
 
     def __init__(self, site: str, rate_hz: float, heading_deg: float = 0.0, window_s: float = 600.0,
@@ -126,21 +129,28 @@ class WindEstimator:
         self.scale_phase_ns = (zlib.crc32(site.encode()) % periods) * self.cadence_ns
         self.quality = q = quality or QualityConfig()
         self.spike_bins = max(1, round(q.spike_window_s * NS / self.cadence_ns))
-        self._bins = IntervalBins(self.n_bins + self.spike_bins + 4)
-        self._main = RunningWindow(self._bins)
-        self._spike_win = RunningWindow(self._bins)
         self.rejections: Counter[str] = Counter()
         self.accepted = 0
         self.gaps = 0
+        self.stuck_seen = 0  # samples rejected as stuck, ever
+        self.clock_resets = 0
+        self._reset_bin: int | None = None  # the first interval after the last clock reset
+        self._reset()
+
+    def _reset(self) -> None:
+        """The window's state, empty: at the start, and after the sensor's clock jumped back."""
+        self._bins = IntervalBins(self.n_bins + self.spike_bins + 4)
+        self._main = RunningWindow(self._bins)
+        self._spike_win = RunningWindow(self._bins)
         self._published_upto: int | None = None  # last published interval index
         self._first_bin: int | None = None
         self._last_time: int | None = None
-        raw_cap = int(math.ceil(window_s * rate_hz * 1.5)) + 16
+        raw_cap = int(math.ceil(self.window_ns / NS * self.rate_hz * 1.5)) + 16
         self._raw_t = np.zeros(raw_cap, dtype=np.int64)
         self._raw_x = np.zeros((raw_cap, 3))
         self._raw_head = 0  # next write position (ring)
         self._raw_len = 0
-        self._seen = np.full(max(64, int(8 * rate_hz * max(cadence_s, 1.0))), -1, dtype=np.int64)
+        self._seen = np.full(max(64, int(8 * self.rate_hz * max(self.cadence_ns / NS, 1.0))), -1, dtype=np.int64)
         self._seen_head = 0
         self._last_value: tuple[float, float, float] | None = None
         self._same_run = 0
@@ -153,7 +163,8 @@ class WindEstimator:
         self._pending_has_temp = False
         self._scale: tuple[float | None, float | None, float | None] = (None, None, None)
         self._scale_at: int | None = None
-        self.stuck_seen = 0
+        self._stuck_last_ns: int | None = None  # the newest sample rejected as stuck
+        self._late_run = 0  # samples rejected as late since the last accepted one
 
     # ---- shared pieces ------------------------------------------------------------------
     def _spike_reference(self, b: int) -> tuple[Array, Array] | None:
@@ -200,6 +211,8 @@ class WindEstimator:
     def _after_accept(self, times: NDArray[np.int64]) -> None:
         if self._first_bin is None:
             self._first_bin = int(times[0]) // self.cadence_ns
+            if self.clock_resets and self._reset_bin is None:
+                self._reset_bin = self._first_bin
         prev = self._last_time
         limit = 2.0 * NS / self.rate_hz
         first = int(times[0])
@@ -251,11 +264,14 @@ class WindEstimator:
         return out
 
     # ---- batches ------------------------------------------------------------------------
-    def feed(self, batch: SampleBatch) -> Fed:
+    def feed(self, batch: SampleBatch, received_ns: int | None = None) -> Fed:
         """Take a batch (in any order; it is sorted by time first); returns the estimates it
-        caused to be published and each sample's verdict. Equivalent to :meth:`feed_one` on each sample in time order:
-        within a sorted batch no sample can be late for an update its own batch triggers, and
-        the spike reference of an interval ends one interval earlier."""
+        caused to be published and each sample's verdict. Equivalent to :meth:`feed_one` on
+        each sample in time order: within a sorted batch no sample can be late for an update
+        its own batch triggers, and the spike reference of an interval ends one interval
+        earlier. ``received_ns``: when the batch was received (wall clock, ns); with it, the
+        samples stamped more than ``quality.max_future_s`` after it are rejected as 'future'
+        and move no clock."""
         n = len(batch)
         if n == 0:
             return Fed([], np.zeros(0, dtype=np.int8))
@@ -270,15 +286,40 @@ class WindEstimator:
             order = np.argsort(batch.time_ns, kind="stable")
             t = batch.time_ns[order].astype(np.int64, copy=False)
             x = np.column_stack([batch.u_m_s[order], batch.v_m_s[order], batch.w_m_s[order]])
-        out = self._publish_until(int(t[0]))
-        bad = self._feed_sorted(batch, order, t, x, t // self.cadence_ns)
+        cut = n
+        if received_ns is not None and math.isfinite(self.quality.max_future_s):
+            # sorted by time: the samples from the future are the tail
+            cut = int(np.searchsorted(t, received_ns + round(self.quality.max_future_s * NS), side="right"))
+        out: list[WindEstimate] = []
+        if cut:
+            head = order if cut == n else (slice(0, cut) if in_order else order[:cut])
+            th, xh = (t, x) if cut == n else (t[:cut], x[:cut])
+            out = self._publish_until(int(th[0]))
+            bad = self._feed_sorted(batch, head, th, xh, th // self.cadence_ns)
+            self._watch_clock(bad)
+            out.extend(self._publish_until(int(th[-1])))
+        if cut < n:
+            self.rejections[Reason.FUTURE.label] += n - cut
+            bad = np.concatenate([bad, np.full(n - cut, Reason.FUTURE, dtype=np.int8)]) if cut else np.full(
+                n, Reason.FUTURE, dtype=np.int8)
         if in_order:
             verdicts = bad
         else:
             verdicts = np.empty(n, dtype=np.int8)
             verdicts[order] = bad
-        out.extend(self._publish_until(int(t[-1])))
         return Fed(out, verdicts)
+
+    def _watch_clock(self, bad: NDArray[np.int8]) -> None:
+        """After ``resync_s`` of samples all late (none accepted) the sensor's clock has jumped
+        back: start the window afresh, so that the site recovers by itself."""
+        if (bad == 0).any():
+            self._late_run = 0
+            return
+        self._late_run += int(np.count_nonzero(bad == Reason.LATE))
+        if self._late_run >= max(1.0, self.quality.resync_s * self.rate_hz):
+            self.clock_resets += 1
+            self._reset()
+            self._reset_bin = None  # set by the next accepted sample (_after_accept)
 
     def _feed_sorted(self, batch: SampleBatch, idx, t, x, bins) -> NDArray[np.int8]:
         """The checks, in :class:`Reason`'s order, of a batch sorted by time (``idx`` its order,
@@ -312,6 +353,7 @@ class WindEstimator:
                 stuck = run >= q.stuck_samples
                 if stuck.any():
                     self.stuck_seen += int(stuck.sum())
+                    self._stuck_last_ns = int(t[good[stuck][-1]])
                     bad[good[stuck]] = Reason.STUCK
                     good = good[~stuck]
             else:
@@ -409,8 +451,13 @@ class WindEstimator:
         flags = []
         if availability < self.quality.min_availability:
             flags.append("low_availability")
-        if self.stuck_seen:
-            flags.append("stuck_sensor_seen")
+        if availability > 1.05:  # more samples than the configured rate gives: say so, count it as full
+            flags.append("rate_above_configured")
+            availability = 1.0
+        if self._stuck_last_ns is not None and self._stuck_last_ns >= start_ns:
+            flags.append("stuck_sensor_seen")  # a stuck run within the window
+        if self._reset_bin is not None and last_bin - self.n_bins < self._reset_bin:
+            flags.append("clock_reset")  # the window began after the sensor's clock jumped back
         if n < 3:
             return WindEstimate(
                 site=self.site, time_ns=end_ns, start_ns=start_ns, mean_speed_m_s=math.nan, direction_deg=math.nan,

@@ -25,10 +25,11 @@ class Reason(IntEnum):
     SENSOR_INVALID = 3  # the sensor's own validity flag
     DIAGNOSTIC = 4  # a non-zero vendor diagnostic word
     TEMPERATURE = 5
-    LATE = 6  # for an update already published
-    DUPLICATE = 7  # a time already taken
-    STUCK = 8
-    SPIKE = 9
+    FUTURE = 6  # stamped more than max_future_s after it was received
+    LATE = 7  # for an update already published
+    DUPLICATE = 8  # a time already taken
+    STUCK = 9
+    SPIKE = 10
 
     @property
     def label(self) -> str:
@@ -58,6 +59,12 @@ class QualityConfig:
     stuck_samples: int = 20  # identical consecutive samples that mark a stuck sensor
     lateness_s: float = 0.5  # how late a sample may come before its update is published
     min_availability: float = 0.8
+    #: a sample stamped more than this after its message was received is rejected as 'future'
+    #: (a sensor clock gone wrong; it would otherwise move the site's event time ahead); inf: off
+    max_future_s: float = 5.0
+    #: this long of samples (at the nominal rate) all rejected as 'late', none accepted, is a
+    #: sensor clock that jumped back: the estimator starts afresh from the new clock
+    resync_s: float = 30.0
 
 
 def mark(bad: NDArray[np.int8], mask: NDArray[np.bool_], reason: Reason) -> None:

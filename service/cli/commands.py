@@ -79,11 +79,11 @@ def router(listen: list[str]) -> int:
 def simulate(site: str, scenario: str, rate_hz: float, speed: float | None, endpoints: list[str], prefix: str,
              seed: int) -> int:
     from moorwatch.model.synthesis import scenario_blocks
-    from moorwatch.service.simulate import publish_blocks, scenario_by_name
+    from moorwatch.service.simulate import first_sample_ns, publish_blocks, scenario_by_name
 
     stop = stop_on_signals()
     sc = scenario_by_name(scenario)
-    blocks = scenario_blocks(sc, rate_hz, seed, time.time_ns())
+    blocks = scenario_blocks(sc, rate_hz, seed, first_sample_ns(sc.duration_s, speed))
     session = open_with_retry(zenoh_config("client", endpoints), stop)
     if session is None:
         return 0
@@ -105,14 +105,13 @@ def _free_port() -> int:
 
 def demo(out_dir: str = "demo-output", speed: float = 25.0, seed: int = 7, live: bool = True) -> dict:
     """Router, simulator (the storm) and service in one process; MCAP and .rrd under out_dir."""
-    import rerun as rr
     from rich.console import Console
     from rich.live import Live
 
     from moorwatch.model.synthesis import scenario_blocks
     from moorwatch.service.pipeline.sites import site_settings
-    from moorwatch.service.rerun_sink import RerunSink
-    from moorwatch.service.simulate import publish_blocks, scenario_by_name
+    from moorwatch.service.rerun_sink import RerunSink, open_recording
+    from moorwatch.service.simulate import first_sample_ns, publish_blocks, scenario_by_name
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -127,13 +126,12 @@ def demo(out_dir: str = "demo-output", speed: float = 25.0, seed: int = 7, live:
     with open_session("router", listen=[endpoint]), open_session("client", [endpoint]) as svc_session, \
             open_session("client", [endpoint]) as sim_session:
         settings = site_settings(cfg.sites[0])
-        rec = rr.RecordingStream("moorwatch-demo")
-        rec.save(str(rrd_path))
+        rec = open_recording("moorwatch-demo", "save", path=str(rrd_path))
         sinks = [memory, McapSink(mcap_path, metadata=log_metadata(cfg)),
                  RerunSink(rec, {site: settings.structure})]
         service = build_service(cfg, svc_session, sinks)
         time.sleep(0.3)
-        blocks = scenario_blocks(storm, 20.0, seed, time.time_ns())
+        blocks = scenario_blocks(storm, 20.0, seed, first_sample_ns(storm.duration_s, speed))
         done = threading.Event()
         sender = threading.Thread(target=lambda: (publish_blocks(sim_session, f"moorwatch/{site}/wind", blocks,
                                                                  speed), done.set()), daemon=True)

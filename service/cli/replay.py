@@ -174,7 +174,7 @@ def _publish(files, args, mapping, start, end, speed) -> int:
             samples = [s for s in item.samples if in_range(s.time_ns, start, end)]
             if not samples:
                 continue
-            pacer.due(samples, stop.wait)
+            pacer.due(item.recv_ns, stop.wait)
             if item.site not in pubs:
                 pubs[item.site] = blocking_publisher(session, f"{args.prefix}/{item.site}/wind")
             body = {"v": 1, "samples": [s.model_dump(exclude_none=True) for s in samples]}

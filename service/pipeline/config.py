@@ -50,6 +50,9 @@ class SiteConfig(_Strict):
     exposure_s: float = Field(600.0, gt=0)
     limits: dict[str, float] | None = Field(None, description="component -> allowable |load| (N, N m)")
     alerts: AlertConfig = AlertConfig()
+    max_future_s: float = Field(5.0, gt=0, description="samples stamped more than this after they were received "
+                                "are rejected as 'future' (a sensor clock gone wrong); inf: no check (a "
+                                "simulation running faster than real time)")
     scales: Literal["paper", "estimated"] = "paper"
     response: Literal["table", "exact"] = Field(
         "table", description="'table' reuses the response across wind states (within 1e-4 of 'exact', which reruns "

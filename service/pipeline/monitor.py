@@ -131,6 +131,13 @@ class Monitor:
         """A message's valid samples, or None when nothing in it is usable (counted here then)."""
         parts = key.split("/")
         site = parts[-2] if len(parts) >= 2 else "?"
+        if parts[-1] != "wind" or any(c in key for c in "*$#?"):
+            # a put on a wildcard key (<prefix>/site-a/*) reaches the wind subscriber too: it is
+            # nobody's wind, and it would reach every subscriber of the site's outputs as well
+            self.counts.received += 1
+            self.reject(site if site in self.pipelines else "?", "invalid_key",
+                        f"key {key!r}: expected <prefix>/<site>/wind, without wildcards", None, payload, recv_ns)
+            return None
         if not self._known(site, payload, recv_ns):
             self.counts.received += 1
             return None
@@ -174,7 +181,7 @@ class Monitor:
                 continue
             pipe = self.pipelines[inp.site]
             try:
-                fed = pipe.estimate(to_batch(inp.samples))
+                fed = pipe.estimate(to_batch(inp.samples), inp.recv_ns)
             except Exception:
                 log.exception("unexpected error in the estimator of %s", inp.site)
                 self.reject(inp.site, "internal_error", "see the service log", None, inp.payload, inp.recv_ns)

@@ -14,7 +14,7 @@ import json
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, TypeAdapter, ValidationError
 
 from moorwatch.model.alerts import Kind, Severity, StateName
 from moorwatch.model.analysis import Method
@@ -25,31 +25,49 @@ MAX_MESSAGE_BYTES = 1_000_000
 MAX_SAMPLES = 20_000
 
 Finite = Annotated[float, Field(allow_inf_nan=True)]
+INT64_MAX = 2**63 - 1
+
+
+def _not_bool(value: Any) -> Any:
+    if isinstance(value, bool):
+        raise ValueError(f"expected the number 1, not {value!r}")
+    return value
+
+
+#: the protocol version: the number 1 (JSON true is not 1 here)
+Version = Annotated[Literal[1], BeforeValidator(_not_bool)]
 
 
 class _Msg(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
 
-class SonicSample(_Msg):
+class _Input(BaseModel):
+    """What sensors send: strict types (a number for a number, true/false for a flag: "15.0",
+    true for a speed or "yes" for a flag are invalid samples, not converted)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+
+
+class SonicSample(_Input):
     """One sonic sample: time (ns, event time), u, v, w (m/s, sensor frame: x at the sensor's
     heading, z up, y to the left of x), optional sonic temperature (K), the vendor's diagnostic
     word (0 = good) and validity flag. NaN and infinities are allowed on the wire: the estimator
     rejects them and counts them as 'non_finite'."""
 
-    time_ns: int = Field(ge=0, le=2**63 - 1)  # int64 nanoseconds
+    time_ns: int = Field(ge=0, le=INT64_MAX)  # int64 nanoseconds
     u_m_s: Finite
     v_m_s: Finite
     w_m_s: Finite
     temperature_k: Finite | None = None
-    diagnostic: int | None = None
+    diagnostic: int | None = Field(None, ge=0, le=INT64_MAX)  # the vendor's word, as an int64
     valid: bool | None = None
 
 
-class WindMessage(_Msg):
+class WindMessage(_Input):
     """Input on ``<prefix>/<site>/wind``: one sample or a batch (a logger's block)."""
 
-    v: Literal[1] = VERSION
+    v: Version = VERSION
     sensor: str | None = None
     samples: list[dict[str, Any]] = Field(min_length=1, max_length=MAX_SAMPLES)
 
@@ -153,10 +171,10 @@ class RejectedInput(Exception):
 SAMPLES = TypeAdapter(list[SonicSample])
 
 
-class _WindBlock(_Msg):
+class _WindBlock(_Input):
     """The usual wind message, samples typed, for the one-pass fast path of :func:`parse_wind`."""
 
-    v: Literal[1] = VERSION
+    v: Version = VERSION
     sensor: str | None = None
     samples: list[SonicSample] = Field(min_length=1, max_length=MAX_SAMPLES)
 
@@ -186,8 +204,10 @@ def parse_wind_general(payload: bytes) -> tuple[str | None, list[SonicSample], l
         raise RejectedInput("oversized", f"message of {len(payload)} bytes, expected at most {MAX_MESSAGE_BYTES}")
     try:
         data = json.loads(payload)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise RejectedInput("malformed_json", f"not JSON: {exc}") from exc
+    except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError, or an integer of over 4300 digits
+        raise RejectedInput("malformed_json", f"not JSON: {str(exc)[:200]}") from exc
+    except RecursionError as exc:
+        raise RejectedInput("malformed_json", "not JSON: nested too deep") from exc
     if isinstance(data, dict) and "samples" not in data and "time_ns" in data:
         data = {"v": data.pop("v", VERSION), "sensor": data.pop("sensor", None), "samples": [data]}
     try:

@@ -161,10 +161,11 @@ class SitePipeline:
         self.last_estimate = None
 
     # ---- the steps -----------------------------------------------------------------------
-    def estimate(self, batch: SampleBatch) -> Fed:
-        """Step 1: the estimator takes ``batch``; the estimates it published and each sample's
-        verdict."""
-        return self.estimator.feed(batch)
+    def estimate(self, batch: SampleBatch, received_ns: int | None = None) -> Fed:
+        """Step 1: the estimator takes ``batch``, received at ``received_ns`` (wall clock, ns;
+        samples stamped more than ``quality.max_future_s`` after it are rejected as 'future');
+        the estimates it published and each sample's verdict."""
+        return self.estimator.feed(batch, received_ns)
 
     def needs_loads(self, e: WindEstimate) -> bool:
         """Step 2 applies: an insufficient or calm estimate is never used for probabilities

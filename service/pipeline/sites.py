@@ -3,6 +3,7 @@ pipeline's tests build exactly what the live service builds without either."""
 
 from __future__ import annotations
 
+from moorwatch.model.wind import QualityConfig
 from moorwatch.service.pipeline.config import DEFAULT_LIMITS_N, ServiceConfig, SiteConfig
 from moorwatch.service.pipeline.modelfile import load_model
 from moorwatch.service.pipeline.site import AlertThresholds, SitePipeline, SiteSettings, table_key
@@ -23,7 +24,7 @@ def site_settings(sc: SiteConfig, structures: dict | None = None) -> SiteSetting
         {k: v for k, v in DEFAULT_LIMITS_N.items() if k in structure.output_names} if sc.model is None else {})
     return SiteSettings(sc.id, structure, limits, sc.rate_hz, sc.heading_deg, sc.window_s, sc.cadence_s,
                         sc.exposure_s, thresholds=AlertThresholds(**sc.alerts.model_dump()), scales=sc.scales,
-                        response=sc.response)
+                        response=sc.response, quality=QualityConfig(max_future_s=sc.max_future_s))
 
 
 def build_pipelines(cfg: ServiceConfig, structures: dict | None = None) -> dict[str, SitePipeline]:
