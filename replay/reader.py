@@ -3,22 +3,32 @@
 :func:`scan` walks a file's records in the order they were written (the order the service
 handled its inputs), decompressing one chunk at a time, so memory stays that of one chunk
 whatever the file's length. A file without its footer (the writer was killed) is read up to
-its last complete chunk: :attr:`Scan.truncated` then says so and :attr:`Scan.error` why.
+its last complete chunk: :attr:`Scan.truncated` then says so and :attr:`Scan.error` why. A chunk
+that cannot be decompressed or fails its CRC (a disk that filled up mid-write) is counted in
+:attr:`Scan.corrupt_chunks` and skipped; the scan goes on with the next record. Metadata records
+over :data:`MAX_METADATA_BYTES` (an untrusted log's) are refused.
 """
 
 from __future__ import annotations
 
 import json
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import zstandard
 from mcap.exceptions import McapError
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Chunk, McapRecord, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
 
 from moorwatch.replay.errors import LogError
+
+#: the largest record a scan reads (moorwatch writes chunks of 0.25 to 1 MB)
+MAX_RECORD_BYTES = 64 * 1024 * 1024
+#: the largest metadata record taken from a log (the configuration and model texts it recorded)
+MAX_METADATA_BYTES = 4 * 1024 * 1024
 
 
 @dataclass(frozen=True)
@@ -49,6 +59,7 @@ class Scan:
     messages: int = 0
     metadata_only: bool = False
     topics_seen: set[str] = field(default_factory=set)
+    corrupt_chunks: int = 0
     _fh: Any = None
 
     @property
@@ -59,38 +70,70 @@ class Scan:
     def position(self) -> int:
         return self._fh.tell() if self._fh is not None and not self._fh.closed else self.size
 
-    def __iter__(self) -> Iterator[Record]:
-        channels: dict[int, tuple[str, str]] = {}
-        schemas: dict[int, str] = {}
+    def records(self) -> Iterator[McapRecord]:
+        """The file's Schema, Channel, Message and Metadata records in the order written (chunks
+        opened one at a time; a corrupt chunk counted and skipped; a cut-off tail ends the scan
+        with :attr:`truncated` set). Raises :class:`LogError` for a file that is not MCAP or a
+        metadata record over :data:`MAX_METADATA_BYTES`."""
+        seen_any = False
         try:
             self._fh = open(self.path, "rb")
         except OSError as exc:
             raise LogError(f"log {str(self.path)!r} cannot be opened: {exc}") from exc
         try:
             try:
-                for rec in StreamReader(self._fh, skip_magic=False).records:
-                    if isinstance(rec, Message):
-                        if self.metadata_only:
-                            return
-                        ch = channels.get(rec.channel_id)
-                        if ch is None or (self.topics is not None and ch[0] not in self.topics):
+                reader = StreamReader(self._fh, skip_magic=False, emit_chunks=True,
+                                      record_size_limit=MAX_RECORD_BYTES)
+                for outer in reader.records:
+                    seen_any = True
+                    if isinstance(outer, Chunk):
+                        try:
+                            inner = breakup_chunk(outer, validate_crc=True)
+                        except (McapError, zstandard.ZstdError, RuntimeError, ValueError, EOFError,
+                                struct.error) as exc:  # zstd, lz4 (RuntimeError), CRC, a record cut short
+                            self.corrupt_chunks += 1
+                            self.error = f"chunk before byte {self._fh.tell()} unreadable ({type(exc).__name__}: " \
+                                         f"{exc}); skipped"
                             continue
-                        self.messages += 1
-                        yield Record(ch[0], ch[1], rec.log_time, rec.publish_time, rec.data)
-                    elif isinstance(rec, Channel):
-                        channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
-                        self.topics_seen.add(rec.topic)
-                    elif isinstance(rec, Schema):
-                        schemas[rec.id] = rec.name
-                    elif isinstance(rec, Metadata):
-                        self.metadata[rec.name] = dict(rec.metadata)
+                    else:
+                        inner = [outer]
+                    for rec in inner:
+                        if isinstance(rec, Metadata):
+                            size = sum(len(k) + len(v) for k, v in rec.metadata.items())
+                            if size > MAX_METADATA_BYTES:
+                                raise LogError(f"log {str(self.path)!r}: metadata record {rec.name!r} holds {size} "
+                                               f"bytes, expected at most {MAX_METADATA_BYTES}")
+                        if isinstance(rec, Message | Channel | Schema | Metadata):
+                            yield rec
             except (McapError, EOFError, ValueError, OSError) as exc:
-                if self._fh.tell() <= 8 and self.messages == 0 and not channels:
+                if isinstance(exc, LogError):
+                    raise
+                if self._fh.tell() <= 8 or not seen_any:
                     raise LogError(f"log {str(self.path)!r} is not an MCAP file: {exc}") from exc
                 self.truncated = True
                 self.error = f"{type(exc).__name__}: {exc}"
         finally:
             self._fh.close()
+
+    def __iter__(self) -> Iterator[Record]:
+        channels: dict[int, tuple[str, str]] = {}
+        schemas: dict[int, str] = {}
+        for rec in self.records():
+            if isinstance(rec, Message):
+                if self.metadata_only:
+                    return
+                ch = channels.get(rec.channel_id)
+                if ch is None or (self.topics is not None and ch[0] not in self.topics):
+                    continue
+                self.messages += 1
+                yield Record(ch[0], ch[1], rec.log_time, rec.publish_time, rec.data)
+            elif isinstance(rec, Channel):
+                channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
+                self.topics_seen.add(rec.topic)
+            elif isinstance(rec, Schema):
+                schemas[rec.id] = rec.name
+            elif isinstance(rec, Metadata):
+                self.metadata[rec.name] = dict(rec.metadata)
 
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from moorwatch.model.alerts import cleared, fired
 from moorwatch.model.timebase import NS
+from moorwatch.replay.errors import LogError
 from moorwatch.service.cli.signals import stop_on_signals
 from moorwatch.service.live import build_service, open_session, open_with_retry, zenoh_config
 from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig, load_config
@@ -202,22 +203,28 @@ def _table(pipe, service):
 
 
 def recover(path: str, out: str | None) -> tuple[int, Path]:
-    """Copy every complete record of an MCAP file whose writer died into a new, finished file."""
-    from mcap.exceptions import McapError
+    """Copy every readable record of an MCAP file whose writer died, or whose disk filled up,
+    into a new, finished file: up to a cut-off tail, past a corrupt chunk. The copy is written
+    beside its destination and moved there only when complete, so a failure (the source is not
+    MCAP, say: :class:`moorwatch.replay.errors.LogError`) leaves no file."""
     from mcap.records import Channel, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
     from mcap.writer import CompressionType, Writer
 
+    from moorwatch.replay.reader import Scan
+
     src = Path(path)
+    if not src.is_file():
+        raise LogError(f"log {str(src)!r} does not exist")
     dst = Path(out) if out else src.with_name(src.stem + ".recovered" + src.suffix)
+    part = dst.with_name(dst.name + ".partial")
     n = 0
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        w = Writer(g, compression=CompressionType.ZSTD)
-        w.start(profile="", library="moorwatch recover")
-        schema_map: dict[int, int] = {}
-        channel_map: dict[int, int] = {}
-        try:
-            for rec in StreamReader(f, skip_magic=False).records:
+    try:
+        with open(part, "wb") as g:
+            w = Writer(g, compression=CompressionType.ZSTD)
+            w.start(profile="", library="moorwatch recover")
+            schema_map: dict[int, int] = {}
+            channel_map: dict[int, int] = {}
+            for rec in Scan(src).records():
                 if isinstance(rec, Schema):
                     schema_map[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
                 elif isinstance(rec, Channel):
@@ -229,9 +236,10 @@ def recover(path: str, out: str | None) -> tuple[int, Path]:
                     n += 1
                 elif isinstance(rec, Metadata):
                     w.add_metadata(rec.name, rec.metadata)
-        except (McapError, EOFError, ValueError, OSError):
-            pass  # the incomplete tail: everything before it has been copied
-        w.finish()
+            w.finish()
+        part.replace(dst)
+    finally:
+        part.unlink(missing_ok=True)
     return n, dst
 
 
