@@ -48,7 +48,7 @@ def _html(stats: LogStats, plots: list[Path]) -> str:
                      "<th>linear model then</th>"
                      "<th>time above warning</th><th>time above critical</th></tr>")
         for key, h in s["highest"].items():
-            c, k = key.split("/")
+            c, k = key.rsplit("/", 1)  # a component name may hold a slash; a kind never does
             w = s["time_above_s"].get(f"{c}/{k}/warning", 0.0)
             cr = s["time_above_s"].get(f"{c}/{k}/critical", 0.0)
             lin = "valid" if h.get("linear_valid", True) else "<b>outside (line slack)</b>"

@@ -28,7 +28,7 @@ from moorwatch.model.timebase import NS
 from moorwatch.replay.errors import LogError
 from moorwatch.replay.reader import Scan, read_metadata
 from moorwatch.replay.sources import FieldMapping, Input, RecordedOutput, RejectInput, foreign_inputs, moorwatch_inputs
-from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig
+from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig, explain
 from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.events import Events
 from moorwatch.service.pipeline.monitor import Monitor, SiteInput
@@ -43,8 +43,10 @@ def recorded_config(path: str | Path) -> tuple[ServiceConfig | None, dict[str, s
     if "configuration" in meta:
         try:
             cfg = ServiceConfig.model_validate_json(meta["configuration"]["json"])
-        except (ValidationError, KeyError) as exc:
-            raise LogError(f"log {str(path)!r}: its recorded configuration is not valid: {exc}") from exc
+        except ValidationError as exc:
+            raise LogError(f"log {str(path)!r}: its recorded configuration is not valid: {explain(exc)}") from exc
+        except KeyError as exc:
+            raise LogError(f"log {str(path)!r}: its configuration record has no {exc}") from exc
     return cfg, dict(meta.get("models", {}))
 
 
@@ -54,6 +56,23 @@ def structures_from(models: dict[str, str]) -> dict:
     for key, text in models.items():
         out[key or None] = prepare(parse_model_toml(text, f"<recorded model {key or 'embedded'}>"))
     return out
+
+
+def recorded_structures(path: str | Path, cfg: ServiceConfig, models: dict[str, str]) -> dict:
+    """:func:`structures_from` the recorded texts, for every site of ``cfg`` (the log's own
+    configuration); see :func:`check_recorded_models`."""
+    check_recorded_models(path, cfg, models)
+    return structures_from(models)
+
+
+def check_recorded_models(path: str | Path, cfg: ServiceConfig, models: dict[str, str]) -> None:
+    """A log is untrusted input: the model files its configuration names are never read from
+    disk, only the texts it recorded; raises :class:`LogError` when one is missing."""
+    missing = sorted({sc.model for sc in cfg.sites if sc.model is not None and sc.model not in models})
+    if missing:
+        raise LogError(f"log {str(path)!r}: its configuration names model file(s) {missing} but it holds no "
+                       "text of them; a log's model files are never read from disk: give --config to replay "
+                       "with model files")
 
 
 # ---- comparison with the recorded outputs -------------------------------------------------
@@ -244,7 +263,7 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
                 raise LogError(f"log {str(files[0])!r} has no recorded configuration: give --config, or "
                                  "--topic and --fields for a log from another recorder")
             cfg = ServiceConfig(sites=[SiteConfig(id=(sites or ["replay"])[0])], mcap={"path": None})
-        structures = structures_from(models)
+        structures = recorded_structures(files[0], cfg, models)
     else:
         cfg = config
     if sites:

@@ -43,14 +43,17 @@ def zenoh_config(mode: str, endpoints: list[str] | None = None, listen: list[str
             c.insert_json5("connect/endpoints", json.dumps(endpoints))
         if listen:
             c.insert_json5("listen/endpoints", json.dumps(listen))
+        elif mode == "peer":  # a peer listens on every interface unless told: loopback only here
+            c.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
         if mode != "router":
             c.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 500}))
     return c
 
 
-def open_session(mode: str, endpoints: list[str] | None = None, listen: list[str] | None = None) -> zenoh.Session:
+def open_session(mode: str, endpoints: list[str] | None = None, listen: list[str] | None = None,
+                 config_file: str | None = None) -> zenoh.Session:
     """An open Zenoh session (a context manager: close it) with :func:`zenoh_config`'s settings."""
-    return zenoh.open(zenoh_config(mode, endpoints, listen))
+    return zenoh.open(zenoh_config(mode, endpoints, listen, config_file))
 
 
 def blocking_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:

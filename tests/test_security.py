@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -17,6 +18,7 @@ from moorwatch.service.pipeline.sinks import MemorySink
 from tests.test_live import free_port
 
 pytestmark = pytest.mark.timeout(60)
+ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = json.dumps({"v": 1, "samples": [{"time_ns": RECENT_T0 + i * 50_000_000, "u_m_s": 9.0,
                                           "v_m_s": 0.1 * (i % 3), "w_m_s": 0.0} for i in range(10)]}).encode()
 
@@ -86,3 +88,73 @@ def test_tls(tmp_path):
     tls = {"listen_certificate": str(tmp_path / "server.pem"), "listen_private_key": str(tmp_path / "server.key")}
     with zenoh.open(router_config(endpoint, {"transport/link/tls": tls})):
         run_service_through(tmp_path, endpoint, good, bad)
+
+
+def _acl_router(tmp_path, endpoint: str) -> zenoh.Config:
+    """docs/zenoh/router-acl.json5 as shipped, with this test's endpoint and users file."""
+    users = tmp_path / "zenoh-users.txt"
+    users.write_text("sensor:s1\nservice:s2\nviewer:s3\n")
+    text = (ROOT / "docs" / "zenoh" / "router-acl.json5").read_text()
+    text = text.replace('"tcp/127.0.0.1:7447"', json.dumps(endpoint)).replace(
+        '"/etc/moorwatch/zenoh-users.txt"', json.dumps(str(users)))
+    return zenoh.Config.from_json5(text)
+
+
+def test_the_access_control_example_lets_each_role_do_only_its_part(tmp_path):
+    """With docs/zenoh/router-acl.json5: the sensor's wind reaches the service and the service's
+    estimates and status reach the viewer; a sensor's fake loads reach nobody and a viewer's
+    wind does not reach the service."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+
+    def login(user, password):
+        f = client_file(tmp_path, user, endpoint, {"auth": {"usrpwd": {"user": user, "password": password}}})
+        return zenoh.open(zenoh_config("client", config_file=f))
+
+    wind = json.dumps({"v": 1, "samples": [{"time_ns": RECENT_T0 + i * 50_000_000, "u_m_s": 9.0 + 0.1 * (i % 5),
+                                            "v_m_s": 0.1 * (i % 3), "w_m_s": 0.0} for i in range(60)]}).encode()
+    got: dict[str, list] = {"estimate": [], "loads": []}
+    with zenoh.open(_acl_router(tmp_path, endpoint)), login("service", "s2") as svc, \
+            login("sensor", "s1") as sensor, login("viewer", "s3") as viewer:
+        cfg = load_config(None, zenoh={"endpoints": [endpoint]})
+        mem = MemorySink()
+        service = build_service(cfg, svc, [mem])
+        subs = [viewer.declare_subscriber(f"moorwatch/site-a/{k}", lambda s, k=k: got[k].append(s)) for k in got]
+        time.sleep(0.5)
+        sensor.put("moorwatch/site-a/wind", wind)
+        sensor.put("moorwatch/site-a/loads", b'{"fake": true}')  # refused: not the sensor's to put
+        svc.put("moorwatch/site-a/loads", b'{"from": "service"}')  # the control: the service's own put
+        viewer.put("moorwatch/site-a/wind", wind)  # refused: a viewer feeds no site
+        time.sleep(1.5)
+        service.wait_idle()
+        replies = list(viewer.get("moorwatch/site-a/status", timeout=5.0))
+        for s in subs:
+            s.undeclare()
+        service.close()
+    assert service.monitor.counts.received == 1 and len(mem.samples_in) == 60  # the sensor's message only
+    assert got["estimate"]  # the service's outputs arrive
+    assert [s.payload.to_bytes() for s in got["loads"]] == [b'{"from": "service"}']  # the sensor's fake did not
+    assert [json.loads(r.ok.payload.to_bytes())["site"] for r in replies] == ["site-a"]
+
+
+def test_replay_publish_logs_in_with_a_zenoh_config_file(tmp_path):
+    """`replay --publish --zenoh-config FILE`: the recorded wind goes through the access-controlled
+    router as the sensor user (router, simulate and replay --publish all take the file)."""
+    from moorwatch.service.cli.main import main
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    sensor = client_file(tmp_path, "sensor", endpoint, {"auth": {"usrpwd": {"user": "sensor", "password": "s1"}}})
+    service_file = client_file(tmp_path, "service", endpoint,
+                               {"auth": {"usrpwd": {"user": "service", "password": "s2"}}})
+    golden = ROOT / "tests" / "data" / "golden.mcap"
+    # the golden log's samples are stamped in 2027: this service takes them (max_future_s = inf)
+    cfg = load_config(None, sites=[{"id": "golden", "rate_hz": 10.0, "window_s": 120.0, "max_future_s": "inf"}])
+    with zenoh.open(_acl_router(tmp_path, endpoint)), zenoh.open(zenoh_config("client", config_file=service_file)) \
+            as svc:
+        service = build_service(cfg, svc, [])
+        time.sleep(0.5)
+        assert main(["replay", str(golden), "--publish", "--zenoh-config", sensor]) == 0
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and service.monitor.counts.accepted < 7123:
+            time.sleep(0.1)
+        service.close()
+    assert service.monitor.counts.accepted == 7123

@@ -113,3 +113,84 @@ def test_mcap_rotates_by_size_and_every_file_is_complete(tmp_path):
             assert reader.get_summary() is not None  # finished, not cut off
             total += sum(1 for _ in reader.iter_messages())
     assert total == sum(sink.counts.values())
+
+
+class _Disk:
+    """Files on a disk that fills up: writes fail with ENOSPC once ``free`` bytes are used, until
+    ``free`` is raised again (the MCAP files themselves are real, read back by the readers)."""
+
+    def __init__(self, free: int):
+        self.free = free
+        self.used = 0
+
+    def open(self, path, mode="wb"):
+        disk, real = self, open(path, mode)
+
+        class File:
+            def write(self, b):
+                if disk.used + len(b) > disk.free:
+                    raise OSError(28, "No space left on device")
+                disk.used += len(b)
+                return real.write(b)
+
+            def __getattr__(self, name):
+                return getattr(real, name)
+
+        return File()
+
+
+def test_a_full_disk_ends_the_file_cleanly_and_a_new_one_follows_when_space_returns(tmp_path, caplog):
+    """Every file on disk reads with no corrupt chunk; the failure is logged once (not per
+    record); the records of the full-disk spell are counted as lost; writing resumes into the
+    next numbered file once space returns."""
+    from moorwatch.replay.reader import Scan
+
+    disk = _Disk(free=60_000)
+    sink = McapSink(tmp_path / "full.mcap", metadata={"x": {"y": "z"}}, flush_s=0.0, chunk_size=8 * 1024,
+                    retry_s=0.0, opener=disk.open)
+    cfg = load_config(None, sites=[{"id": "s1", "window_s": 60.0}])
+    pipe = SitePipeline(site_settings(cfg.sites[0]))
+    blocks = scenario_blocks(SC, 20.0, 5, 1_800_000_000 * 10**9)
+    for k, b in enumerate(blocks):
+        if k == 120:
+            disk.free = 10**9  # space returns
+        ev = pipe.feed(b)
+        samples = [SonicSample(time_ns=int(t), u_m_s=float(u), v_m_s=float(v), w_m_s=float(w))
+                   for t, u, v, w in zip(b.time_ns, b.u_m_s, b.v_m_s, b.w_m_s, strict=True)]
+        sink.samples("s1", samples, int(b.time_ns[-1]))
+        sink.events("s1", ev, int(b.time_ns[-1]))
+    sink.close()
+    assert sink.write_failures >= 1 and sink.records_lost > 0 and len(sink.files) >= 2
+    assert sum("write failed" in r.message for r in caplog.records) == sink.write_failures
+    seen = []
+    for f in sink.files:
+        scan = Scan(f)
+        seen += [r.log_time for r in scan if r.topic == "/s1/wind"]
+        assert scan.corrupt_chunks == 0, f
+    assert seen == sorted(seen) and seen[-1] == int(blocks[-1].time_ns[-1])  # the tail was written again
+    with open(sink.files[-1], "rb") as fh:  # the last file is finished: its summary reads
+        assert make_reader(fh).get_summary().statistics.message_count > 0
+
+
+def test_a_corrupt_chunk_is_skipped_and_counted(tmp_path):
+    """A chunk whose bytes were damaged is counted and skipped; the records after it are read,
+    and recover writes a finished file of the rest."""
+    from moorwatch.replay.reader import Scan
+
+    path = tmp_path / "damaged.mcap"
+    sink = McapSink(path, flush_s=1e9, chunk_size=16 * 1024)
+    run_pipeline([sink])
+    sink.close()
+    data = bytearray(path.read_bytes())
+    whole = [r.log_time for r in Scan(path)]
+    mid = len(data) // 2
+    data[mid:mid + 64] = bytes(64)  # inside a compressed chunk
+    path.write_bytes(bytes(data))
+    scan = Scan(path)
+    got = [r.log_time for r in scan]
+    assert scan.corrupt_chunks == 1 and 0 < len(got) < len(whole)
+    assert got[-1] == whole[-1]  # the scan went on past the damage
+    n, dst = recover(str(path), str(tmp_path / "fixed.mcap"))
+    assert n == len(got)
+    with open(dst, "rb") as fh:
+        assert make_reader(fh).get_summary().statistics.message_count == n

@@ -69,23 +69,24 @@ def serve(config_path: str | None, rerun: dict | None = None) -> int:
     return 0
 
 
-def router(listen: list[str]) -> int:
+def router(listen: list[str], config_file: str | None = None) -> int:
+    """A Zenoh router until a signal: on ``listen``, or as ``config_file`` says (a json5 file)."""
     stop = stop_on_signals()
-    with open_session("router", listen=listen):
+    with open_session("router", listen=listen, config_file=config_file):
         print(f"moorwatch router listening on {', '.join(listen)}; Ctrl-C to stop", flush=True)
         stop.wait()
     return 0
 
 
 def simulate(site: str, scenario: str, rate_hz: float, speed: float | None, endpoints: list[str], prefix: str,
-             seed: int) -> int:
+             seed: int, config_file: str | None = None) -> int:
     from moorwatch.model.synthesis import scenario_blocks
     from moorwatch.service.simulate import first_sample_ns, publish_blocks, scenario_by_name
 
     stop = stop_on_signals()
     sc = scenario_by_name(scenario)
     blocks = scenario_blocks(sc, rate_hz, seed, first_sample_ns(sc.duration_s, speed))
-    session = open_with_retry(zenoh_config("client", endpoints), stop)
+    session = open_with_retry(zenoh_config("client", endpoints, config_file=config_file), stop)
     if session is None:
         return 0
     try:

@@ -95,6 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     ro = sub.add_parser("router", help="a Zenoh router, on loopback by default")
     ro.add_argument("--listen", action="append", help="endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    ro.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh json5 file (TLS, users, access control: "
+                    "docs/zenoh/router-acl.json5); replaces --listen")
 
     si = sub.add_parser("simulate", help="publish synthetic sonic samples (a stand-in for a sensor)")
     si.add_argument("--site", required=True)
@@ -102,6 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--rate", type=_positive, default=20.0, help="sample rate, Hz")
     si.add_argument("--speed", default="1", help="event time per wall time, or 'max'")
     si.add_argument("--endpoint", action="append", help="router endpoint (default tcp/127.0.0.1:7447)")
+    si.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh json5 file (TLS, credentials); replaces --endpoint")
     si.add_argument("--prefix", default="moorwatch")
     si.add_argument("--seed", type=int, default=1)
 
@@ -127,6 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--rerun", nargs="+", metavar="MODE", help="spawn | connect [URL] | save FILE | off")
     rp.add_argument("--publish", action="store_true", help="put the recorded samples back onto Zenoh instead")
     rp.add_argument("--endpoint", action="append", help="Zenoh endpoint for --publish (tcp/127.0.0.1:7447)")
+    rp.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh json5 file for --publish (TLS, credentials); "
+                    "replaces --endpoint")
     rp.add_argument("--prefix", default="moorwatch", help="key prefix for --publish")
     rp.add_argument("--compare", action="store_true",
                     help="check the outputs against those recorded in the log; exit 1 if they differ")
@@ -218,11 +223,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "serve":
             return commands.serve(args.config, rerun_override(args.rerun))
         if args.command == "router":
-            return commands.router(args.listen or ["tcp/127.0.0.1:7447"])
+            return commands.router(args.listen or ["tcp/127.0.0.1:7447"], args.zenoh_config)
         if args.command == "simulate":
             speed = None if args.speed == "max" else _positive(args.speed)
             return commands.simulate(args.site, args.scenario, args.rate, speed,
-                                     args.endpoint or ["tcp/127.0.0.1:7447"], args.prefix, args.seed)
+                                     args.endpoint or ["tcp/127.0.0.1:7447"], args.prefix, args.seed,
+                                     args.zenoh_config)
         if args.command == "demo":
             commands.demo(args.out, args.speed)
             return 0

@@ -10,7 +10,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from moorwatch.model.timebase import NS
-from moorwatch.replay.run import recorded_config, replay
+from moorwatch.replay.run import check_recorded_models, recorded_config, replay
 from moorwatch.replay.sources import FieldMapping, WindInput
 from moorwatch.service.cli.errors import UsageError
 
@@ -98,6 +98,8 @@ def run_replay(args) -> int:
     if args.publish:
         return _publish(files, args, mapping, start, end, speed)
     rec_cfg, models = (None, {}) if args.topic else recorded_config(files[0])
+    if cfg is None and rec_cfg is not None:
+        check_recorded_models(files[0], rec_cfg, models)  # before anything is written
     eff = cfg or rec_cfg
     sinks: list = []
     if args.out:
@@ -116,15 +118,21 @@ def run_replay(args) -> int:
             rec = open_recording("moorwatch-replay", ov["mode"], ov.get("url"), ov.get("path"))
             structures = {}
             if eff is not None:
-                from moorwatch.replay.run import structures_from
+                from moorwatch.replay.run import recorded_structures
 
-                cache = structures_from(models)
+                cache = recorded_structures(files[0], eff, models) if cfg is None else {}
                 structures = {sc.id: site_settings(sc, cache).structure for sc in eff.sites}
             sinks.append(RerunSink(rec, structures))
     bar, update = _progress_bar()
-    with bar:
-        res = replay(files, sinks, cfg, sites=args.site, start_ns=start, end_ns=end, speed=speed,
-                     compare=args.compare, topic=args.topic, mapping=mapping, progress=update)
+    try:
+        with bar:
+            res = replay(files, sinks, cfg, sites=args.site, start_ns=start, end_ns=end, speed=speed,
+                         compare=args.compare, topic=args.topic, mapping=mapping, progress=update)
+    except BaseException:
+        for s in sinks:  # nothing written on failure
+            if isinstance(s, McapSink):
+                s.discard()
+        raise
     _print_result(res, args.out)
     if args.compare and res.comparison and not res.comparison["identical"]:
         return 1
@@ -158,7 +166,8 @@ def _publish(files, args, mapping, start, end, speed) -> int:
     from moorwatch.service.live import blocking_publisher, open_with_retry, zenoh_config
 
     stop = stop_on_signals() if threading.current_thread() is threading.main_thread() else threading.Event()
-    session = open_with_retry(zenoh_config("client", args.endpoint or ["tcp/127.0.0.1:7447"]), stop)
+    session = open_with_retry(zenoh_config("client", args.endpoint or ["tcp/127.0.0.1:7447"],
+                                           config_file=args.zenoh_config), stop)
     if session is None:
         return 0
     n = 0

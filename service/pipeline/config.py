@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from moorwatch.service.pipeline.errors import ConfigError
@@ -22,6 +22,10 @@ DEFAULT_LIMITS_N = {
     "line_1": 40_000.0, "line_2": 40_000.0, "line_3": 40_000.0, "line_4": 40_000.0, "spring_line": 10_000.0,
     "nose_axial": 30_000.0, "nose_vertical": 30_000.0, "nose_lateral": 30_000.0, "boom_torque": 300_000.0,
 }
+
+
+#: the most samples a site's window may hold (window_s x rate_hz)
+MAX_WINDOW_SAMPLES = 2_000_000
 
 
 class _Strict(BaseModel):
@@ -45,9 +49,9 @@ class SiteConfig(_Strict):
     model: str | None = Field(None, description="model file (TOML); default the embedded aerostat_50m")
     rate_hz: float = Field(20.0, gt=0, le=1000)
     heading_deg: float = Field(0.0, ge=-360, le=360)
-    window_s: float = Field(600.0, gt=0)
-    cadence_s: float = Field(1.0, gt=0)
-    exposure_s: float = Field(600.0, gt=0)
+    window_s: float = Field(600.0, gt=0, le=3600)
+    cadence_s: float = Field(1.0, ge=0.05, le=60)
+    exposure_s: float = Field(600.0, gt=0, le=86_400)
     limits: dict[str, float] | None = Field(None, description="component -> allowable |load| (N, N m)")
     alerts: AlertConfig = AlertConfig()
     max_future_s: float = Field(5.0, gt=0, description="samples stamped more than this after they were received "
@@ -57,6 +61,18 @@ class SiteConfig(_Strict):
     response: Literal["table", "exact"] = Field(
         "table", description="'table' reuses the response across wind states (within 1e-4 of 'exact', which reruns "
                              "the analysis at every update)")
+
+    @model_validator(mode="after")
+    def _bounded(self) -> SiteConfig:
+        """What a site may cost (a recorded configuration in an untrusted log included): the raw
+        window holds 1.5 window x rate samples of 32 bytes, at most 96 MB at MAX_WINDOW_SAMPLES."""
+        if self.window_s * self.rate_hz > MAX_WINDOW_SAMPLES:
+            raise ValueError(f"window_s x rate_hz = {self.window_s * self.rate_hz:.0f} samples: expected at most "
+                             f"{MAX_WINDOW_SAMPLES}")
+        ratio = self.window_s / self.cadence_s
+        if abs(ratio - round(ratio)) > 1e-9:
+            raise ValueError(f"window_s = {self.window_s} is not a whole number of cadences ({self.cadence_s} s)")
+        return self
 
 
 class ZenohConfig(_Strict):
@@ -93,6 +109,16 @@ class ServiceConfig(BaseSettings):
         return (init_settings, env_settings)
 
 
+def explain(exc: ValidationError) -> str:
+    """A configuration's validation errors on one line: each field's path, message and value."""
+    lines = []
+    for err in exc.errors(include_url=False):
+        loc = ".".join(str(x) for x in err["loc"])
+        shown = repr(err.get("input"))
+        lines.append(f"{loc}: {err['msg']} (got {shown[:80] + '...' if len(shown) > 80 else shown})")
+    return "; ".join(lines)
+
+
 def load_config(path: str | Path | None = None, **overrides: Any) -> ServiceConfig:
     """Read a configuration file (TOML) and the environment. Raises :class:`ModelError` with the
     field, the value and what was expected."""
@@ -103,11 +129,7 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> ServiceConf
     try:
         cfg = ServiceConfig(**data)
     except ValidationError as exc:
-        lines = []
-        for err in exc.errors(include_url=False):
-            loc = ".".join(str(x) for x in err["loc"])
-            lines.append(f"{loc}: {err['msg']} (got {err.get('input')!r})")
-        raise ConfigError(f"configuration {str(path) if path else '(defaults)'}: " + "; ".join(lines)) from exc
+        raise ConfigError(f"configuration {str(path) if path else '(defaults)'}: {explain(exc)}") from exc
     ids = [s.id for s in cfg.sites]
     if len(set(ids)) != len(ids):
         raise ConfigError(f"configuration: duplicate site ids in {ids}")

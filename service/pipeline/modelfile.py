@@ -19,13 +19,21 @@ def default_model_text() -> str:
     return (resources.files("moorwatch.model") / "data" / f"{DEFAULT_MODEL}.toml").read_text(encoding="utf-8")
 
 
+#: the largest model file read (the default model is 40 kB)
+MAX_MODEL_BYTES = 4 * 1024 * 1024
+
+
 def model_text(path: str | Path | None = None) -> str:
     """The text of a model file (``None``: the embedded default). Raises :class:`ModelError`."""
     if path is None:
         return default_model_text()
     p = Path(path)
     try:
-        return p.read_text(encoding="utf-8")
+        with p.open("rb") as fh:
+            data = fh.read(MAX_MODEL_BYTES + 1)  # bounded: a path may name a device (/dev/zero)
+        if len(data) > MAX_MODEL_BYTES:
+            raise ModelError(f"model file {str(p)!r} is over {MAX_MODEL_BYTES} bytes: expected a model description")
+        return data.decode("utf-8")
     except FileNotFoundError as exc:
         raise ModelError(f"model file {str(p)!r} does not exist") from exc
     except (OSError, UnicodeDecodeError) as exc:

@@ -8,6 +8,8 @@ received (or produced) it, wall clock, and publish_time = its event time.
 from __future__ import annotations
 
 import json
+import logging
+import os
 import time
 from pathlib import Path
 from typing import Any, Protocol
@@ -24,6 +26,8 @@ from moorwatch.service.pipeline.protocol import (
     SonicSample,
     schemas,
 )
+
+log = logging.getLogger("moorwatch.service")
 
 FOXGLOVE_LOG_SCHEMA = {
     "title": "foxglove.Log",
@@ -92,11 +96,17 @@ class McapSink:
     ``/<site>/alerts`` and ``/<site>/log`` (alerts as foxglove.Log); JSON schemas on every
     channel; a metadata record with the configuration and the model; zstd chunks; flushed at
     least every ``flush_s`` of wall time; rotated to a new numbered file past ``rotate_bytes``
-    or ``rotate_s``; finished on :meth:`close`."""
+    or ``rotate_s``; finished on :meth:`close`.
+
+    A write that fails (a full disk) ends the file at its last complete chunk (it reads, as a
+    log cut off there; ``moorwatch recover`` gives it a footer) and is logged once; until a new
+    numbered file can be opened (tried every ``retry_s``) the records are counted in
+    ``records_lost`` and dropped, so the service runs on. ``opener``: how files are opened
+    (``open``; tests pass one whose disk fills up)."""
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
                  flush_s: float = 1.0, rotate_bytes: int | None = None, rotate_s: float | None = None,
-                 chunk_size: int = 256 * 1024):
+                 chunk_size: int = 256 * 1024, retry_s: float = 5.0, opener=open):
         self.base = Path(path)
         self.base.parent.mkdir(parents=True, exist_ok=True)
         self.metadata = metadata or {}
@@ -104,15 +114,22 @@ class McapSink:
         self.rotate_bytes = rotate_bytes
         self.rotate_s = rotate_s
         self.chunk_size = chunk_size
+        self.retry_s = retry_s
+        self._opener = opener
         self.files: list[Path] = []
         self.counts: dict[str, int] = {}
+        self.write_failures = 0  # failure episodes (each ends a file)
+        self.records_lost = 0
+        self._broken_since: float | None = None  # time.monotonic() of the failure, while no file is open
+        self._good_bytes = 0  # the file's length at its last complete flush
         self._open()
 
     def _open(self) -> None:
         n = len(self.files)
         path = self.base if n == 0 else self.base.with_name(f"{self.base.stem}.{n:03d}{self.base.suffix}")
         self.files.append(path)
-        self._fh = open(path, "wb")
+        self._good_bytes = 0
+        self._fh = self._opener(path, "wb")
         self._w = Writer(self._fh, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile="", library="moorwatch")
         for name, data in self.metadata.items():
@@ -130,6 +147,49 @@ class McapSink:
 
     def _write(self, topic: str, schema_name: str, schema: dict[str, Any], payload: bytes, log_ns: int,
                pub_ns: int) -> None:
+        if self._broken_since is not None and not self._reopen():
+            self.records_lost += 1
+            return
+        try:
+            self._write_record(topic, schema_name, schema, payload, log_ns, pub_ns)
+        except OSError as exc:
+            self._fail(exc)
+            self.records_lost += 1
+
+    def _fail(self, exc: OSError) -> None:
+        """End the file at its last complete chunk and stop writing until :meth:`_reopen`."""
+        self.write_failures += 1
+        log.error("MCAP log %s: write failed (%s); the file ends at its last complete chunk (%d bytes); "
+                  "dropping records until a new file can be opened (retried every %.0f s)",
+                  self.files[-1], exc, self._good_bytes, self.retry_s)
+        try:
+            self._fh.close()
+        except OSError:
+            pass  # its buffer could not be written either: the truncation below removes what did
+        try:
+            os.truncate(self.files[-1], self._good_bytes)
+        except OSError:
+            log.exception("MCAP log %s could not be truncated; `moorwatch recover` reads past its tail",
+                          self.files[-1])
+        self._broken_since = time.monotonic()
+
+    def _reopen(self) -> bool:
+        if time.monotonic() - self._broken_since < self.retry_s:
+            return False
+        try:
+            self._open()
+            self.flush()
+        except OSError as exc:
+            self.files.pop()
+            log.warning("MCAP log: still cannot write (%s); retrying in %.0f s", exc, self.retry_s)
+            self._broken_since = time.monotonic()
+            return False
+        log.warning("MCAP log: writing again, to %s (%d records lost meanwhile)", self.files[-1], self.records_lost)
+        self._broken_since = None
+        return True
+
+    def _write_record(self, topic: str, schema_name: str, schema: dict[str, Any], payload: bytes, log_ns: int,
+                      pub_ns: int) -> None:
         if topic not in self._channels:
             self._channels[topic] = self._w.register_channel(topic, "json", self._schema(schema_name, schema))
         seq = self._seq.get(topic, 0)
@@ -142,10 +202,13 @@ class McapSink:
         now = time.monotonic()
         if now - self._last_flush >= self.flush_s:
             self.flush()
+        if self._broken_since is not None:
+            return
         if (self.rotate_bytes is not None and self._fh.tell() >= self.rotate_bytes) or (
                 self.rotate_s is not None and now - self._opened >= self.rotate_s):
             self._finish()
-            self._open()
+            if self._broken_since is None:
+                self._open()
 
     # ---- the sink interface --------------------------------------------------------------
     def samples(self, site: str, samples: list[SonicSample], recv_ns: int) -> None:
@@ -180,16 +243,37 @@ class McapSink:
 
     def flush(self) -> None:
         """End the open chunk and write it out, so a crash loses nothing written so far."""
-        self._w.flush()  # mcap 1.6: finalises the open chunk
-        self._fh.flush()
+        if self._broken_since is not None:
+            return
+        try:
+            self._w.flush()  # mcap 1.6: finalises the open chunk
+            self._fh.flush()
+        except OSError as exc:
+            self._fail(exc)
+            return
+        self._good_bytes = self._fh.tell()
         self._last_flush = time.monotonic()
 
     def _finish(self) -> None:
-        self._w.finish()
-        self._fh.close()
+        if self._broken_since is not None:
+            return
+        try:
+            self._w.finish()
+            self._fh.close()
+        except OSError as exc:
+            self._fail(exc)
 
     def close(self) -> None:
         self._finish()
+
+    def discard(self) -> None:
+        """Remove every file this sink wrote (a run that failed leaves nothing behind)."""
+        try:
+            self._fh.close()
+        except OSError:
+            pass
+        for f in self.files:
+            f.unlink(missing_ok=True)
 
 
 def foxglove_log(a: AlertMessage) -> dict[str, Any]:
