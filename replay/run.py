@@ -299,7 +299,8 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
                 continue  # a rejection without an event time is placed by its log time
             n_inputs += 1
             if isinstance(item, RejectInput):
-                monitor.record_rejected(item.site, item.reason, item.detail, item.time_ns, item.payload, item.recv_ns)
+                monitor.record_rejected(item.site, item.reason, item.detail, item.time_ns, item.payload, item.recv_ns,
+                                        item.count)
                 continue
             samples = [s for s in item.samples if in_range(s.time_ns, start_ns, end_ns)]
             if not samples:

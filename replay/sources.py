@@ -47,6 +47,7 @@ class RejectInput:
     time_ns: int | None
     payload: bytes | None
     recv_ns: int
+    count: int = 1
 
 
 @dataclass(frozen=True)
@@ -122,7 +123,7 @@ def _one(rec: Record, site: str, kind: str, pending: dict, flush) -> Iterator[In
             return
         payload = d.get("payload")
         yield RejectInput(site, d.get("reason", "?"), d.get("detail", ""), d.get("time_ns"),
-                          None if payload is None else payload.encode(), rec.log_time)
+                          None if payload is None else payload.encode(), rec.log_time, int(d.get("count", 1)))
     elif kind == "wind" and rec.schema == "moorwatch.WindRecord":
         d = rec.json()
         samples = [SonicSample.model_validate(s) for s in d["samples"]]

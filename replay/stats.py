@@ -172,7 +172,8 @@ class LogStats:
             s.first_ns = lo if s.first_ns is None else min(s.first_ns, lo)
             s.last_ns = hi if s.last_ns is None else max(s.last_ns, hi)
         elif kind == "rejected":
-            self._site(site).rejected[rec.json().get("reason", "?")] += 1
+            d = rec.json()
+            self._site(site).rejected[d.get("reason", "?")] += int(d.get("count", 1))
         elif kind == "estimate":
             s = self._site(site)
             d = rec.json()

@@ -19,6 +19,7 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 
 import zenoh
 
@@ -99,7 +100,10 @@ class ZenohOutput(NullSink):
             p.undeclare()
 
 
-MAX_BATCH = 256  # messages the worker takes at once from its queue
+MAX_BATCH = 256  # messages the worker takes at once
+#: what a site may have handled in one round of the worker (at least one message): a site that
+#: floods large messages gets this much per round while every other site gets its own
+ROUND_BYTES = 128 * 1024
 
 
 def _encoded(body: bytes | dict) -> bytes:
@@ -111,7 +115,12 @@ class Service:
     :attr:`monitor` holds the counts."""
 
     def __init__(self, session: zenoh.Session, pipelines: dict[str, SitePipeline], sinks: list, prefix: str,
-                 queue_size: int = 10_000, config: dict | None = None):
+                 queue_size: int = 10_000, config: dict | None = None, queue_bytes: int = 64 * 1024 * 1024,
+                 stop_s: float = 4.0):
+        """``queue_size``, ``queue_bytes``: the input queue's bound in messages and in payload
+        bytes (memory: what is queued is at most ``queue_bytes`` of payloads; beyond either bound
+        a message is dropped and counted). ``stop_s``: how long :meth:`close` lets the worker
+        drain its queue before it drops (and counts) the rest."""
         self.session = session
         self.prefix = prefix
         self.pipelines = pipelines
@@ -119,6 +128,12 @@ class Service:
                                errors=ErrorPolicy.ISOLATE, defer_logs=True)
         self.counts = self.monitor.counts  # the one Counts object, shared with the Zenoh callback
         self.q: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.queue_bytes = queue_bytes
+        self.stop_s = stop_s
+        self._queued_bytes = 0
+        self._qlock = threading.Lock()
+        self._rounds: dict[str, deque] = {}  # per site, what the worker took from the queue, in order
+        self._stop_by: float | None = None
         self._stop = threading.Event()
         self._snapshot: dict[str, bytes | dict] = {}
         self._alerts_cache: dict[str, tuple[int, list, bytes, float]] = {}  # version, alerts, JSON, when
@@ -136,10 +151,19 @@ class Service:
 
     # ---- Zenoh callbacks: hand off only -------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        n = len(payload)
+        with self._qlock:
+            if self._queued_bytes + n > self.queue_bytes:
+                self.counts.dropped += 1
+                return
+            self._queued_bytes += n
         try:
-            self.q.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+            self.q.put_nowait((str(sample.key_expr), payload, time.time_ns()))
         except queue.Full:
-            self.counts.dropped += 1
+            with self._qlock:
+                self._queued_bytes -= n
+                self.counts.dropped += 1
 
     def _on_query(self, q: zenoh.Query, key: str) -> None:
         """The queryable on ``key`` answers under its own key from the worker's latest snapshot,
@@ -151,22 +175,56 @@ class Service:
         q.reply(key, _encoded(body))
 
     # ---- the worker ------------------------------------------------------------------------
+    def _queued(self) -> int:
+        return self.q.qsize() + sum(len(d) for d in self._rounds.values())
+
+    def _round(self, wait_s: float) -> list[tuple[str, bytes, int]]:
+        """The next round of messages: everything queued moves into per-site queues, then each
+        site gives its messages in order up to :data:`ROUND_BYTES` (at least one), up to
+        :data:`MAX_BATCH` in all, so that one site's flood delays no other site's updates
+        (each site's messages stay in their order; only sites' turns interleave)."""
+        try:
+            first = [self.q.get(timeout=wait_s)] if not any(self._rounds.values()) else []
+        except queue.Empty:
+            return []
+        moved = first
+        while True:
+            try:
+                moved.append(self.q.get_nowait())
+            except queue.Empty:
+                break
+        for item in moved:
+            parts = item[0].split("/")
+            self._rounds.setdefault(parts[-2] if len(parts) >= 2 else "?", deque()).append(item)
+        out: list = []
+        for site, d in list(self._rounds.items()):
+            used = 0
+            while d and len(out) < MAX_BATCH and (used == 0 or used + len(d[0][1]) <= ROUND_BYTES):
+                item = d.popleft()
+                used += len(item[1])
+                out.append(item)
+            if not d:
+                del self._rounds[site]
+        with self._qlock:
+            self._queued_bytes -= sum(len(item[1]) for item in out)
+        return out
+
     def _run(self) -> None:
         mon = self.monitor
         last_flush = time.monotonic()
         gc_off_since: float | None = None
-        while not self._stop.is_set() or not self.q.empty():
-            try:  # a short wait while there are response-table nodes to warm in idle time
-                items = [self.q.get(timeout=0.001 if any(t.warming for t in self._tables) else 0.1)]
-            except queue.Empty:
-                items = []
+        while True:
+            if self._stop.is_set():
+                if self._queued() == 0:
+                    break
+                if time.monotonic() > self._stop_by:  # stopping: what is still queued is dropped, counted
+                    left = self._queued()
+                    self.counts.dropped += left
+                    log.warning("stopping: %d queued messages dropped after %.0f s of draining", left, self.stop_s)
+                    break
+            # a short wait while there are response-table nodes to warm in idle time
+            items = self._round(0.001 if any(t.warming for t in self._tables) else 0.1)
             if items:
-                # what else has arrived meanwhile goes with it: one burst, one batch of numerics
-                while len(items) < MAX_BATCH:
-                    try:
-                        items.append(self.q.get_nowait())
-                    except queue.Empty:
-                        break
                 # the garbage collector waits for the end of the burst (at most a second): its
                 # passes otherwise land in the middle, on the last sites' latency
                 if gc_off_since is None:
@@ -174,20 +232,21 @@ class Service:
                     gc_off_since = time.monotonic()
                 mon.handle_many(items)
             now = time.monotonic()
-            if gc_off_since is not None and (self.q.empty() or now - gc_off_since > 1.0):
+            idle = self.q.empty() and not self._rounds
+            if gc_off_since is not None and (idle or now - gc_off_since > 1.0):
                 gc.enable()
                 gc_off_since = None
             # outputs first: the logs are written once the burst is through (at most 0.25 s late)
-            if mon.pending and (self.q.empty() or now - mon.pending_since > 0.25):
+            if mon.pending and (idle or now - mon.pending_since > 0.25):
                 mon.drain()
             # housekeeping once a second, between bursts (or when a second overdue)
-            if now - last_flush >= 1.0 and (self.q.empty() or now - last_flush >= 2.0):
+            if now - last_flush >= 1.0 and (idle or now - last_flush >= 2.0):
                 mon.flush()
                 self._refresh_snapshot()
                 last_flush = time.monotonic()
             # idle: fill the response tables around the wind speeds in use, a node (~8 ms) at a
             # time, so that a wind rising into new speeds does not compute them in its updates
-            if self.q.empty() and not self._stop.is_set():
+            if idle and not self._stop.is_set():
                 self._warm_tables()
         gc.enable()
         mon.drain()
@@ -205,7 +264,7 @@ class Service:
         mon = self.monitor
         total = {"health": "ok", "counts": {"received": mon.counts.received, "accepted": mon.counts.accepted,
                                             "dropped": mon.counts.dropped, "rejected": dict(mon.rejections),
-                                            "backlog": self.q.qsize(), "sink_errors": mon.sink_errors},
+                                            "backlog": self._queued(), "sink_errors": mon.sink_errors},
                  "sites": sorted(self.pipelines), "configuration": mon.config}
         snap[f"{self.prefix}/status"] = json.dumps(total).encode()
         for site, pipe in self.pipelines.items():
@@ -230,21 +289,24 @@ class Service:
         """Block until the queue is drained (tests)."""
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            if self.q.empty() and not self.monitor.pending:
+            if self._queued() == 0 and not self.monitor.pending:
                 time.sleep(0.05)
-                if self.q.empty() and not self.monitor.pending:
+                if self._queued() == 0 and not self.monitor.pending:
                     return True
             time.sleep(0.02)
         return False
 
     def close(self) -> None:
-        """Drain, stop the worker, undeclare, close the sinks (the session is the caller's)."""
+        """Stop taking input, let the worker drain its queue for at most ``stop_s`` (the rest is
+        dropped and counted), wait for it to write what it took, then undeclare and close the
+        sinks (the session is the caller's): every accepted sample is in a finished log."""
+        self.sub.undeclare()
+        self._stop_by = time.monotonic() + self.stop_s
         self._stop.set()
-        self._worker.join(timeout=30)
+        self._worker.join()
         self._refresh_snapshot()
         for s in self.monitor.sinks:
             s.close()
-        self.sub.undeclare()
         for qb in self.queryables:
             qb.undeclare()
 

@@ -91,7 +91,7 @@ class RerunSink:
     def samples(self, site, samples, recv_ns) -> None:
         pass  # raw samples stay in the MCAP log
 
-    def rejected(self, site, reason, detail, time_ns, payload, recv_ns, position=None) -> None:
+    def rejected(self, site, reason, detail, time_ns, payload, recv_ns, position=None, count=1) -> None:
         self.rec.set_time("event_time", timestamp=(time_ns or recv_ns) / NS)
         self.rec.log(f"/{site}/rejected", rr.TextLog(f"{reason}: {detail}", level=rr.TextLogLevel.DEBUG))
 

@@ -15,6 +15,7 @@ from recent import RECENT_T0
 from moorwatch.model.synthesis import Scenario, Segment, scenario_blocks
 from moorwatch.service.live import build_service, zenoh_config
 from moorwatch.service.pipeline.config import load_config
+from moorwatch.service.pipeline.protocol import batch_payload
 from moorwatch.service.pipeline.sinks import McapSink, MemorySink
 from moorwatch.service.pipeline.site import SitePipeline
 from moorwatch.service.pipeline.sites import site_settings
@@ -187,3 +188,45 @@ def test_a_failing_sink_is_counted_and_the_service_runs_on(router):
     assert service.monitor.sink_errors >= len(blocks) - 1  # every deferred write to it failed, counted
     assert len(mem.samples_in) == 20 * len(blocks) and mem.loads  # the other sinks got everything
     assert len(loads) == len(mem.loads)  # and the outputs still went out
+
+
+def test_a_flood_of_large_invalid_messages_delays_no_other_site(router):
+    """One site floods 40 messages of 15,000 invalid samples (0.74 MB each) while another site's
+    sensor sends its blocks in real time: the second site's updates still come out within a
+    second of the block that completes them, the status answers during the flood, and the flood
+    costs one rejection record per explained sample plus one per message for the rest."""
+    endpoint, _ = router
+    cfg = load_config(None, sites=[{"id": "quiet", "window_s": 30.0}, {"id": "noisy", "window_s": 30.0}],
+                      zenoh={"endpoints": [endpoint]})
+    flood = json.dumps({"v": 1, "samples": [{"time_ns": RECENT_T0 + i, "u_m_s": "x", "v_m_s": 0, "w_m_s": 0}
+                                            for i in range(15_000)]}, separators=(",", ":")).encode()
+    blocks = scenario_blocks(SHORT, 20.0, 5, RECENT_T0)[:8]
+    sent_at: dict[int, float] = {}
+    got_at: dict[int, float] = {}
+    mem = MemorySink()
+    with client(endpoint) as svc, client(endpoint) as sensor, client(endpoint) as flooder, client(endpoint) as viewer:
+        service = build_service(cfg, svc, [mem])
+        sub = viewer.declare_subscriber("moorwatch/quiet/estimate", lambda s: got_at.setdefault(
+            json.loads(s.payload.to_bytes())["time_ns"], time.monotonic()))
+        time.sleep(0.5)
+        pub = flooder.declare_publisher("moorwatch/noisy/wind", congestion_control=zenoh.CongestionControl.BLOCK)
+        threading.Thread(target=lambda: [pub.put(flood) for _ in range(40)], daemon=True).start()
+        status_s = []
+        for b in blocks:
+            sensor.put("moorwatch/quiet/wind", batch_payload(b), congestion_control=zenoh.CongestionControl.BLOCK)
+            sent_at[int(b.time_ns[-1])] = time.monotonic()
+            t = time.monotonic()
+            assert list(viewer.get("moorwatch/quiet/status", timeout=2.0))
+            status_s.append(time.monotonic() - t)
+            time.sleep(max(0.0, 1.0 - (time.monotonic() - t)))
+        time.sleep(1.0)
+        sub.undeclare()
+        service.close()
+    # the update at boundary B is completed by the block whose last sample passes B + lateness
+    delays = [got_at[e] - min(t for last, t in sent_at.items() if last >= e + 500_000_000)
+              for e in got_at if any(last >= e + 500_000_000 for last in sent_at)]
+    assert len(delays) >= 5 and max(delays) < 1.0, delays
+    assert max(status_s) < 1.0
+    noisy = [r for r in mem.rejections if r[0] == "noisy"]
+    assert service.monitor.rejections["invalid_sample"] + service.monitor.counts.dropped * 15_000 >= 40 * 15_000 * 0.5
+    assert len(noisy) <= 40 * 11

@@ -152,3 +152,37 @@ def test_sigterm_finishes_the_log(tmp_path):
         assert summary is not None
         n = sum(1 for _, ch, _m in reader.iter_messages() if ch.topic == "/site-a/wind")
     assert n == sent
+
+
+def test_sigterm_under_a_flood_stops_within_five_seconds_and_keeps_every_accepted_sample(tmp_path):
+    """150 large invalid messages queued behind good ones, then SIGTERM: the service drains for at
+    most its stop time (4 s), drops and counts the rest, and exits within 5 s with a finished log
+    holding every sample it accepted (none written after the log was closed)."""
+    import json
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    flood = json.dumps({"v": 1, "samples": [{"time_ns": T0 + i, "u_m_s": "x", "v_m_s": 0, "w_m_s": 0}
+                                            for i in range(15_000)]}, separators=(",", ":")).encode()
+    with zenoh.open(zenoh_config("router", listen=[endpoint])):
+        proc, mcap = _serve(tmp_path, endpoint)
+        try:
+            sent = _feed(endpoint, scenario_blocks(SC, 20.0, 4, T0), 2.0)
+            with zenoh.open(zenoh_config("client", [endpoint])) as tx:
+                pub = tx.declare_publisher("moorwatch/site-a/wind", congestion_control=zenoh.CongestionControl.BLOCK)
+                for _ in range(150):
+                    pub.put(flood)
+                time.sleep(0.5)
+            t = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(timeout=30) == 0
+            stopped_s = time.monotonic() - t
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert stopped_s < 5.0
+    with open(mcap, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None  # finished
+        wind = [json.loads(m.data) for _, ch, m in reader.iter_messages() if ch.topic == "/site-a/wind"]
+    assert len(wind) == sent  # every good message, each written whole

@@ -23,7 +23,7 @@ import numpy as np
 
 from moorwatch.model.wind import SampleBatch, WindEstimate, verdict_labels
 from moorwatch.service.pipeline.events import Events
-from moorwatch.service.pipeline.protocol import RejectedInput, SonicSample, parse_wind
+from moorwatch.service.pipeline.protocol import EXPLAINED_SAMPLES, RejectedInput, SonicSample, parse_wind
 from moorwatch.service.pipeline.site import LoadJob, SiteLoads, SitePipeline, compute_loads
 
 log = logging.getLogger("moorwatch.service")
@@ -147,8 +147,12 @@ class Monitor:
             self.counts.received += 1
             self.reject(site, exc.reason, exc.detail, None, payload, recv_ns)
             return None
-        for _, detail in bad:
+        for _, detail in bad[:EXPLAINED_SAMPLES]:
             self.reject(site, "invalid_sample", detail, None, None, recv_ns)
+        if len(bad) > EXPLAINED_SAMPLES:  # a flood of them: one record for the rest
+            more = len(bad) - EXPLAINED_SAMPLES
+            self.reject(site, "invalid_sample", f"{more} more invalid samples in this message (the first "
+                        f"{EXPLAINED_SAMPLES} are explained one by one)", None, None, recv_ns, count=more)
         if not good:
             self.counts.received += 1
             return None
@@ -244,24 +248,28 @@ class Monitor:
 
     # ---- rejections --------------------------------------------------------------------------
     def record_rejected(self, site: str, reason: str, detail: str, time_ns: int | None, payload: bytes | None,
-                        recv_ns: int) -> None:
-        """A message rejected before it reached the pipeline, as a log recorded it (replay):
-        counted as received and rejected, and written through the sinks."""
-        self.counts.received += 1
-        self.reject(site, reason, detail, time_ns, payload, recv_ns)
+                        recv_ns: int, count: int = 1) -> None:
+        """A rejection before the pipeline, as a log recorded it (replay): a message counted as
+        received, and its rejection(s) counted and written through the sinks. A record of
+        invalid samples stands for ``count`` of them but one message: counted as received once,
+        with the message's first record (its ``count`` is 1) or alone."""
+        if reason != "invalid_sample" or count == 1:
+            self.counts.received += 1
+        self.reject(site, reason, detail, time_ns, payload, recv_ns, count=count)
 
     def reject(self, site: str, reason: str, detail: str, time_ns: int | None, payload: bytes | None,
-               recv_ns: int, position: int | None = None) -> None:
-        """Count a rejection (of a message or one sample) by reason and site, log it and write it
-        through every sink."""
-        self.rejections[reason] += 1
+               recv_ns: int, position: int | None = None, count: int = 1) -> None:
+        """Count a rejection (of a message or one sample; ``count`` of them for a summary record)
+        by reason and site, log it and write it through every sink."""
+        self.rejections[reason] += count
         if site in self.site_counts:
-            self.site_counts[site][f"rejected.{reason}"] += 1
+            self.site_counts[site][f"rejected.{reason}"] += count
         log.info("rejected input for %s: %s: %s", site, reason, detail)
+        args = (site, reason, detail, time_ns, payload, recv_ns, position, count)
         if self.defer_logs:
-            self._defer(self._write_reject, (site, reason, detail, time_ns, payload, recv_ns, position))
+            self._defer(self._write_reject, args)
         else:
-            self._write_reject(site, reason, detail, time_ns, payload, recv_ns, position)
+            self._write_reject(*args)
 
     # ---- sinks -------------------------------------------------------------------------------
     def _write_feed(self, site: str, accepted: list[SonicSample], ev: Events, recv_ns: int) -> None:
@@ -269,9 +277,12 @@ class Monitor:
             self._each(sink, "samples", site, accepted, recv_ns)
             self._each(sink, "events", site, ev, recv_ns)
 
-    def _write_reject(self, site, reason, detail, time_ns, payload, recv_ns, position) -> None:
+    def _write_reject(self, site, reason, detail, time_ns, payload, recv_ns, position, count) -> None:
         for sink in self.sinks:
-            self._each(sink, "rejected", site, reason, detail, time_ns, payload, recv_ns, position)
+            if count == 1:
+                self._each(sink, "rejected", site, reason, detail, time_ns, payload, recv_ns, position)
+            else:
+                self._each(sink, "rejected", site, reason, detail, time_ns, payload, recv_ns, position, count)
 
     def _each(self, sink, method: str, *args) -> None:
         """One sink's write, under the :class:`ErrorPolicy`."""

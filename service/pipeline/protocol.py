@@ -23,6 +23,9 @@ from moorwatch.model.wind import SampleBatch
 VERSION = 1
 MAX_MESSAGE_BYTES = 1_000_000
 MAX_SAMPLES = 20_000
+#: a message's invalid samples explained one by one; past these the detail is '' (and the
+#: monitor writes one record for the rest)
+EXPLAINED_SAMPLES = 10
 
 Finite = Annotated[float, Field(allow_inf_nan=True)]
 INT64_MAX = 2**63 - 1
@@ -181,7 +184,8 @@ class _WindBlock(_Input):
 
 def parse_wind(payload: bytes) -> tuple[str | None, list[SonicSample], list[tuple[int, str]]]:
     """Decode a wind message. Returns the sensor name (or None), the valid samples and, for
-    each invalid sample, (index, detail). Raises :class:`RejectedInput` for a message that is
+    each invalid sample, (index, detail) (the detail '' past the first
+    :data:`EXPLAINED_SAMPLES`). Raises :class:`RejectedInput` for a message that is
     unusable as a whole (too large, not JSON, wrong envelope).
 
     A well-formed block is parsed and validated in one pass (pydantic's JSON parser); anything
@@ -214,24 +218,31 @@ def parse_wind_general(payload: bytes) -> tuple[str | None, list[SonicSample], l
         env = WindMessage.model_validate(data)
     except ValidationError as exc:
         raise RejectedInput("invalid_message", _explain(exc)) from exc
-    try:  # one call for the whole block; sample by sample only to say which one is wrong
+    try:  # one call for the whole block
         return env.sensor, SAMPLES.validate_python(env.samples), []
-    except ValidationError:
-        pass
-    good: list[SonicSample] = []
-    bad: list[tuple[int, str]] = []
-    for i, raw in enumerate(env.samples):
-        try:
-            good.append(SonicSample.model_validate(raw))
-        except ValidationError as exc:
-            bad.append((i, _explain(exc, f"samples[{i}]")))
+    except ValidationError as exc:
+        errors = exc.errors(include_url=False)
+    # which samples are wrong, from that call's errors (a flood of 20,000 invalid samples costs
+    # two validations, not 20,000); the good ones validated again together
+    by_sample: dict[int, list] = {}
+    for err in errors:
+        by_sample.setdefault(int(err["loc"][0]), []).append(err)
+    good = SAMPLES.validate_python([raw for i, raw in enumerate(env.samples) if i not in by_sample])
+    bad = [(i, _explain_errors(errs, f"samples[{i}]", skip=1) if n < EXPLAINED_SAMPLES else "")
+           for n, (i, errs) in enumerate(sorted(by_sample.items()))]
     return env.sensor, good, bad
 
 
 def _explain(exc: ValidationError, prefix: str = "") -> str:
+    return _explain_errors(exc.errors(include_url=False), prefix)
+
+
+def _explain_errors(errors: list, prefix: str = "", skip: int = 0) -> str:
+    """The first few errors on one line: where (``prefix`` and each error's location less its
+    first ``skip`` parts), pydantic's message and the value found."""
     parts = []
-    for err in exc.errors(include_url=False)[:5]:
-        loc = ".".join(str(x) for x in err["loc"])
+    for err in errors[:5]:
+        loc = ".".join(str(x) for x in err["loc"][skip:])
         where = f"{prefix}.{loc}" if prefix and loc else (prefix or loc or "message")
         value = err.get("input")
         shown = repr(value)

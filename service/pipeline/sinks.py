@@ -47,7 +47,9 @@ REJECTED_SCHEMA = {
     "properties": {"site": {"type": "string"}, "reason": {"type": "string"}, "detail": {"type": "string"},
                    "time_ns": {"type": ["integer", "null"]}, "payload": {"type": ["string", "null"]},
                    "position": {"type": "integer", "description": "a sample the estimator rejected: its index "
-                                "among the message's valid samples (its JSON is the payload)"}},
+                                "among the message's valid samples (its JSON is the payload)"},
+                   "count": {"type": "integer", "description": "how many rejections of this reason the record "
+                             "stands for (a message's invalid samples past the first few; 1 when absent)"}},
     "required": ["site", "reason", "detail"],
 }
 WIND_RECORD_SCHEMA = {
@@ -64,7 +66,7 @@ _SCHEMAS = schemas()
 class Sink(Protocol):
     def samples(self, site: str, samples: list[SonicSample], recv_ns: int) -> None: ...
     def rejected(self, site: str, reason: str, detail: str, time_ns: int | None, payload: bytes | None,
-                 recv_ns: int, position: int | None = None) -> None: ...
+                 recv_ns: int, position: int | None = None, count: int = 1) -> None: ...
     def events(self, site: str, ev: Events, recv_ns: int) -> None: ...
     def flush(self) -> None: ...
     def close(self) -> None: ...
@@ -77,7 +79,7 @@ class NullSink:
         pass
 
     def rejected(self, site: str, reason: str, detail: str, time_ns: int | None, payload: bytes | None,
-                 recv_ns: int, position: int | None = None) -> None:
+                 recv_ns: int, position: int | None = None, count: int = 1) -> None:
         pass
 
     def events(self, site: str, ev: Events, recv_ns: int) -> None:
@@ -220,11 +222,13 @@ class McapSink:
         self._write(f"/{site}/wind", "moorwatch.WindRecord", WIND_RECORD_SCHEMA, body, recv_ns, samples[0].time_ns)
 
     def rejected(self, site: str, reason: str, detail: str, time_ns: int | None, payload: bytes | None,
-                 recv_ns: int, position: int | None = None) -> None:
+                 recv_ns: int, position: int | None = None, count: int = 1) -> None:
         text = None if payload is None else payload[:2048].decode("utf-8", errors="replace")
         rec = {"site": site, "reason": reason, "detail": detail, "time_ns": time_ns, "payload": text}
         if position is not None:
             rec["position"] = position
+        if count != 1:
+            rec["count"] = count
         body = json.dumps(rec).encode()
         self._write(f"/{site}/rejected", "moorwatch.Rejected", REJECTED_SCHEMA, body, recv_ns,
                     time_ns if time_ns is not None else recv_ns)
@@ -298,7 +302,7 @@ class MemorySink:
     def samples(self, site, samples, recv_ns) -> None:
         self.samples_in += [(site, s) for s in samples]
 
-    def rejected(self, site, reason, detail, time_ns, payload, recv_ns, position=None) -> None:
+    def rejected(self, site, reason, detail, time_ns, payload, recv_ns, position=None, count=1) -> None:
         self.rejections.append((site, reason, detail))
 
     def events(self, site, ev, recv_ns) -> None:
