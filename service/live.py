@@ -280,7 +280,9 @@ class Service:
             snap[f"{self.prefix}/{site}/status"] = {
                 "site": site, "health": "ok" if est is not None and est.sufficient else "no_data",
                 "last_sample_ns": mon.last_sample_ns[site], "counts": dict(mon.site_counts[site]),
-                "estimator_rejections": dict(pipe.estimator.rejections), "alerts": cached[1]}
+                "estimator_rejections": dict(pipe.estimator.rejections),
+                "last_outage_ns": list(pipe.estimator.outages[-1]) if pipe.estimator.outages else None,
+                "alerts": cached[1]}
             snap[f"{self.prefix}/{site}/alerts"] = cached[2]
         with self._lock:
             self._snapshot = snap

@@ -67,6 +67,9 @@ def test_router_restart_mid_stream(tmp_path):
     times = sorted(s.time_ns for _, s in mem.samples_in)
     gaps = [b - a for a, b in zip(times[:-1], times[1:], strict=True) if b - a > 10**9]
     assert gaps and max(gaps) >= 40 * 10**9  # the log shows the gap (blocks 100..150 at least)
+    # and says so: an outage counted and logged, its estimates flagged while their window holds it
+    assert service.monitor.site_counts["site-a"]["outages"] >= 1
+    assert any("gap" in e.flags for e in mem.estimates)
 
 
 def _serve(tmp_path: Path, endpoint: str) -> tuple[subprocess.Popen, Path]:

@@ -294,3 +294,17 @@ def test_the_stuck_flag_and_availability_say_what_the_window_holds():
     for b in blocks[:40]:
         got = fast.feed(b).estimates
     assert got[-1].availability == 1.0 and "rate_above_configured" in got[-1].flags
+
+
+def test_an_outage_is_kept_and_flagged_while_a_window_holds_it():
+    est = WindEstimator("s", RATE, window_s=30.0)
+    out = []
+    for k, b in enumerate(_blocks(100)):
+        if 40 <= k < 45:  # five seconds with nothing
+            continue
+        out += est.feed(b).estimates
+    (a, b), = est.outages
+    assert 4.9 * NS < b - a < 5.2 * NS and b == T0 + 45 * NS
+    flagged = [e for e in out if "gap" in e.flags]
+    assert flagged and all(e.start_ns < b and e.time_ns > a for e in flagged)
+    assert "gap" not in out[-1].flags

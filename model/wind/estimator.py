@@ -134,6 +134,8 @@ class WindEstimator:
         self.gaps = 0
         self.stuck_seen = 0  # samples rejected as stuck, ever
         self.clock_resets = 0
+        #: the newest outages (last sample before, first sample after; ns), at most 16
+        self.outages: list[tuple[int, int]] = []
         self._reset_bin: int | None = None  # the first interval after the last clock reset
         self._reset()
 
@@ -218,8 +220,14 @@ class WindEstimator:
         first = int(times[0])
         if prev is not None and first - prev > limit:
             self.gaps += 1
+            if first - prev >= self.quality.gap_s * NS:
+                self.outages.append((prev, first))
         if len(times) > 1:
-            self.gaps += int(np.count_nonzero((times[1:] - times[:-1]) > limit))
+            steps = times[1:] - times[:-1]
+            self.gaps += int(np.count_nonzero(steps > limit))
+            for k in np.flatnonzero(steps >= self.quality.gap_s * NS).tolist():
+                self.outages.append((int(times[k]), int(times[k + 1])))
+        del self.outages[:-16]  # the newest few
         last = int(times[-1])
         self._last_time = last if prev is None else max(prev, last)
         self.accepted += len(times)
@@ -456,6 +464,8 @@ class WindEstimator:
             availability = 1.0
         if self._stuck_last_ns is not None and self._stuck_last_ns >= start_ns:
             flags.append("stuck_sensor_seen")  # a stuck run within the window
+        if self.outages and self.outages[-1][1] > start_ns:
+            flags.append("gap")  # the window holds an outage of gap_s or more (estimator.outages)
         if self._reset_bin is not None and last_bin - self.n_bins < self._reset_bin:
             flags.append("clock_reset")  # the window began after the sensor's clock jumped back
         if n < 3:

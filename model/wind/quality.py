@@ -65,6 +65,9 @@ class QualityConfig:
     #: this long of samples (at the nominal rate) all rejected as 'late', none accepted, is a
     #: sensor clock that jumped back: the estimator starts afresh from the new clock
     resync_s: float = 30.0
+    #: a stretch this long without an accepted sample is an outage (a router restart, a cable):
+    #: kept as :attr:`WindEstimator.outages` and flagged 'gap' while a window holds it
+    gap_s: float = 2.0
 
 
 def mark(bad: NDArray[np.int8], mask: NDArray[np.bool_], reason: Reason) -> None:

@@ -102,6 +102,7 @@ class Monitor:
         self.rejections: Counter[str] = Counter()
         self.site_counts: dict[str, Counter[str]] = {s: Counter() for s in pipelines}
         self.last_sample_ns: dict[str, int | None] = {s: None for s in pipelines}
+        self._outage_seen: dict[str, tuple[int, int]] = {}
         self.sink_errors = 0
 
     # ---- raw messages ----------------------------------------------------------------------
@@ -236,6 +237,12 @@ class Monitor:
                             json.dumps(s.model_dump(exclude_none=True)).encode(), inp.recv_ns, position=i)
         self.counts.accepted += len(accepted)
         self.site_counts[site]["accepted"] += len(accepted)
+        outages = self.pipelines[site].estimator.outages
+        if outages and outages[-1] != self._outage_seen.get(site):
+            self._outage_seen[site] = a, b = outages[-1]
+            self.site_counts[site]["outages"] += 1
+            log.warning("site %s: no samples for %.1f s of event time (from %d to %d ns): samples were missed",
+                        site, (b - a) / 1e9, a, b)
         if accepted:
             self.last_sample_ns[site] = max(s.time_ns for s in accepted)
         for sink in self.immediate:
