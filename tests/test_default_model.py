@@ -116,13 +116,23 @@ def test_loads_grow_with_wind_and_turbulence(default_structure):
 
 
 def test_slack_lines_are_flagged_outside_the_linear_model(default_structure):
-    storm = analyze(default_structure, WindState(30.0, 6.0), describe_modes=0)
-    flagged = [ld for ld in storm.loads if ld.tension_only and not ld.linear_valid]
-    for ld in flagged:
-        assert ld.static - 3 * ld.rms < 0
-    for ld in storm.loads:
-        if ld.tension_only and ld.linear_valid:
-            assert ld.static - 3 * ld.rms > 0
+    """A line is outside the linear model (a line that pushes as well as pulls) where it is slack
+    more than Phi(-3) = 0.135 % of the time, by the point-in-time probability of its Gaussian
+    tension (model.exceedance, not the flag's own formula); components that are not lines never
+    are; a storm flags every line a light wind flags, and more. (The default model's spring
+    line is in compression statically in light wind, so it is flagged at 10 m/s already.)"""
+    from moorwatch.model.exceedance import Process, point_probability
+
+    names = default_structure.output_names
+    phi_minus_3 = 0.5 * math.erfc(3.0 / math.sqrt(2.0))
+    flagged = {}
+    for wind in (WindState(10.0, 0.75), WindState(30.0, 6.0)):
+        res = analyze(default_structure, wind, describe_modes=0)
+        for name, ld in zip(names, res.loads, strict=True):
+            slack_now = point_probability(Process(ld.static, ld.m0, ld.m1, ld.m2), 0.0, upper=False)
+            assert (not ld.linear_valid) == (ld.tension_only and slack_now > phi_minus_3), (wind, name)
+        flagged[wind.mean_speed_m_s] = {n for n, ld in zip(names, res.loads, strict=True) if not ld.linear_valid}
+    assert flagged[10.0] < flagged[30.0] and "line_1" in flagged[30.0]
 
 
 @pytest.mark.parametrize("speed", [3.0, 6.2, 10.0])

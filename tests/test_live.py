@@ -230,3 +230,21 @@ def test_a_flood_of_large_invalid_messages_delays_no_other_site(router):
     noisy = [r for r in mem.rejections if r[0] == "noisy"]
     assert service.monitor.rejections["invalid_sample"] + service.monitor.counts.dropped * 15_000 >= 40 * 15_000 * 0.5
     assert len(noisy) <= 40 * 11
+
+
+def test_a_wildcard_status_query_gets_one_reply_per_site(router):
+    endpoint, _ = router
+    cfg = load_config(None, sites=[{"id": "a"}, {"id": "b"}, {"id": "c"}], zenoh={"endpoints": [endpoint]})
+    with client(endpoint) as svc, client(endpoint) as viewer:
+        service = build_service(cfg, svc, [])
+        time.sleep(0.5)
+        replies = list(viewer.get("moorwatch/*/status", timeout=5.0))
+        service.close()
+    got = sorted((str(r.ok.key_expr), json.loads(r.ok.payload.to_bytes())["site"]) for r in replies)
+    assert got == [("moorwatch/a/status", "a"), ("moorwatch/b/status", "b"), ("moorwatch/c/status", "c")]
+
+
+def test_a_peer_listens_on_loopback_unless_told():
+    assert json.loads(zenoh_config("peer").get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert json.loads(zenoh_config("peer", listen=["tcp/0.0.0.0:7447"]).get_json("listen/endpoints")) == [
+        "tcp/0.0.0.0:7447"]

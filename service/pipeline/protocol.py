@@ -14,7 +14,7 @@ import json
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from moorwatch.model.alerts import Kind, Severity, StateName
 from moorwatch.model.analysis import Method
@@ -31,14 +31,10 @@ Finite = Annotated[float, Field(allow_inf_nan=True)]
 INT64_MAX = 2**63 - 1
 
 
-def _not_bool(value: Any) -> Any:
-    if isinstance(value, bool):
-        raise ValueError(f"expected the number 1, not {value!r}")
-    return value
-
-
-#: the protocol version: the number 1 (JSON true is not 1 here)
-Version = Annotated[Literal[1], BeforeValidator(_not_bool)]
+#: the protocol version, the number 1, in the strict input models: a strict int (JSON true is not
+#: 1 here, where Literal[1] would take it), bounded to 1 (a validator function would cost a Python
+#: call per message on the hot path)
+Version = Annotated[int, Field(ge=1, le=1, json_schema_extra={"const": 1})]
 
 
 class _Msg(BaseModel):
