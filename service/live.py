@@ -22,6 +22,7 @@ import time
 from collections import deque
 
 import zenoh
+import zenoh.ext
 
 from moorwatch.service.pipeline.config import ServiceConfig
 from moorwatch.service.pipeline.events import Events
@@ -61,6 +62,29 @@ def blocking_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     """A publisher on ``key`` that blocks rather than drops under congestion (Zenoh's default
     drops): every sample of a sensor, or of a log put back on the wire, is wanted."""
     return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def sensor_publisher(session: zenoh.Session, key: str, cache_samples: int = 600) -> zenoh.ext.AdvancedPublisher:
+    """A sensor's publisher that keeps its last ``cache_samples`` messages and announces a
+    heartbeat, so that a service's :func:`wind_subscriber` fetches what it missed while the
+    router was down (Zenoh's advanced publisher); blocking rather than dropping under
+    congestion, as :func:`blocking_publisher`."""
+    return zenoh.ext.declare_advanced_publisher(
+        session, key, congestion_control=zenoh.CongestionControl.BLOCK,
+        cache=zenoh.ext.CacheConfig(max_samples=cache_samples),
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=1.0), publisher_detection=True)
+
+
+def wind_subscriber(session: zenoh.Session, key: str, on_sample, on_miss) -> zenoh.ext.AdvancedSubscriber:
+    """The service's wind subscriber: Zenoh's advanced subscriber, which asks a sensor's
+    :func:`sensor_publisher` for the messages it missed (a router restart) and for its recent
+    history when it starts; ``on_miss(n)`` is told of messages that could not be recovered.
+    Plain publishers' messages arrive as with an ordinary subscriber."""
+    sub = zenoh.ext.declare_advanced_subscriber(
+        session, key, on_sample, history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+        recovery=zenoh.ext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+    sub.sample_miss_listener(lambda miss: on_miss(miss.nb))
+    return sub
 
 
 def open_with_retry(cfg: zenoh.Config, stop: threading.Event, first_wait_s: float = 0.2,
@@ -138,7 +162,9 @@ class Service:
         self._snapshot: dict[str, bytes | dict] = {}
         self._alerts_cache: dict[str, tuple[int, list, bytes, float]] = {}  # version, alerts, JSON, when
         self._lock = threading.Lock()
-        self.sub = session.declare_subscriber(f"{prefix}/*/wind", self._on_sample)
+        self.missed = 0  # messages a sensor published that the subscriber could not recover
+        self._missed_logged = 0
+        self.sub = wind_subscriber(session, f"{prefix}/*/wind", self._on_sample, self._on_miss)
         keys = [f"{prefix}/status"]
         for site in pipelines:
             # a late joiner asks the alerts key itself for the current state of every rule
@@ -164,6 +190,9 @@ class Service:
             with self._qlock:
                 self._queued_bytes -= n
                 self.counts.dropped += 1
+
+    def _on_miss(self, n: int) -> None:
+        self.missed += n  # logged by the worker (a callback never blocks)
 
     def _on_query(self, q: zenoh.Query, key: str) -> None:
         """The queryable on ``key`` answers under its own key from the worker's latest snapshot,
@@ -260,11 +289,16 @@ class Service:
                 log.exception("warming a response table failed")
 
     def _refresh_snapshot(self) -> None:
+        if self.missed > self._missed_logged:
+            log.warning("zenoh: %d wind messages were missed and could not be recovered from their publishers",
+                        self.missed - self._missed_logged)
+            self._missed_logged = self.missed
         snap: dict[str, bytes | dict] = {}
         mon = self.monitor
         total = {"health": "ok", "counts": {"received": mon.counts.received, "accepted": mon.counts.accepted,
                                             "dropped": mon.counts.dropped, "rejected": dict(mon.rejections),
-                                            "backlog": self._queued(), "sink_errors": mon.sink_errors},
+                                            "backlog": self._queued(), "sink_errors": mon.sink_errors,
+                                            "missed": self.missed},
                  "sites": sorted(self.pipelines), "configuration": mon.config}
         snap[f"{self.prefix}/status"] = json.dumps(total).encode()
         for site, pipe in self.pipelines.items():

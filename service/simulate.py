@@ -14,7 +14,7 @@ import zenoh
 
 from moorwatch.model.synthesis import SCENARIOS, Scenario, scenario_from_dict
 from moorwatch.model.wind import NS, SampleBatch
-from moorwatch.service.live import blocking_publisher
+from moorwatch.service.live import sensor_publisher
 from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.modelfile import read_toml
 from moorwatch.service.pipeline.protocol import batch_payload
@@ -35,7 +35,7 @@ def publish_blocks(session: zenoh.Session, key: str, blocks: list[SampleBatch], 
                    stop: threading.Event | None = None, on_block=None) -> int:
     """Put each block on ``key``; ``speed`` None publishes as fast as possible, else at
     ``speed`` times real time (by the blocks' event times). Returns the blocks sent."""
-    pub = blocking_publisher(session, key)
+    pub = sensor_publisher(session, key)
     try:
         t0_wall = time.monotonic()
         t0_event = int(blocks[0].time_ns[0]) if blocks else 0

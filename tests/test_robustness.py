@@ -189,3 +189,48 @@ def test_sigterm_under_a_flood_stops_within_five_seconds_and_keeps_every_accepte
         assert reader.get_summary() is not None  # finished
         wind = [json.loads(m.data) for _, ch, m in reader.iter_messages() if ch.topic == "/site-a/wind"]
     assert len(wind) == sent  # every good message, each written whole
+
+
+def test_a_sensor_with_a_cache_loses_nothing_across_a_router_restart(tmp_path):
+    """The simulator's publisher keeps its last messages (Zenoh's advanced publisher) and the
+    service's subscriber recovers what it missed: every block sent while the router was down
+    arrives once it is back, in order, and no outage shows."""
+    from moorwatch.service.live import sensor_publisher
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    blocks = scenario_blocks(SC, 20.0, 2, T0)[:90]
+    cfg = load_config(None, sites=[{"id": "site-a", "window_s": 60.0}], zenoh={"endpoints": [endpoint]})
+    mem = MemorySink()
+    router = zenoh.open(zenoh_config("router", listen=[endpoint]))
+    try:
+        with zenoh.open(zenoh_config("client", [endpoint])) as svc, \
+                zenoh.open(zenoh_config("client", [endpoint])) as tx:
+            service = build_service(cfg, svc, [mem])
+            pub = sensor_publisher(tx, "moorwatch/site-a/wind")
+            time.sleep(0.5)
+            for b in blocks[:30]:
+                pub.put(batch_payload(b))
+                time.sleep(0.02)
+            time.sleep(0.5)
+            router.close()
+            for b in blocks[30:60]:  # nobody routes these now: the publisher's cache keeps them
+                pub.put(batch_payload(b))
+                time.sleep(0.02)
+            time.sleep(1.0)
+            router = zenoh.open(zenoh_config("router", listen=[endpoint]))
+            time.sleep(3.0)
+            for b in blocks[60:]:
+                pub.put(batch_payload(b))
+                time.sleep(0.02)
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and service.monitor.counts.accepted < 90 * 20:
+                time.sleep(0.1)
+            service.wait_idle()
+            pub.undeclare()
+            service.close()
+    finally:
+        router.close()
+    assert service.monitor.counts.accepted == 90 * 20 and service.missed == 0
+    times = [s.time_ns for _, s in mem.samples_in]
+    assert times == sorted(times) and service.monitor.site_counts["site-a"]["outages"] == 0
