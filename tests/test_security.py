@@ -158,3 +158,44 @@ def test_replay_publish_logs_in_with_a_zenoh_config_file(tmp_path):
             time.sleep(0.1)
         service.close()
     assert service.monitor.counts.accepted == 7123
+
+
+def test_behind_the_access_control_router_a_sensor_cache_still_fills_a_restart(tmp_path):
+    """The shipped ACL lets the advanced publisher's and subscriber's recovery through: what the
+    sensor sent while the router was down reaches the service once it is back."""
+    from moorwatch.service.live import sensor_publisher, wind_subscriber
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+
+    def login(user, password):
+        f = client_file(tmp_path, user, endpoint, {"auth": {"usrpwd": {"user": user, "password": password}}})
+        return zenoh.open(zenoh_config("client", config_file=f))
+
+    got: list[int] = []
+    missed: list[int] = []
+    router = zenoh.open(_acl_router(tmp_path, endpoint))
+    try:
+        with login("service", "s2") as svc, login("sensor", "s1") as sensor:
+            sub = wind_subscriber(svc, "moorwatch/*/wind", lambda s: got.append(int(s.payload.to_bytes())),
+                                  missed.append)
+            pub = sensor_publisher(sensor, "moorwatch/site-a/wind")
+            time.sleep(0.5)
+            n = 0
+            for phase in range(3):
+                for _ in range(10 if phase != 1 else 20):
+                    pub.put(str(n).encode())
+                    n += 1
+                    time.sleep(0.05)
+                if phase == 0:
+                    time.sleep(0.3)
+                    router.close()
+                elif phase == 1:
+                    time.sleep(1.0)
+                    router = zenoh.open(_acl_router(tmp_path, endpoint))
+                    time.sleep(3.0)
+            time.sleep(3.0)
+            pub.undeclare()
+            sub.undeclare()
+    finally:
+        router.close()
+    assert sorted(got) == list(range(n)) and not missed
