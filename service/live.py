@@ -150,7 +150,6 @@ class Service:
         self.pipelines = pipelines
         self.monitor = Monitor(pipelines, sinks, config, immediate=[ZenohOutput(session, prefix, list(pipelines))],
                                errors=ErrorPolicy.ISOLATE, defer_logs=True)
-        self.counts = self.monitor.counts  # the one Counts object, shared with the Zenoh callback
         self.q: queue.Queue = queue.Queue(maxsize=queue_size)
         self.queue_bytes = queue_bytes
         self.stop_s = stop_s
@@ -181,7 +180,7 @@ class Service:
         n = len(payload)
         with self._qlock:
             if self._queued_bytes + n > self.queue_bytes:
-                self.counts.dropped += 1
+                self.monitor.counts.dropped += 1
                 return
             self._queued_bytes += n
         try:
@@ -189,7 +188,7 @@ class Service:
         except queue.Full:
             with self._qlock:
                 self._queued_bytes -= n
-                self.counts.dropped += 1
+                self.monitor.counts.dropped += 1
 
     def _on_miss(self, n: int) -> None:
         self.missed += n  # logged by the worker (a callback never blocks)
@@ -248,7 +247,7 @@ class Service:
                     break
                 if time.monotonic() > self._stop_by:  # stopping: what is still queued is dropped, counted
                     left = self._queued()
-                    self.counts.dropped += left
+                    self.monitor.counts.dropped += left
                     log.warning("stopping: %d queued messages dropped after %.0f s of draining", left, self.stop_s)
                     break
             # a short wait while there are response-table nodes to warm in idle time

@@ -218,16 +218,19 @@ class WindEstimator:
         prev = self._last_time
         limit = 2.0 * NS / self.rate_hz
         first = int(times[0])
+        outage_ns = self.quality.gap_s * NS
         if prev is not None and first - prev > limit:
             self.gaps += 1
-            if first - prev >= self.quality.gap_s * NS:
+            if first - prev >= outage_ns:
                 self.outages.append((prev, first))
         if len(times) > 1:
             steps = times[1:] - times[:-1]
-            self.gaps += int(np.count_nonzero(steps > limit))
-            for k in np.flatnonzero(steps >= self.quality.gap_s * NS).tolist():
-                self.outages.append((int(times[k]), int(times[k + 1])))
-        del self.outages[:-16]  # the newest few
+            gaps = np.flatnonzero(steps > limit)
+            if gaps.size:  # the usual block has none: one pass over it
+                self.gaps += int(gaps.size)
+                self.outages += [(int(times[k]), int(times[k + 1])) for k in gaps.tolist() if steps[k] >= outage_ns]
+        if len(self.outages) > 16:
+            del self.outages[:-16]  # the newest few
         last = int(times[-1])
         self._last_time = last if prev is None else max(prev, last)
         self.accepted += len(times)

@@ -15,6 +15,7 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 
 from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.modelfile import read_toml
+from moorwatch.service.pipeline.site import ResponseMode, Scales
 
 DEFAULT_LIMITS_N = {
     # allowable magnitudes for the default model (N, N m): lines 120 kN breaking strength over a
@@ -57,8 +58,8 @@ class SiteConfig(_Strict):
     max_future_s: float = Field(5.0, gt=0, description="samples stamped more than this after they were received "
                                 "are rejected as 'future' (a sensor clock gone wrong); inf: no check (a "
                                 "simulation running faster than real time)")
-    scales: Literal["paper", "estimated"] = "paper"
-    response: Literal["table", "exact"] = Field(
+    scales: Scales = "paper"
+    response: ResponseMode = Field(
         "table", description="'table' reuses the response across wind states (within 1e-4 of 'exact', which reruns "
                              "the analysis at every update)")
 
