@@ -23,6 +23,7 @@ from typing import Literal
 import numpy as np
 
 from moorwatch.model.errors import AnalysisInputError
+from moorwatch.model.rules import ConditionRule
 from moorwatch.model.timebase import NS
 
 StateName = Literal["normal", "pending", "firing", "recovering", "no_data"]
@@ -43,6 +44,8 @@ class AlertRule:
     for_s: float = 10.0
     clear_s: float = 60.0
     hysteresis: float = 0.5
+    #: the condition's resolved settings (labels, summary, basis, bound), when built from them
+    condition: ConditionRule | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         if not (0.0 < self.threshold <= 1.0):
@@ -253,3 +256,52 @@ class AlertBank:
             self.states[i], tr = step(self.rules[i], s, pi, time_ns)
             out += tr
         return out
+
+
+class Conditions:
+    """One alert per condition at its highest severity, from the per-severity transitions.
+
+    A condition (site/component/kind) is *active* while any of its severities is firing or
+    recovering (an episode: from ``fired`` to ``cleared``; a gap in the data does not end it).
+    :meth:`update` takes one transition and says what it did to its condition: ``'fired'``
+    (the condition became active), ``'escalated'`` (critical while warning was active),
+    ``'de-escalated'`` (critical over, warning still active), ``'cleared'`` (no severity active
+    any more) or None (nothing a consumer of conditions sees)."""
+
+    def __init__(self) -> None:
+        self.active: dict[str, set[str]] = {}
+        self.fired = 0
+        self.cleared = 0
+        self.escalated = 0
+
+    def update(self, condition: str, severity: str, from_state: str, to_state: str) -> str | None:
+        act = self.active.setdefault(condition, set())
+        if fired(from_state, to_state):
+            was = set(act)
+            act.add(severity)
+            if not was:
+                self.fired += 1
+                if severity == "critical":
+                    self.escalated += 1
+                return "fired"
+            if severity == "critical" and "critical" not in was:
+                self.escalated += 1
+                return "escalated"
+            return None
+        if cleared(from_state, to_state) and severity in act:
+            act.discard(severity)
+            if not act:
+                self.cleared += 1
+                return "cleared"
+            if severity == "critical":
+                return "de-escalated"
+        return None
+
+    def severity(self, condition: str) -> str | None:
+        """The condition's highest active severity (None: not active)."""
+        act = self.active.get(condition) or set()
+        return "critical" if "critical" in act else ("warning" if act else None)
+
+    def firing(self) -> list[tuple[str, str]]:
+        """The active conditions and their severities, sorted."""
+        return sorted((c, self.severity(c)) for c, a in self.active.items() if a)  # type: ignore[misc]

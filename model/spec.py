@@ -19,6 +19,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from moorwatch.model.errors import ModelError
+from moorwatch.model.rules import Monitoring, check_targets
 
 DOF_NAMES: tuple[str, ...] = ("x", "y", "z", "rx", "ry", "rz")
 Dof = Literal["x", "y", "z", "rx", "ry", "rz"]
@@ -258,6 +259,8 @@ class ModelSpec(_Frozen):
     aero: Aero
     outputs: tuple[Output, ...] = Field(min_length=1)
     display: Display | None = None
+    monitoring: Monitoring = Field(default_factory=Monitoring, description="allowables and default alert rules "
+                                   "(moorwatch.model.rules)")
 
     @model_validator(mode="after")
     def _references(self) -> ModelSpec:
@@ -363,6 +366,12 @@ class ModelSpec(_Frozen):
                     raise ValueError(
                         f"outputs {o.name!r}: component {o.component!r} is not one of {comps}"
                     )
+        names = [o.name for o in self.outputs]
+        for name in self.monitoring.limits:
+            if name not in names:
+                raise ValueError(f"monitoring.limits names {name!r}, which is not an output; expected some of {names}")
+        check_targets(self.monitoring.rules, {o.name: o.tension_only or o.kind == "tension" for o in self.outputs},
+                      "monitoring")
         return self
 
     def node_positions(self) -> dict[str, tuple[float, float, float]]:

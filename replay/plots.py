@@ -54,8 +54,15 @@ def plots(stats: LogStats, out: Path) -> list[Path]:
             tt, v = s.bins.series(f"p_{kind}/{c}", "max")
             if v.size:
                 a2.plot(tt / div, np.maximum(v, 1e-12), label=f"{kind} {c}", ls="-" if kind == "overload" else "--")
-        for key in ("overload_warning", "overload_critical", "slack_warning", "slack_critical"):
-            a2.axhline(th[key], color="grey", lw=0.6, ls=":")
+        # the thresholds of the rules that read these probabilities (basis 'exposure')
+        lines: set[tuple[float, str]] = set()
+        for v in th.values():
+            if v["basis"] == "exposure":
+                lines |= {(v["warning"], "warning"), (v["critical"], "critical")}
+        for value, sev in sorted(lines):
+            a2.axhline(value, color="C1" if sev == "warning" else "C3", lw=0.6, ls=":")
+            a2.annotate(f"{sev} {value:g}", (0.0, value), xycoords=("axes fraction", "data"), fontsize=6,
+                        color="grey", va="bottom")
         a2.set_yscale("log")
         a2.set_ylim(1e-8, 1.5)
         a2.set_ylabel("probability within the exposure")

@@ -41,8 +41,18 @@ def _html(stats: LogStats, plots: list[Path]) -> str:
                 ("inputs rejected", f"{sum(s['rejected'].values())} {s['rejected'] or ''}"),
                 ("estimates (sufficient)", f"{s['estimates']} ({100 * s['sufficient_fraction']:.1f} %)"),
                 ("mean availability", f"{100 * s['mean_availability']:.1f} %"),
-                ("alerts fired / cleared", f"{s['alerts_fired']} / {s['alerts_cleared']}")]
+                ("alert conditions fired / cleared", f"{s['conditions_fired']} / {s['conditions_cleared']} "
+                 f"({s['conditions_reached_critical']} reached critical; {s['alerts_fired']} transitions to "
+                 "firing, warning and critical)"),
+                ("still firing at the end", ", ".join(f"{f['condition'].split('/', 1)[-1]} ({f['severity']})"
+                                                      for f in s["firing_at_end"]) or "none")]
         parts += [f"<tr><th>{esc(k)}</th><td>{esc(str(v))}</td></tr>" for k, v in rows]
+        parts.append("</table><h3>Alert rules</h3><table><tr><th>condition</th><th>warning</th><th>critical</th>"
+                     "<th>reads</th></tr>")
+        for key, r in s["thresholds"].items():
+            reads = "P within the exposure" if r["basis"] == "exposure" else "P now (fraction of time)"
+            parts.append(f"<tr><td>{esc(key)}</td><td>{r['warning']:g}</td><td>{r['critical']:g}</td>"
+                         f"<td>{reads}</td></tr>")
         parts.append("</table><h3>Highest probabilities and time above the thresholds</h3><table><tr>"
                      "<th>component</th><th>kind</th><th>highest P</th><th>at</th><th>wind m/s</th>"
                      "<th>linear model then</th>"

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from moorwatch.model.alerts import cleared, fired
+from moorwatch.model.alerts import Conditions, cleared, fired
 from moorwatch.model.timebase import NS
 from moorwatch.replay.errors import LogError
 from moorwatch.replay.reader import Scan, read_metadata
@@ -98,6 +98,7 @@ class SiteStats:
     episodes: list = field(default_factory=list)  # dicts: identity, started, ended, duration_s, peak
     fired: int = 0
     cleared: int = 0
+    conditions: Conditions = field(default_factory=Conditions)
     bins: _Bins = field(default_factory=_Bins)
     _last_loads_ns: int | None = None
     _open: dict = field(default_factory=dict)
@@ -111,22 +112,28 @@ class SiteStats:
         return self.availability_sum / self.estimates if self.estimates else 0.0
 
 
-def _thresholds(meta: dict) -> dict[str, dict[str, float]]:
-    """Per site: the alert thresholds the recording used (defaults where none is recorded)."""
-    from moorwatch.service.pipeline.config import AlertConfig, ServiceConfig
+#: (warning, critical, basis) of a condition without a recorded rule: the built-in defaults
+_BUILTIN_RULE = {"overload": (0.01, 0.10, "exposure"), "slack": (0.05, 0.30, "exposure")}
 
-    out: dict[str, dict[str, float]] = {}
-    cfg = None
-    if "configuration" in meta:
-        try:
-            cfg = ServiceConfig.model_validate_json(meta["configuration"]["json"])
-        except Exception:  # noqa: BLE001 - a report of an odd log still renders, with the defaults
-            cfg = None
-    sites = {s.id: s.alerts for s in cfg.sites} if cfg else {}
-    default = AlertConfig()
-    for site in sites or {}:
-        out[site] = sites[site].model_dump()
-    out["*"] = default.model_dump()
+
+def _rules(meta: dict) -> dict[str, dict[tuple[str, str], tuple[float, float, str]]]:
+    """Per site: each condition's (warning, critical, basis) as the recording resolved them, from
+    its recorded configuration and model texts (conditions whose rule is disabled are absent).
+    An odd log (no configuration, a model that does not parse) gives no site: the built-in
+    defaults apply."""
+    from moorwatch.replay.run import structures_from
+    from moorwatch.service.pipeline.config import ServiceConfig
+    from moorwatch.service.pipeline.sites import site_settings
+
+    out: dict[str, dict[tuple[str, str], tuple[float, float, str]]] = {}
+    try:
+        cfg = ServiceConfig.model_validate_json(meta["configuration"]["json"])
+        structures = structures_from(meta.get("models") or {"": ""})
+        for sc in cfg.sites:
+            st = site_settings(sc, structures)
+            out[sc.id] = {(r.component, r.kind): (r.warning, r.critical, r.basis) for r in st.rules if r.enabled}
+    except Exception:  # noqa: BLE001 - a report of an odd log still renders, with the defaults
+        return {}
     return out
 
 
@@ -141,7 +148,7 @@ class LogStats:
             if not p.is_file():
                 raise LogError(f"log {str(p)!r} does not exist")
         self.meta: dict = read_metadata(self.paths[0])
-        self.thresholds = _thresholds(self.meta)
+        self.rules = _rules(self.meta)
         for p in self.paths:
             scan = Scan(p)
             for rec in scan:
@@ -198,7 +205,7 @@ class LogStats:
         t = d["time_ns"]
         dt = 0.0 if s._last_loads_ns is None else min((t - s._last_loads_ns) / NS, 60.0)
         s._last_loads_ns = t
-        th = self.thresholds_for(s.site)
+        rules = self.rules_for(s.site)
         means, maxima = {}, {}
         ubin = math.floor(d["wind_m_s"] * 2) / 2
         for c in d["components"]:
@@ -216,22 +223,36 @@ class LogStats:
                 maxima[f"p_{kind}/{c['component']}"] = p
                 pv = s.p_vs_u.setdefault(key, {})
                 pv[ubin] = max(pv.get(ubin, 0.0), p)
-                for sev in ("warning", "critical"):
-                    limit = th[f"{kind}_{sev}"]
-                    if p >= limit:
+                rule = rules.get(key) if rules is not None else _BUILTIN_RULE[kind]
+                if rule is None:
+                    continue  # the rule is disabled
+                pr = p if rule[2] == "exposure" else c.get(f"p_{kind}_now")
+                for sev, limit in zip(("warning", "critical"), rule[:2], strict=True):
+                    if pr is not None and pr >= limit:
                         s.above_s[(c["component"], kind, sev)] = s.above_s.get((c["component"], kind, sev), 0.0) + dt
         s.bins.add(t, means, maxima)
 
-    def thresholds_for(self, site: str) -> dict[str, float]:
-        return self.thresholds.get(site, self.thresholds["*"])
+    def rules_for(self, site: str) -> dict[tuple[str, str], tuple[float, float, str]] | None:
+        """A site's recorded rules: (component, kind) -> (warning, critical, basis); None where
+        the log does not say (the built-in defaults apply)."""
+        return self.rules.get(site)
+
+    def thresholds_for(self, site: str) -> dict[str, dict[str, float | str]]:
+        """A site's thresholds as plain data: 'component/kind' -> warning, critical, basis."""
+        rules = self.rules_for(site)
+        if rules is None:
+            return {f"*/{k}": {"warning": w, "critical": c, "basis": b} for k, (w, c, b) in _BUILTIN_RULE.items()}
+        return {f"{c}/{k}": {"warning": w, "critical": cr, "basis": b} for (c, k), (w, cr, b) in sorted(rules.items())}
 
     def _alert(self, s: SiteStats, d: dict) -> None:
         ident = d["identity"]
+        cond = d.get("condition") or ident.rsplit("/", 1)[0]
+        s.conditions.update(cond, d["severity"], d["from_state"], d["to_state"])
         if fired(d["from_state"], d["to_state"]):
             s.fired += 1
             s._open[ident] = {"identity": ident, "component": d["component"], "kind": d["kind"],
                               "severity": d["severity"], "started_ns": d.get("started_ns") or d["time_ns"],
-                              "peak": d.get("peak_probability") or 0.0}
+                              "peak": d.get("peak_probability") or 0.0, "linear_valid": d.get("linear_valid")}
         elif cleared(d["from_state"], d["to_state"]):
             s.cleared += 1
             ep = s._open.pop(ident, None)
@@ -255,6 +276,9 @@ class LogStats:
                 "turbulence_intensity_histogram": {"edges": TI_EDGES.round(2).tolist(),
                                                    "counts": s.ti_hist.astype(int).tolist()},
                 "alerts_fired": s.fired, "alerts_cleared": s.cleared,
+                "conditions_fired": s.conditions.fired, "conditions_reached_critical": s.conditions.escalated,
+                "conditions_cleared": s.conditions.cleared,
+                "firing_at_end": [{"condition": c, "severity": sev} for c, sev in s.conditions.firing()],
                 "episodes": sorted(s.episodes, key=lambda e: e["started_ns"]),
                 "highest": {f"{c}/{k}": {"p": p, "time_ns": t, "wind_m_s": u, "linear_valid": ok}
                             for (c, k), (p, t, u, ok) in sorted(s.highest.items())},

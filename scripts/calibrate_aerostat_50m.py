@@ -143,6 +143,30 @@ def hull_radius(x: float) -> float:
     return 0.5 * D_HULL * math.sqrt(max(0.05, 1.0 - ((x - X_MAXD) / half) ** 2))
 
 
+#: the default model's allowables and alert rules (docs/operations.md, "Alerting"): lines of 120 kN
+#: breaking strength over a safety factor of 3, the spring line 30 kN / 3, the nose structure and the
+#: boom torque assumed allowables. Slack rules read the point-in-time probability, the paper's own
+#: criterion ("the slack line limit ... by dividing the static force by the deviation"): warning
+#: where the margin static/RMS falls below the design factor 3 (P = Phi(-3)), critical below 2
+#: (Phi(-2)). The spring line's slack rule is off: the paper's design case has it at a margin of
+#: 203/2581 = 0.08, slack by design; its P(slack) is still published and its overload monitored.
+MONITORING = {
+    "limits": {"line_1": 40_000.0, "line_2": 40_000.0, "line_3": 40_000.0, "line_4": 40_000.0,
+               "spring_line": 10_000.0, "nose_axial": 30_000.0, "nose_vertical": 30_000.0,
+               "nose_lateral": 30_000.0, "boom_torque": 300_000.0},
+    "rules": [
+        {"kind": "overload", "runbook": "docs/operations.md#alerting",
+         "note": "first passage of |load| beyond the limit within the exposure time"},
+        {"kind": "slack", "basis": "now", "warning": 0.00135, "critical": 0.0228,
+         "runbook": "docs/operations.md#alerting",
+         "note": "the paper's slack-line margin static/RMS: warning below 3 (P = Phi(-3)), critical below 2"},
+        {"component": "spring_line", "kind": "slack", "enabled": False,
+         "note": "slack by design: the paper's design case has a margin of 203/2581 = 0.08; its overload "
+                 "is monitored and its P(slack) published"},
+    ],
+}
+
+
 def build(p: dict[str, float]) -> dict:
     """The model as a dict (the TOML's structure) for parameters ``p``."""
     nodes: list[dict] = []
@@ -299,6 +323,7 @@ def build(p: dict[str, float]) -> dict:
                  "pitch_damping": p["pitch_damping"], "yaw_damping": p["yaw_damping"],
                  "weathercock_spring": True},
         "outputs": outputs,
+        "monitoring": MONITORING,
         "display": {"hull_nose": "mast_head", "hull_length_m": L_HULL, "hull_diameter_m": D_HULL},
     }
 

@@ -58,6 +58,20 @@ def open_session(mode: str, endpoints: list[str] | None = None, listen: list[str
     return zenoh.open(zenoh_config(mode, endpoints, listen, config_file))
 
 
+def get_replies(session: zenoh.Session, key: str, timeout_s: float) -> dict[str, dict]:
+    """The JSON replies to a query on ``key`` (a wildcard gets one per queryable), by reply key;
+    a reply that is an error or not JSON is skipped."""
+    out: dict[str, dict] = {}
+    for reply in session.get(key, timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        try:
+            out[str(reply.ok.key_expr)] = json.loads(reply.ok.payload.to_bytes())
+        except ValueError:
+            continue
+    return out
+
+
 def blocking_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     """A publisher on ``key`` that blocks rather than drops under congestion (Zenoh's default
     drops): every sample of a sensor, or of a log put back on the wire, is wanted."""
@@ -160,6 +174,7 @@ class Service:
         self._stop = threading.Event()
         self._snapshot: dict[str, bytes | dict] = {}
         self._alerts_cache: dict[str, tuple[int, list, bytes, float]] = {}  # version, alerts, JSON, when
+        self._rules_status = {site: p.rules_status() for site, p in pipelines.items()}
         self._lock = threading.Lock()
         self.missed = 0  # messages a sensor published that the subscriber could not recover
         self._missed_logged = 0
@@ -315,7 +330,7 @@ class Service:
                 "last_sample_ns": mon.last_sample_ns[site], "counts": dict(mon.site_counts[site]),
                 "estimator_rejections": dict(pipe.estimator.rejections),
                 "last_outage_ns": list(pipe.estimator.outages[-1]) if pipe.estimator.outages else None,
-                "alerts": cached[1]}
+                "firing": pipe.firing_conditions(), "monitoring": self._rules_status[site], "alerts": cached[1]}
             snap[f"{self.prefix}/{site}/alerts"] = cached[2]
         with self._lock:
             self._snapshot = snap

@@ -94,6 +94,7 @@ def test_unconstrained_mechanism_is_found_at_analysis(default_dict):
     d["outputs"] = [o for o in d["outputs"] if o["element"] != "nose_structure"]
     d["trusses"] = []
     d["outputs"] = [o for o in d["outputs"] if o["kind"] != "tension"]
+    d.pop("monitoring")  # its limits and rules name the outputs removed
     structure = prepare(parse_model_dict(d))
     with pytest.raises(UnconstrainedError, match="unconstrained"):
         analyze(structure, WindState(20.0, 1.5))

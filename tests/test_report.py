@@ -41,15 +41,20 @@ def test_the_report_of_the_demo_log_matches_the_log(demo_log, tmp_path):
     assert rep["mean_availability"] == pytest.approx(sum(e["availability"] for e in est) / len(est))
     assert sum(rep["wind_speed_histogram"]["counts"]) == sum(1 for e in est if e["sufficient"])
     fired = sum(1 for a in msgs["alerts"] if a["from_state"] == "pending" and a["to_state"] == "firing")
-    assert rep["alerts_fired"] == fired == summary["fired"] > 0
-    assert rep["alerts_cleared"] == summary["cleared"] > 0
+    assert rep["alerts_fired"] == fired == summary["alerts_fired"] > 0
+    assert rep["alerts_cleared"] == summary["alerts_cleared"] > 0
+    # one alert per condition: the report and the demo count the same conditions
+    assert rep["conditions_fired"] == summary["fired"] > 0
+    assert rep["conditions_cleared"] == summary["cleared"] > 0
+    assert [(f["condition"], f["severity"]) for f in rep["firing_at_end"]] == [tuple(x) for x in
+                                                                               summary["firing_at_end"]]
     loads = msgs["loads"]
     th = rep["thresholds"]
     for comp in ("line_1", "line_2", "nose_axial", "boom_torque"):
         ps = [(m["time_ns"], c["p_overload"]) for m in loads for c in m["components"] if c["component"] == comp]
         assert rep["highest"][f"{comp}/overload"]["p"] == pytest.approx(max(p for _, p in ps))
         above = sum(min((t1 - t0) / NS, 60.0) for (t0, _), (t1, p) in zip(ps[:-1], ps[1:], strict=True)
-                    if p >= th["overload_warning"])
+                    if p >= th[f"{comp}/overload"]["warning"])
         assert rep["time_above_s"].get(f"{comp}/overload/warning", 0.0) == pytest.approx(above)
     # each episode lasts from its start to its end
     for ep in rep["episodes"]:

@@ -8,13 +8,13 @@ import threading
 import time
 from pathlib import Path
 
-from moorwatch.model.alerts import cleared, fired
+from moorwatch.model.alerts import Conditions, cleared, fired
 from moorwatch.model.timebase import NS
 from moorwatch.replay.errors import LogError
 from moorwatch.service.cli.signals import stop_on_signals
 from moorwatch.service.live import build_service, open_session, open_with_retry, zenoh_config
 from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig, load_config
-from moorwatch.service.pipeline.sinks import McapSink, MemorySink
+from moorwatch.service.pipeline.sinks import AlertLogSink, McapSink, MemorySink
 
 
 def log_metadata(cfg: ServiceConfig) -> dict[str, dict[str, str]]:
@@ -42,17 +42,38 @@ def _sinks(cfg: ServiceConfig, structures: dict, extra: list | None = None) -> l
 
 
 def serve(config_path: str | None, rerun: dict | None = None) -> int:
+    """The live service until a signal. The configuration, every site's model, limits and rules
+    are checked before the router is dialled: a broken one is an error at once."""
+    from moorwatch.service.pipeline.sites import site_settings
+
     cfg = load_config(config_path, **({"rerun": rerun} if rerun else {}))
+    cache: dict = {}
+    structures = {sc.id: site_settings(sc, cache).structure for sc in cfg.sites}
+    metrics_addr = cfg.metrics.address() if cfg.metrics.listen else None
+    logs = _log_alerts()
     stop = stop_on_signals()
     z = cfg.zenoh
     session = open_with_retry(zenoh_config(z.mode, z.endpoints, config_file=z.config_file), stop)
     if session is None:
+        logs.close()
         return 0
+    server = None
     try:
-        from moorwatch.service.pipeline.sites import site_settings
+        extra: list = [AlertLogSink()]
+        if cfg.alertmanager.url:
+            from moorwatch.service.alertmanager import AlertmanagerSink
 
-        structures = {sc.id: site_settings(sc).structure for sc in cfg.sites}
-        service = build_service(cfg, session, _sinks(cfg, structures))
+            extra.append(AlertmanagerSink(cfg.alertmanager.url, cfg.alertmanager.resend_s,
+                                          cfg.alertmanager.timeout_s))
+        holder: dict = {}
+        if metrics_addr is not None:
+            from moorwatch.service.metrics import MetricsServer, MetricsSink
+
+            metrics = MetricsSink({sc.id: sc.window_s for sc in cfg.sites}, extra=lambda: _service_counts(holder))
+            extra.append(metrics)
+            server = MetricsServer(metrics, *metrics_addr)
+        service = build_service(cfg, session, _sinks(cfg, structures, extra))
+        holder["service"] = service
         # what exists now (modules, models, pipelines) lives as long as the process: out of the
         # garbage collector's full passes, which otherwise scan it all, 35 ms each at 200 sites,
         # in the middle of a burst (what is allocated later is still collected)
@@ -60,13 +81,132 @@ def serve(config_path: str | None, rerun: dict | None = None) -> int:
         gc.freeze()
         print(f"moorwatch: serving {', '.join(s.id for s in cfg.sites)} on {z.prefix}/*/wind; Ctrl-C to stop",
               flush=True)
+        if cfg.alertmanager.url:
+            print(f"moorwatch: alerts to the Alertmanager at {cfg.alertmanager.url}", flush=True)
+        if server is not None:
+            print(f"moorwatch: metrics at http://{metrics_addr[0]}:{server.port}/metrics and /healthz", flush=True)
         try:
             stop.wait()
         finally:
             service.close()
     finally:
+        if server is not None:
+            server.close()
         session.close()
+        logs.close()
     return 0
+
+
+class _LogThread:
+    """The service's log lines go to stderr from a thread of their own through a bounded queue:
+    a stderr that nobody reads (a full pipe) never stalls the pipeline; lines beyond the queue
+    are dropped and counted (:attr:`dropped`)."""
+
+    def __init__(self, size: int = 10_000):
+        import logging
+        import queue
+        import sys
+
+        self.q: queue.Queue = queue.Queue(maxsize=size)
+        self.dropped = 0
+        self.out = logging.StreamHandler(sys.stderr)
+        self.out.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s %(message)s"))
+        outer = self
+
+        class Handler(logging.Handler):
+            def emit(self, record):
+                try:
+                    record.msg, record.args = record.getMessage(), None  # formatted now, on this thread
+                    outer.q.put_nowait(record)
+                except queue.Full:
+                    outer.dropped += 1
+
+        self.handler = Handler()
+        self.thread = threading.Thread(target=self._run, name="log", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while True:
+            rec = self.q.get()
+            if rec is None:
+                return
+            self.out.handle(rec)
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        try:
+            self.q.put(None, timeout=timeout_s)
+        except Exception:  # noqa: BLE001 - a queue full of lines nobody reads: leave them
+            return
+        self.thread.join(timeout=timeout_s)
+
+
+def _log_alerts() -> _LogThread:
+    """Alert transitions as structured lines on stderr (logger ``moorwatch.alerts``, INFO; the
+    service's other logs at WARNING), written by a :class:`_LogThread`."""
+    import logging
+
+    lt = _LogThread()
+    root = logging.getLogger("moorwatch")
+    root.setLevel(logging.WARNING)
+    logging.getLogger("moorwatch.alerts").setLevel(logging.INFO)
+    root.addHandler(lt.handler)
+    root.propagate = False
+    return lt
+
+
+def _service_counts(holder: dict) -> dict[str, float]:
+    svc = holder.get("service")
+    if svc is None:
+        return {}
+    c = svc.monitor.counts
+    return {"messages_received": c.received, "messages_dropped": c.dropped, "sink_errors": svc.monitor.sink_errors,
+            "messages_missed": svc.missed}
+
+
+def status(endpoints: list[str], prefix: str, timeout_s: float, as_json: bool, config_file: str | None = None) -> int:
+    """Ask the services on ``prefix`` for their status (``<prefix>/status`` and every
+    ``<prefix>/*/status``) and print it; exit code 1 when no service answered."""
+    import json
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from moorwatch.service.live import get_replies
+
+    with open_session("client", endpoints, config_file=config_file) as session:
+        services = get_replies(session, f"{prefix}/status", timeout_s)
+        sites = get_replies(session, f"{prefix}/*/status", timeout_s)
+    if as_json:
+        print(json.dumps({"services": services, "sites": sites}, indent=2))
+        return 0 if services else 1
+    console = Console()
+    if not services:
+        console.print(f"moorwatch: no service answered on {prefix}/status within {timeout_s:g} s "
+                      f"(router {', '.join(endpoints)})")
+        return 1
+    for key, s in services.items():
+        c = s.get("counts", {})
+        rejected = sum(c.get("rejected", {}).values())
+        console.print(f"[bold]{key}[/bold]: {s.get('health')}; received {c.get('received')}, accepted "
+                      f"{c.get('accepted')}, dropped {c.get('dropped')}, rejected {rejected}, "
+                      f"sink errors {c.get('sink_errors')}, missed {c.get('missed')}")
+    t = Table("site", "health", "last sample (UTC)", "accepted", "firing", "not monitored for overload")
+    now = time.time_ns()
+    for key, s in sorted(sites.items()):
+        last = s.get("last_sample_ns")
+        when = "never" if last is None else f"{_utc(last)} ({(now - last) / NS:.0f} s ago)"
+        firing = ", ".join(f"{f['condition'].split('/', 1)[-1]} ({f['severity']})" for f in s.get("firing", [])) \
+            or "none"
+        t.add_row(s.get("site", key), s.get("health", "?"), when, str(s.get("counts", {}).get("accepted", 0)), firing,
+                  ", ".join(s.get("monitoring", {}).get("unmonitored", [])) or "-")
+    console.print(t)
+    return 0
+
+
+def _utc(time_ns: int) -> str:
+    from datetime import UTC, datetime
+
+    return datetime.fromtimestamp(time_ns / NS, tz=UTC).strftime("%Y-%m-%d %H:%M:%S")
 
 
 def router(listen: list[str], config_file: str | None = None) -> int:
@@ -158,7 +298,9 @@ def demo(out_dir: str = "demo-output", speed: float = 25.0, seed: int = 7, live:
         time.sleep(0.5)
         service.close()
     summary = _summary(memory)
-    console.print(f"alerts fired: {summary['fired']}, cleared: {summary['cleared']}")
+    still = ", ".join(f"{c.split('/', 1)[1]} ({sev})" for c, sev in summary["firing_at_end"]) or "none"
+    console.print(f"alert conditions fired: {summary['fired']} ({summary['escalated']} reached critical), "
+                  f"cleared: {summary['cleared']}; still firing at the end: {still}")
     for (comp, kind), p in sorted(summary["highest"].items()):
         console.print(f"  highest P({kind}) of {comp} within {cfg.sites[0].exposure_s:.0f} s: {p:.3g}")
     console.print(f"MCAP log: {mcap_path} (open it in Foxglove)")
@@ -169,15 +311,22 @@ def demo(out_dir: str = "demo-output", speed: float = 25.0, seed: int = 7, live:
 
 
 def _summary(mem: MemorySink) -> dict:
-    n_fired = sum(1 for a in mem.alerts if fired(a.from_state, a.to_state))
-    n_cleared = sum(1 for a in mem.alerts if cleared(a.from_state, a.to_state))
+    """The demo's numbers: alert conditions (one per site/component/kind, at its highest severity:
+    :class:`moorwatch.model.alerts.Conditions`) fired, reached critical, cleared and still firing."""
+    cond = Conditions()
+    for a in mem.alerts:
+        cond.update(a.condition, a.severity, a.from_state, a.to_state)
     highest: dict[tuple[str, str], float] = {}
     for ld in mem.loads:
         for c in ld.components:
             for kind, p in (("overload", c.p_overload), ("slack", c.p_slack)):
                 if p is not None:
                     highest[(c.component, kind)] = max(highest.get((c.component, kind), 0.0), p)
-    return {"fired": n_fired, "cleared": n_cleared, "highest": highest, "estimates": len(mem.estimates),
+    return {"fired": cond.fired, "escalated": cond.escalated, "cleared": cond.cleared,
+            "firing_at_end": cond.firing(),
+            "alerts_fired": sum(1 for a in mem.alerts if fired(a.from_state, a.to_state)),
+            "alerts_cleared": sum(1 for a in mem.alerts if cleared(a.from_state, a.to_state)),
+            "highest": highest, "estimates": len(mem.estimates),
             "loads": len(mem.loads), "alerts": [a.model_dump() for a in mem.alerts]}
 
 

@@ -108,6 +108,13 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--prefix", default="moorwatch")
     si.add_argument("--seed", type=int, default=1)
 
+    st = sub.add_parser("status", help="ask running services for their status over Zenoh (sites, health, alerts)")
+    st.add_argument("--endpoint", action="append", help="router endpoint (default tcp/127.0.0.1:7447)")
+    st.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh json5 file (TLS, credentials); replaces --endpoint")
+    st.add_argument("--prefix", default="moorwatch", help="the services' key prefix (default moorwatch)")
+    st.add_argument("--timeout", type=_positive, default=3.0, help="seconds to wait for replies (default 3)")
+    st.add_argument("--json", action="store_true", help="print the replies as JSON")
+
     de = sub.add_parser("demo", help="router, simulated storm and service in one process; ends by itself")
     de.add_argument("--out", default="demo-output")
     de.add_argument("--speed", type=_positive, default=25.0)
@@ -229,6 +236,9 @@ def main(argv: list[str] | None = None) -> int:
             return commands.simulate(args.site, args.scenario, args.rate, speed,
                                      args.endpoint or ["tcp/127.0.0.1:7447"], args.prefix, args.seed,
                                      args.zenoh_config)
+        if args.command == "status":
+            return commands.status(args.endpoint or ["tcp/127.0.0.1:7447"], args.prefix, args.timeout, args.json,
+                                   args.zenoh_config)
         if args.command == "demo":
             commands.demo(args.out, args.speed)
             return 0

@@ -10,20 +10,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
+from moorwatch.model.rules import Limit, RuleSettings, check_limits
 from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.modelfile import read_toml
 from moorwatch.service.pipeline.site import ResponseMode, Scales
-
-DEFAULT_LIMITS_N = {
-    # allowable magnitudes for the default model (N, N m): lines 120 kN breaking strength over a
-    # safety factor of 3; spring line 30 kN / 3; nose structure and boom torque: assumed allowables
-    "line_1": 40_000.0, "line_2": 40_000.0, "line_3": 40_000.0, "line_4": 40_000.0, "spring_line": 10_000.0,
-    "nose_axial": 30_000.0, "nose_vertical": 30_000.0, "nose_lateral": 30_000.0, "boom_torque": 300_000.0,
-}
-
 
 #: the most samples a site's window may hold (window_s x rate_hz)
 MAX_WINDOW_SAMPLES = 2_000_000
@@ -34,13 +27,23 @@ class _Strict(BaseModel):
 
 
 class AlertConfig(_Strict):
-    overload_warning: float = Field(0.01, gt=0, le=1)
-    overload_critical: float = Field(0.10, gt=0, le=1)
-    slack_warning: float = Field(0.05, gt=0, le=1)
-    slack_critical: float = Field(0.30, gt=0, le=1)
-    for_s: float = Field(10.0, ge=0)
-    clear_s: float = Field(60.0, ge=0)
-    hysteresis: float = Field(0.5, gt=0, le=1)
+    """A site's ``[sites.alerts]``: shorthand for the thresholds and hold times of all its rules
+    (a field left out is inherited from the model file's rules and the built-in defaults);
+    ``[[sites.rules]]`` sets them per component and kind (moorwatch.model.rules)."""
+
+    overload_warning: float | None = Field(None, gt=0, lt=1)
+    overload_critical: float | None = Field(None, gt=0, lt=1)
+    slack_warning: float | None = Field(None, gt=0, lt=1)
+    slack_critical: float | None = Field(None, gt=0, lt=1)
+    for_s: float | None = Field(None, ge=0, le=86_400)
+    clear_s: float | None = Field(None, ge=0, le=86_400)
+    hysteresis: float | None = Field(None, gt=0, le=1)
+
+    def layer(self) -> tuple[RuleSettings, ...]:
+        """The same as rule settings (for every component: overload, slack, both kinds)."""
+        return (RuleSettings(kind="overload", warning=self.overload_warning, critical=self.overload_critical),
+                RuleSettings(kind="slack", warning=self.slack_warning, critical=self.slack_critical),
+                RuleSettings(for_s=self.for_s, clear_s=self.clear_s, hysteresis=self.hysteresis))
 
 
 class SiteConfig(_Strict):
@@ -53,8 +56,11 @@ class SiteConfig(_Strict):
     window_s: float = Field(600.0, gt=0, le=3600)
     cadence_s: float = Field(1.0, ge=0.05, le=60)
     exposure_s: float = Field(600.0, gt=0, le=86_400)
-    limits: dict[str, float] | None = Field(None, description="component -> allowable |load| (N, N m)")
+    limits: dict[str, Limit] | None = Field(None, description="component -> allowable |load| (N, N m) or 'none' "
+                                            "(no overload monitoring); overrides the model file's per component")
     alerts: AlertConfig = AlertConfig()
+    rules: tuple[RuleSettings, ...] = Field((), description="per component and kind: enabled, thresholds, hold "
+                                            "times, labels, summary, runbook (moorwatch.model.rules.RuleSettings)")
     max_future_s: float = Field(5.0, gt=0, description="samples stamped more than this after they were received "
                                 "are rejected as 'future' (a sensor clock gone wrong); inf: no check (a "
                                 "simulation running faster than real time)")
@@ -62,6 +68,11 @@ class SiteConfig(_Strict):
     response: ResponseMode = Field(
         "table", description="'table' reuses the response across wind states (within 1e-4 of 'exact', which reruns "
                              "the analysis at every update)")
+
+    @field_validator("limits")
+    @classmethod
+    def _limits(cls, v: dict[str, Limit] | None) -> dict[str, Limit] | None:
+        return None if v is None else check_limits(v)
 
     @model_validator(mode="after")
     def _bounded(self) -> SiteConfig:
@@ -96,6 +107,27 @@ class RerunConfig(_Strict):
     path: str | None = None
 
 
+class AlertmanagerConfig(_Strict):
+    """``[alertmanager]``: post alerts to a Prometheus Alertmanager (moorwatch.service.alertmanager)."""
+
+    url: str | None = Field(None, pattern=r"^https?://[^\s/]+", description="its base URL, http://host:9093")
+    resend_s: float = Field(60.0, gt=0, le=3600, description="active alerts are posted again this often (s)")
+    timeout_s: float = Field(5.0, gt=0, le=60)
+
+
+class MetricsConfig(_Strict):
+    """``[metrics]``: Prometheus /metrics and /healthz (moorwatch.service.metrics)."""
+
+    listen: str | None = Field(None, pattern=r"^[A-Za-z0-9_.:\[\]-]+:[0-9]{1,5}$",
+                               description="host:port to serve on, e.g. 127.0.0.1:9464 (None: off)")
+
+    def address(self) -> tuple[str, int]:
+        host, _, port = (self.listen or "").rpartition(":")
+        if not 0 <= int(port) <= 65535:
+            raise ConfigError(f"metrics.listen = {self.listen!r}: port {port} is not in 0..65535")
+        return host.strip("[]"), int(port)
+
+
 class ServiceConfig(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="MOORWATCH_", env_nested_delimiter="__", extra="forbid")
 
@@ -103,6 +135,8 @@ class ServiceConfig(BaseSettings):
     zenoh: ZenohConfig = ZenohConfig()
     mcap: McapConfig = McapConfig()
     rerun: RerunConfig = RerunConfig()
+    alertmanager: AlertmanagerConfig = AlertmanagerConfig()
+    metrics: MetricsConfig = MetricsConfig()
 
     @classmethod
     def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,

@@ -6,8 +6,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from moorwatch.model.alerts import Transition
+from moorwatch.model.rules import summary_text
 from moorwatch.model.wind import WindEstimate
-from moorwatch.service.pipeline.protocol import AlertMessage, EstimateMessage, LoadsMessage, none_if_nan
+from moorwatch.service.pipeline.protocol import AlertMessage, ComponentLoad, EstimateMessage, LoadsMessage, none_if_nan
 
 
 @dataclass
@@ -33,12 +34,35 @@ class Events:
         return out
 
 
-def alert_message(site: str, tr: Transition, current: bool = False) -> AlertMessage:
+def alert_message(site: str, tr: Transition, load: ComponentLoad | None = None, exposure_s: float = 0.0,
+                  current: bool = False, inhibited: bool = False) -> AlertMessage:
+    """A transition's message. ``load``: its component's loads at the update (None: no data),
+    for the band of the probability the rule reads and the model's validity."""
     r = tr.rule
+    c = r.condition
+    band = None
+    valid = why = None
+    basis, bound = (c.basis, c.bound) if c is not None else ("exposure", "central")
+    if load is not None:
+        band = getattr(load, _BAND[(r.kind, basis)])
+        valid, why = load.linear_valid, load.validity
+    summary = ""
+    if c is not None:
+        summary = summary_text(c, r.severity, tr.probability, band, exposure_s, load.limit if load else None,
+                               load.unit if load else "")
+        if valid is False:
+            summary += " (outside the linear model: " + (why or "the line may go slack") + ")"
     return AlertMessage(site=site, identity=tr.identity, component=r.component, kind=r.kind, severity=r.severity,
                         from_state=tr.from_state, to_state=tr.to_state, time_ns=tr.time_ns,
                         probability=tr.probability, peak_probability=tr.peak_probability,
-                        started_ns=tr.started_ns, ended_ns=tr.ended_ns, current=current)
+                        started_ns=tr.started_ns, ended_ns=tr.ended_ns, current=current,
+                        condition=f"{site}/{r.component}/{r.kind}", inhibited=inhibited, basis=basis, bound=bound,
+                        band=band, linear_valid=valid, validity=why, summary=summary,
+                        labels=dict(c.labels) if c is not None else {}, runbook=c.runbook if c is not None else None)
+
+
+_BAND = {("overload", "exposure"): "p_overload_band", ("slack", "exposure"): "p_slack_band",
+         ("overload", "now"): "p_overload_now_band", ("slack", "now"): "p_slack_now_band"}
 
 
 def estimate_message(e: WindEstimate) -> EstimateMessage:

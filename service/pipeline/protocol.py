@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from moorwatch.model.alerts import Kind, Severity, StateName
 from moorwatch.model.analysis import Method
+from moorwatch.model.rules import Basis, Bound
 from moorwatch.model.wind import SampleBatch
 
 VERSION = 1
@@ -94,6 +95,9 @@ class EstimateMessage(_Msg):
     flags: list[str]
 
 
+Band = tuple[float, float]
+
+
 class ComponentLoad(_Msg):
     """One load component's statistics and probabilities at the current wind state."""
 
@@ -111,6 +115,12 @@ class ComponentLoad(_Msg):
     expected_max: float
     linear_valid: bool = Field(description="False where a line's static tension is less than k_design RMS: the "
                                "line goes slack and the linear model no longer holds")
+    validity: str | None = Field(None, description="why the linear model does not hold (None where it does)")
+    p_overload_band: Band | None = Field(None, description="5 to 95 % band of p_overload from the estimate's "
+                                         "uncertainty of sigma")
+    p_slack_band: Band | None = None
+    p_overload_now_band: Band | None = None
+    p_slack_now_band: Band | None = None
 
 
 class LoadsMessage(_Msg):
@@ -146,6 +156,17 @@ class AlertMessage(_Msg):
     started_ns: int | None
     ended_ns: int | None
     current: bool = False
+    condition: str = Field("", description="site/component/kind: one alert per condition at its highest severity")
+    inhibited: bool = Field(False, description="a warning whose condition's critical alert is active")
+    basis: Basis = "exposure"
+    bound: Bound = "central"
+    band: Band | None = Field(None, description="5 to 95 % band of the probability the rule reads")
+    linear_valid: bool | None = Field(None, description="the component's linear model holds at this update "
+                                      "(None: no loads)")
+    validity: str | None = None
+    summary: str = ""
+    labels: dict[str, str] = Field(default_factory=dict)
+    runbook: str | None = None
 
 
 def none_if_nan(x: float | None) -> float | None:

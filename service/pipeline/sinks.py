@@ -180,12 +180,24 @@ class McapSink:
             return False
         try:
             self._open()
-            self.flush()
+            self._w.flush()  # the header and metadata on disk, or the disk is still full
+            self._fh.flush()
         except OSError as exc:
-            self.files.pop()
+            # nothing of the new file is usable: remove it (a file with no header is no log)
+            path = self.files.pop()
+            try:
+                self._fh.close()
+            except (OSError, AttributeError):
+                pass
+            try:
+                path.unlink(missing_ok=True)
+            except OSError:
+                log.exception("MCAP log %s could not be removed", path)
             log.warning("MCAP log: still cannot write (%s); retrying in %.0f s", exc, self.retry_s)
             self._broken_since = time.monotonic()
             return False
+        self._good_bytes = self._fh.tell()
+        self._last_flush = time.monotonic()
         log.warning("MCAP log: writing again, to %s (%d records lost meanwhile)", self.files[-1], self.records_lost)
         self._broken_since = None
         return True
@@ -315,3 +327,27 @@ class MemorySink:
 
     def close(self) -> None:
         pass
+
+
+class AlertLogSink(NullSink):
+    """A structured log line (JSON, logger ``moorwatch.alerts``) for every alert transition: what
+    changed, the condition's event (``fired``, ``escalated``, ``de-escalated``, ``cleared``: one
+    alert per condition at its highest severity), the probability, its band and whether the
+    linear model holds. WARNING for a condition that fires or escalates, INFO for the rest."""
+
+    def __init__(self) -> None:
+        from moorwatch.model.alerts import Conditions
+
+        self.conditions = Conditions()
+        self.log = logging.getLogger("moorwatch.alerts")
+
+    def events(self, site: str, ev: Events, recv_ns: int) -> None:
+        for a in ev.alerts:
+            if a.current or a.from_state == a.to_state:
+                continue
+            event = self.conditions.update(a.condition, a.severity, a.from_state, a.to_state)
+            rec = {"event": event or "transition", "site": site, "condition": a.condition, "severity": a.severity,
+                   "from": a.from_state, "to": a.to_state, "time_ns": a.time_ns, "probability": a.probability,
+                   "band": a.band, "basis": a.basis, "linear_valid": a.linear_valid, "inhibited": a.inhibited,
+                   "summary": a.summary}
+            self.log.log(logging.WARNING if event in ("fired", "escalated") else logging.INFO, json.dumps(rec))

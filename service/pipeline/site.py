@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 from moorwatch.model.alerts import AlertBank, AlertRule, Transition
 from moorwatch.model.analysis import Method, analyze, load_columns
 from moorwatch.model.assembly import Structure
+from moorwatch.model.errors import AnalysisInputError
 from moorwatch.model.exceedance import (
     exceedance_probabilities,
     expected_maxima,
@@ -27,6 +28,7 @@ from moorwatch.model.exceedance import (
     two_sided_exceedance_probabilities,
 )
 from moorwatch.model.moments import SpectralMoments
+from moorwatch.model.rules import ConditionRule, RuleSettings, inhibited, resolve_rules
 from moorwatch.model.table import ResponseTable
 from moorwatch.model.turbulence import PAPER_SCALES_M, WindState
 from moorwatch.model.wind import Fed, QualityConfig, SampleBatch, WindEstimate, WindEstimator
@@ -39,25 +41,17 @@ ResponseMode = Literal["table", "exact"]
 #: 'paper': the paper's integral scales; 'estimated': the estimator's L_u with the paper's ratios
 Scales = Literal["paper", "estimated"]
 
-
-@dataclass(frozen=True)
-class AlertThresholds:
-    """Probability thresholds (within the exposure time) and hold times (s)."""
-
-    overload_warning: float = 0.01
-    overload_critical: float = 0.10
-    slack_warning: float = 0.05
-    slack_critical: float = 0.30
-    for_s: float = 10.0
-    clear_s: float = 60.0
-    hysteresis: float = 0.5
+#: z of the probability band's ends: 5 and 95 % of a normal variable
+BAND_Z = 1.6448536269514722
 
 
 @dataclass(frozen=True)
 class SiteSettings:
     """Everything one site's pipeline needs. ``limits``: component -> allowable magnitude
-    (N or N m; overload is |load| beyond it); components that are tension-only also get slack
-    rules. ``scales``: 'paper' uses the paper's 170/98/53 m integral scales, 'estimated' the
+    (N or N m; overload is |load| beyond it), None or absent: not monitored for overload (see
+    :func:`moorwatch.model.rules.resolve_limits`); ``rules``: the resolved rule of each
+    condition (:func:`moorwatch.model.rules.resolve_rules`; empty: :func:`default_rules`).
+    ``scales``: 'paper' uses the paper's 170/98/53 m integral scales, 'estimated' the
     estimator's L_u (with the paper's L_v/L_u and L_w/L_u ratios). ``response``: 'table' reuses
     the response through :class:`moorwatch.model.table.ResponseTable` (within about 1e-4 of an exact
     rerun; it runs the exact analysis wherever the table does not apply), 'exact' reruns
@@ -68,7 +62,7 @@ class SiteSettings:
 
     site: str
     structure: Structure
-    limits: dict[str, float]
+    limits: dict[str, float | None]
     rate_hz: float = 20.0
     heading_deg: float = 0.0
     window_s: float = 600.0
@@ -80,8 +74,22 @@ class SiteSettings:
     response: ResponseMode = "table"
     grid_points: int = 640
     peak_points: int = 100
-    thresholds: AlertThresholds = field(default_factory=AlertThresholds)
+    rules: tuple[ConditionRule, ...] = ()
     quality: QualityConfig = field(default_factory=QualityConfig)
+    #: the band's z: 1.645 for 5 to 95 %
+    band_z: float = BAND_Z
+
+
+def default_rules(site: str, structure: Structure, limits: dict[str, float | None],
+                  *layers: tuple[str, tuple[RuleSettings, ...]]) -> tuple[ConditionRule, ...]:
+    """The rules of a site: the built-in defaults, the model file's ``[[monitoring.rules]]``,
+    then ``layers`` (the site's own). Raises :class:`ConfigError` (see
+    :func:`moorwatch.model.rules.resolve_rules`)."""
+    try:
+        return tuple(resolve_rules(site, structure.output_names, structure.output_tension_only.tolist(), limits,
+                                   [("model file", structure.spec.monitoring.rules), *layers]))
+    except AnalysisInputError as exc:
+        raise ConfigError(f"site {site!r}: {exc}") from exc
 
 
 def table_key(s: SiteSettings) -> tuple:
@@ -101,10 +109,16 @@ class LoadJob(NamedTuple):
     estimate: WindEstimate
 
 
+#: the order of the probabilities in :attr:`SiteLoads.probabilities`, each (o,)
+PROBABILITY_BLOCKS = (("overload", "exposure"), ("slack", "exposure"), ("overload", "now"), ("slack", "now"))
+
+
 class SiteLoads(NamedTuple):
     """The loads of one update: its message and what the alert rules read, ``probabilities``
-    (2 o,) over the window's exposure: per component the overload probability (0 without a
-    limit), then per component the slack probability (0 where the component is not a line)."""
+    (8 o,): the central values, then the band's upper ends, each in the blocks of
+    :data:`PROBABILITY_BLOCKS` (overload within the exposure, slack within the exposure,
+    overload now, slack now), each block per component in the model's order (0 without a
+    limit, or where the component is not a line)."""
 
     message: LoadsMessage
     probabilities: NDArray[np.float64]
@@ -136,20 +150,26 @@ class SitePipeline:
                               f"have; expected some of {names}")
         self.components = names
         tension = dict(zip(names, s.structure.output_tension_only.tolist(), strict=True))
-        th = s.thresholds
+        o = len(names)
+        self.conditions = s.rules or default_rules(s.site, s.structure, s.limits)
         rules: list[AlertRule] = []
         index: list[int] = []
-        for i, n in enumerate(names):
-            if n in s.limits:
-                for sev, thr in (("warning", th.overload_warning), ("critical", th.overload_critical)):
-                    rules.append(AlertRule(s.site, n, "overload", sev, thr, th.for_s, th.clear_s, th.hysteresis))
-                    index.append(i)
-            if tension[n]:
-                for sev, thr in (("warning", th.slack_warning), ("critical", th.slack_critical)):
-                    rules.append(AlertRule(s.site, n, "slack", sev, thr, th.for_s, th.clear_s, th.hysteresis))
-                    index.append(len(names) + i)
+        for c in self.conditions:
+            if not c.enabled:
+                continue
+            if c.component not in tension:
+                raise ConfigError(f"site {s.site!r}: a rule names component {c.component!r}, which the model does "
+                                  f"not have; expected one of {names}")
+            at = (PROBABILITY_BLOCKS.index((c.kind, c.basis)) * o + names.index(c.component)
+                  + (4 * o if c.bound == "upper" else 0))
+            for sev, thr in (("warning", c.warning), ("critical", c.critical)):
+                rules.append(AlertRule(s.site, c.component, c.kind, sev, thr, c.for_s, c.clear_s, c.hysteresis,
+                                       condition=c))
+                index.append(at)
+        # each warning's critical sibling (rules come in pairs), for the inhibition
+        self._critical_of = {rules[j].identity: j + 1 for j in range(0, len(rules), 2)}
         self.rule_index = np.array(index, dtype=np.intp)
-        self.limits = np.array([s.limits.get(n, math.nan) for n in names])
+        self.limits = np.array([math.nan if s.limits.get(n) is None else s.limits[n] for n in names])
         self.has_limit = np.isfinite(self.limits)
         self.tension = np.array([tension[n] for n in names])
         # the same as lists, for the messages' per-component loop
@@ -178,18 +198,17 @@ class SitePipeline:
         :meth:`needs_loads`, in order."""
         ev = Events()
         it = iter(loads)
-        site = self.settings.site
         for e in estimates:
             msg = estimate_message(e)
             self.last_estimate = msg
             ev.estimates.append(msg)
             if not self.needs_loads(e):
-                ev.alerts += [alert_message(site, t) for t in self.bank.update(None, e.time_ns)]
+                ev.alerts += self._alert_messages(self.bank.update(None, e.time_ns), None)
                 continue
             lmsg, probs = next(it)
             self.last_loads = lmsg
             ev.loads.append(lmsg)
-            ev.alerts += [alert_message(site, t) for t in self.bank.update(probs[self.rule_index], e.time_ns)]
+            ev.alerts += self._alert_messages(self.bank.update(probs[self.rule_index], e.time_ns), lmsg)
         if ev.alerts:
             self.alerts_version += 1
         return ev
@@ -221,29 +240,97 @@ class SitePipeline:
         s = self.settings
         comps = []
         has, line = self._has_list, self._tension_list
+        k = s.k_design
+        lo, hi = row["lo"], row["hi"]
         # validated (pydantic's validator in Rust costs less than its Python model_construct)
         for i, (name, unit, st, rms, des, ups, lim, po, ps, no, ns, em, ok) in enumerate(zip(
                 self.components, s.structure.output_units, row["static"], row["rms"], row["design"], row["ups"],
                 self._limit_list, row["p_over"], row["p_slack"], row["now_over"], row["now_slack"], row["emax"],
                 row["valid"], strict=True)):
+            why = None if ok else (f"static tension {st:.0f} {unit} is below {k:g} RMS ({k * rms:.0f} {unit}): the "
+                                   "line may go slack, where the linear model does not hold")
+            h, ln = has[i], line[i]
             comps.append(ComponentLoad(
                 component=name, unit=unit, static=st, rms=rms, design=des, upcrossing_rate_hz=ups,
-                limit=lim if has[i] else None, p_overload=po if has[i] else None, p_slack=ps if line[i] else None,
-                p_overload_now=no if has[i] else None, p_slack_now=ns if line[i] else None, expected_max=em,
-                linear_valid=ok))
+                limit=lim if h else None, p_overload=po if h else None, p_slack=ps if ln else None,
+                p_overload_now=no if h else None, p_slack_now=ns if ln else None, expected_max=em,
+                linear_valid=ok, validity=why,
+                p_overload_band=(lo[0][i], hi[0][i]) if h else None, p_slack_band=(lo[1][i], hi[1][i]) if ln else None,
+                p_overload_now_band=(lo[2][i], hi[2][i]) if h else None,
+                p_slack_now_band=(lo[3][i], hi[3][i]) if ln else None))
         sv = wind.sigmas_m_s
         return LoadsMessage(v=1, site=s.site, time_ns=e.time_ns, exposure_s=s.exposure_s,
                             wind_m_s=wind.mean_speed_m_s, sigma_u_m_s=sv[0], sigma_v_m_s=sv[1], sigma_w_m_s=sv[2],
                             method=s.method, components=comps)
 
+    def _alert_messages(self, transitions: list[Transition], loads: LoadsMessage | None) -> list[AlertMessage]:
+        """The messages of an update's transitions, each with the condition's inhibition (a
+        warning whose critical is active), the component's validity and the band of the
+        probability the rule reads (from ``loads``, None with no data)."""
+        if not transitions:
+            return []
+        site = self.settings.site
+        comps = {c.component: c for c in loads.components} if loads is not None else {}
+        states = self.bank.states
+        out = []
+        for t in transitions:
+            crit = self._critical_of.get(t.identity)
+            inh = crit is not None and inhibited(t.rule.severity, states[crit].state)
+            out.append(alert_message(site, t, comps.get(t.rule.component), self.settings.exposure_s, inhibited=inh))
+        return out
+
+    def rules_status(self) -> dict:
+        """What status shows of the site's monitoring: each component's limit (None: not monitored
+        for overload, said explicitly), and each condition's rule (enabled or not, and why)."""
+        s = self.settings
+        return {"limits": {n: s.limits.get(n) for n in self.components},
+                "unmonitored": [n for n in self.components if s.limits.get(n) is None],
+                "rules": [{"condition": c.identity, "enabled": c.enabled, "warning": c.warning, "critical": c.critical,
+                           "basis": c.basis, "bound": c.bound, "for_s": c.for_s, "clear_s": c.clear_s,
+                           "note": c.note} for c in self.conditions]}
+
+    def firing_conditions(self) -> list[dict]:
+        """The conditions active now, each at its highest severity (critical inhibits warning)."""
+        out = []
+        states = self.bank.states
+        for j in range(0, len(self.bank.rules), 2):
+            w, c = states[j].state, states[j + 1].state
+            sev = "critical" if c in ("firing", "recovering") else ("warning" if w in ("firing", "recovering")
+                                                                    else None)
+            if sev is not None:
+                r = self.bank.rules[j]
+                out.append({"condition": f"{r.site}/{r.component}/{r.kind}", "severity": sev,
+                            "since_ns": states[j].fired_ns, "peak_probability": max(states[j].peak_probability,
+                                                                                   states[j + 1].peak_probability)})
+        return out
+
     def current_alerts(self) -> list[AlertMessage]:
         """The present state of every rule, for late joiners."""
         out = []
-        for rule, st in zip(self.bank.rules, self.bank.states, strict=True):
+        comps = {c.component: c for c in self.last_loads.components} if self.last_loads is not None else {}
+        states = self.bank.states
+        for rule, st in zip(self.bank.rules, states, strict=True):
             tr = Transition(rule.identity, rule, st.state, st.state, st.since_ns or 0, None, st.peak_probability,
                             st.started_ns, None, st.episode)
-            out.append(alert_message(self.settings.site, tr, current=True))
+            crit = self._critical_of.get(rule.identity)
+            inh = crit is not None and inhibited(rule.severity, states[crit].state)
+            out.append(alert_message(self.settings.site, tr, comps.get(rule.component), self.settings.exposure_s,
+                                     current=True, inhibited=inh))
         return out
+
+
+def _probabilities(static, moments: SpectralMoments, has, limits, line, exposure, f2):
+    """(p_over, p_slack, now_over, now_slack), each (n, o), with the moments times ``f2`` (the
+    square of a factor on every sigma: the response is linear in the gusts). NaN without a limit
+    (overload) or where the component is not a line (slack)."""
+    m0, m1, m2 = moments.m0 * f2, moments.m1 * f2, moments.m2 * f2
+    # overload: |load| beyond the limit, the band [-limit, limit] left at least once (two-sided)
+    p_over = np.where(has, two_sided_exceedance_probabilities(static, m0, m1, m2, limits, -limits, exposure), np.nan)
+    p_low = exceedance_probabilities(static, m0, m1, m2, 0.0, exposure, False)  # tension below zero
+    now_over = np.where(has, point_probabilities(static, m0, limits, True)
+                        + point_probabilities(static, m0, -limits, False), np.nan)
+    now_slack = point_probabilities(static, m0, 0.0, False)
+    return p_over, np.where(line, p_low, np.nan), now_over, np.where(line, now_slack, np.nan)
 
 
 def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
@@ -286,24 +373,32 @@ def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
         exposure = np.array([p.settings.exposure_s for p in pipes])[:, None]
         moments = SpectralMoments(mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3])
         cols = load_columns(structure, static, moments, k_design)
-        m0, m1, m2 = moments.m0, moments.m1, moments.m2
         has = np.stack([p.has_limit for p in pipes])
         limits = np.where(has, np.stack([p.limits for p in pipes]), 0.0)
-        # overload: |load| beyond the limit, the band [-limit, limit] left at least once (two-sided)
-        p_over = np.where(has, two_sided_exceedance_probabilities(static, m0, m1, m2, limits, -limits, exposure),
-                          np.nan)
-        p_low = exceedance_probabilities(static, m0, m1, m2, 0.0, exposure, False)  # tension below zero
-        p_slack = np.where(pipes[0].tension, p_low, np.nan)
-        now_over = point_probabilities(static, m0, limits, True) + point_probabilities(static, m0, -limits, False)
-        now_slack = point_probabilities(static, m0, 0.0, False)
-        emax = expected_maxima(static, m0, m2, exposure)
+        line = pipes[0].tension
+
+        args = (static, moments, has, limits, line, exposure)
+        central = _probabilities(*args, 1.0)
+        # the 5 to 95 % band: every sigma at (1 -/+ z delta) with delta the estimate's relative
+        # uncertainty of sigma_u (sqrt(T/2W)); each probability's band is the lower and higher of
+        # its values there (a probability may fall as the RMS grows: a line already slack)
+        delta = np.array([jobs[i].estimate.sigma_u_rel_uncertainty or 0.0 for i in idx])[:, None]
+        z = np.array([p.settings.band_z for p in pipes])[:, None]
+        lo_f, hi_f = np.maximum(1.0 - z * delta, 0.0), 1.0 + z * delta
+        at_lo, at_hi = _probabilities(*args, lo_f ** 2), _probabilities(*args, hi_f ** 2)
+        band_lo = [np.fmin(np.fmin(a, b), c) for a, b, c in zip(at_lo, at_hi, central, strict=True)]
+        band_hi = [np.fmax(np.fmax(a, b), c) for a, b, c in zip(at_lo, at_hi, central, strict=True)]
+        emax = expected_maxima(static, moments.m0, moments.m2, exposure)
         lists = {"static": static.tolist(), "rms": cols.rms.tolist(), "design": cols.design.tolist(),
                  "ups": cols.upcrossing_rate_hz.tolist(), "valid": cols.linear_valid.tolist(),
-                 "p_over": p_over.tolist(), "p_slack": p_slack.tolist(), "now_over": now_over.tolist(),
-                 "now_slack": now_slack.tolist(), "emax": emax.tolist()}
-        # what the alert rules read (SiteLoads.probabilities): overloads first, then slack
-        probs = np.nan_to_num(np.concatenate([p_over, p_slack], axis=1), nan=0.0)
+                 "p_over": central[0].tolist(), "p_slack": central[1].tolist(), "now_over": central[2].tolist(),
+                 "now_slack": central[3].tolist(), "emax": emax.tolist(),
+                 "lo": [b.tolist() for b in band_lo], "hi": [b.tolist() for b in band_hi]}
+        # what the alert rules read (SiteLoads.probabilities): the central values, then the upper ends
+        probs = np.nan_to_num(np.concatenate([*central, *band_hi], axis=1), nan=0.0)
         for k, (p, i) in enumerate(zip(pipes, idx, strict=True)):
-            row = {key: val[k] for key, val in lists.items()}
+            row = {key: val[k] for key, val in lists.items() if key not in ("lo", "hi")}
+            row["lo"] = [b[k] for b in lists["lo"]]
+            row["hi"] = [b[k] for b in lists["hi"]]
             out[i] = SiteLoads(p.loads_message(jobs[i].estimate, winds[k], row), probs[k])
     return out

@@ -3,10 +3,13 @@ pipeline's tests build exactly what the live service builds without either."""
 
 from __future__ import annotations
 
+from moorwatch.model.errors import AnalysisInputError
+from moorwatch.model.rules import resolve_limits
 from moorwatch.model.wind import QualityConfig
-from moorwatch.service.pipeline.config import DEFAULT_LIMITS_N, ServiceConfig, SiteConfig
+from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig
+from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.modelfile import load_model
-from moorwatch.service.pipeline.site import AlertThresholds, SitePipeline, SiteSettings, table_key
+from moorwatch.service.pipeline.site import SitePipeline, SiteSettings, default_rules, table_key
 
 
 def site_settings(sc: SiteConfig, structures: dict | None = None) -> SiteSettings:
@@ -20,11 +23,16 @@ def site_settings(sc: SiteConfig, structures: dict | None = None) -> SiteSetting
         structure = prepare(load_model(sc.model))
         if structures is not None:
             structures[sc.model] = structure
-    limits = dict(sc.limits) if sc.limits is not None else (
-        {k: v for k, v in DEFAULT_LIMITS_N.items() if k in structure.output_names} if sc.model is None else {})
+    where = f"site {sc.id!r}"
+    try:
+        limits = resolve_limits(structure.output_names, [("model file", structure.spec.monitoring.limits),
+                                                          (where, sc.limits)])
+    except AnalysisInputError as exc:
+        raise ConfigError(f"{where}: {exc}") from exc
+    rules = default_rules(sc.id, structure, limits, (f"{where} alerts", sc.alerts.layer()), (where, sc.rules))
     return SiteSettings(sc.id, structure, limits, sc.rate_hz, sc.heading_deg, sc.window_s, sc.cadence_s,
-                        sc.exposure_s, thresholds=AlertThresholds(**sc.alerts.model_dump()), scales=sc.scales,
-                        response=sc.response, quality=QualityConfig(max_future_s=sc.max_future_s))
+                        sc.exposure_s, rules=rules, scales=sc.scales, response=sc.response,
+                        quality=QualityConfig(max_future_s=sc.max_future_s))
 
 
 def build_pipelines(cfg: ServiceConfig, structures: dict | None = None) -> dict[str, SitePipeline]:
