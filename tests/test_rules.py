@@ -197,37 +197,47 @@ def test_a_rule_on_the_upper_bound_fires_no_later_than_on_the_central_value():
     assert any(upper[k] < central[k] for k in central)
 
 
-def test_the_band_is_the_probability_at_sigma_times_one_plus_or_minus_z_delta():
-    """Against an independent evaluation: the analysis rerun at the sigmas scaled by 1 +- z delta."""
+def test_the_band_follows_its_formula_through_an_independent_response():
+    """The band of docs/operations.md ("Alerting"), recomputed here with the exact analysis at the
+    estimate moved by one standard uncertainty per input, against the pipeline's (the response
+    table): U, sigma_u, sigma_v, sigma_w; effects added in quadrature in probit space."""
+    from scipy.special import ndtr, ndtri
+
     from moorwatch.model.analysis import analyze
     from moorwatch.model.exceedance import two_sided_exceedance_probabilities
     from moorwatch.model.turbulence import PAPER_SCALES_M, WindState
 
-    st = site_settings(load_config(None, sites=[{"id": "s", "window_s": 60.0, "response": "exact"}]).sites[0])
-    blocks = scenario_blocks(Scenario(name="x", segments=(Segment(120.0, 20.0, None, 0.06),)), 20.0, 5,
+    st = site_settings(load_config(None, sites=[{"id": "s", "window_s": 120.0}]).sites[0])
+    blocks = scenario_blocks(Scenario(name="x", segments=(Segment(150.0, 20.0, None, 0.08),)), 20.0, 5,
                              1_800_000_000 * 10**9)
     pipe, _, loads = _run(st, blocks)
-    ld = loads[-1]
-    est = pipe.last_estimate  # the estimate the last loads were computed at
-    delta = est.sigma_u_rel_uncertainty
-    assert 0.0 < delta < 0.5
-    z = 1.6448536269514722
-    hi = []
-    for f in (1.0 - z * delta, 1.0 + z * delta):
-        w = WindState(ld.wind_m_s, ld.sigma_u_m_s * f, ld.sigma_v_m_s * f, ld.sigma_w_m_s * f, *PAPER_SCALES_M)
-        res = analyze(st.structure, w, st.method, k_design=st.k_design, describe_modes=0,
-                      grid_points=st.grid_points, peak_points=st.peak_points)
-        i = list(st.structure.output_names).index("nose_lateral")
+    ld, est = loads[-1], pipe.last_estimate
+    t, w_s = est.integral_time_s, st.window_s
+    lu, lv, lw = PAPER_SCALES_M
+    sd_u = ld.sigma_u_m_s * math.sqrt(2 * t / w_s)
+    deltas = (math.sqrt(t / (2 * w_s)), math.sqrt(5 / 16 * t * lv / lu / w_s), math.sqrt(5 / 16 * t * lw / lu / w_s))
+    assert deltas[0] == pytest.approx(est.sigma_u_rel_uncertainty)
+    i = list(st.structure.output_names).index("nose_lateral")
+    sig = (ld.sigma_u_m_s, ld.sigma_v_m_s, ld.sigma_w_m_s)
+
+    def p_at(u, s3):
+        res = analyze(st.structure, WindState(u, *s3, *PAPER_SCALES_M), st.method, k_design=st.k_design,
+                      describe_modes=0, grid_points=st.grid_points, peak_points=st.peak_points)
         m = res.moments
-        hi.append(float(two_sided_exceedance_probabilities(res.static.outputs[i], m.m0[i], m.m1[i], m.m2[i],
-                                                           30_000.0, -30_000.0, 600.0)))
+        return float(two_sided_exceedance_probabilities(res.static.outputs[i], m.m0[i], m.m1[i], m.m2[i], 30_000.0,
+                                                        -30_000.0, 600.0))
+
+    p0 = p_at(ld.wind_m_s, sig)
+    moved = [p_at(ld.wind_m_s + sd_u, sig)] + [
+        p_at(ld.wind_m_s, tuple(s * (1 + d) if k == j else s for k, s in enumerate(sig)))
+        for j, d in enumerate(deltas)]
+    sd_z = math.sqrt(sum((ndtri(p) - ndtri(p0)) ** 2 for p in moved))
     c = next(c for c in ld.components if c.component == "nose_lateral")
-    assert 1e-6 < c.p_overload < 0.999  # a probability the band can show
-    # the moments scale as f^2 but for the bearing's Coulomb friction (1 N m), whose equivalent
-    # damping depends on the RMS (moorwatch.model.analysis.coulomb_gain): 1e-5 in a 5e-8 tail here
-    assert c.p_overload_band[0] == pytest.approx(min(hi), rel=1e-4)
-    assert c.p_overload_band[1] == pytest.approx(max(hi), rel=1e-4)
-    assert math.isfinite(c.p_overload)
+    assert 1e-4 < c.p_overload < 0.999  # a probability the band can show
+    # the table against the exact analysis: within 1e-4 (docs/model.md); the band's ends likewise
+    assert c.p_overload == pytest.approx(p0, rel=1e-3)
+    assert c.p_overload_band[0] == pytest.approx(ndtr(ndtri(p0) - 1.6448536269514722 * sd_z), rel=1e-3)
+    assert c.p_overload_band[1] == pytest.approx(ndtr(ndtri(p0) + 1.6448536269514722 * sd_z), rel=1e-3)
 
 
 @pytest.mark.parametrize("old, new, match", [

@@ -183,8 +183,11 @@ def test_a_corrupt_chunk_is_skipped_and_counted(tmp_path):
     sink.close()
     data = bytearray(path.read_bytes())
     whole = [r.log_time for r in Scan(path)]
-    mid = len(data) // 2
-    data[mid:mid + 64] = bytes(64)  # inside a compressed chunk
+    with open(path, "rb") as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    c = chunks[len(chunks) // 2]  # a chunk in the middle of the file: damage its compressed records
+    mid = c.chunk_start_offset + c.chunk_length // 2
+    data[mid:mid + 64] = bytes(64)
     path.write_bytes(bytes(data))
     scan = Scan(path)
     got = [r.log_time for r in scan]

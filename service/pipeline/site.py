@@ -16,6 +16,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.special import ndtr, ndtri
 
 from moorwatch.model.alerts import AlertBank, AlertRule, Transition
 from moorwatch.model.analysis import Method, analyze, load_columns
@@ -319,11 +320,33 @@ class SitePipeline:
         return out
 
 
-def _probabilities(static, moments: SpectralMoments, has, limits, line, exposure, f2):
-    """(p_over, p_slack, now_over, now_slack), each (n, o), with the moments times ``f2`` (the
-    square of a factor on every sigma: the response is linear in the gusts). NaN without a limit
-    (overload) or where the component is not a line (slack)."""
-    m0, m1, m2 = moments.m0 * f2, moments.m1 * f2, moments.m2 * f2
+def _responses(pipes: list[SitePipeline], winds: list[WindState]) -> tuple[NDArray, NDArray]:
+    """Static (n, o) and moments (n, 4, o) m0, m1, m2, m4 of each pipe's structure at its wind:
+    through the pipe's response table where it applies, else the exact analysis."""
+    structure = pipes[0].settings.structure
+    n, o = len(pipes), len(structure.output_names)
+    static, mom = np.zeros((n, o)), np.zeros((n, 4, o))
+    done = np.zeros(n, bool)
+    tables: dict[int, list[int]] = {}
+    for k, p in enumerate(pipes):
+        if p.table is not None:
+            tables.setdefault(id(p.table), []).append(k)
+    for ks in tables.values():
+        got = pipes[ks[0]].table.evaluate_many([winds[k] for k in ks])  # type: ignore[union-attr]
+        static[ks], mom[ks], done[ks] = got.static, got.moments, got.ok
+    for k in np.flatnonzero(~done):  # no table, or outside it: the exact analysis
+        s = pipes[k].settings
+        res = analyze(s.structure, winds[k], s.method, k_design=s.k_design, describe_modes=0,
+                      grid_points=s.grid_points, peak_points=s.peak_points)
+        m = res.moments
+        static[k], mom[k] = res.static.outputs, (m.m0, m.m1, m.m2, m.m4)
+    return static, mom
+
+
+def _probabilities(static, moments: SpectralMoments, has, limits, line, exposure):
+    """(p_over, p_slack, now_over, now_slack), each (n, o). NaN without a limit (overload) or
+    where the component is not a line (slack)."""
+    m0, m1, m2 = moments.m0, moments.m1, moments.m2
     # overload: |load| beyond the limit, the band [-limit, limit] left at least once (two-sided)
     p_over = np.where(has, two_sided_exceedance_probabilities(static, m0, m1, m2, limits, -limits, exposure), np.nan)
     p_low = exceedance_probabilities(static, m0, m1, m2, 0.0, exposure, False)  # tension below zero
@@ -331,6 +354,75 @@ def _probabilities(static, moments: SpectralMoments, has, limits, line, exposure
                         + point_probabilities(static, m0, -limits, False), np.nan)
     now_slack = point_probabilities(static, m0, 0.0, False)
     return p_over, np.where(line, p_low, np.nan), now_over, np.where(line, now_slack, np.nan)
+
+
+#: the Dryden lateral and vertical autocorrelations' integral of rho^2 in units of their
+#: integral time: rho(t) = exp(-t/T) (1 - t/(2T)) gives 5/16 (the longitudinal exp(-t/T): 1/2)
+_RHO2_TRANSVERSE = 0.3125
+
+
+def estimate_uncertainties(e: WindEstimate, window_s: float, scales_m: tuple[float, float, float],
+                           estimated_scales: bool) -> tuple[float, float, float, float, float]:
+    """The standard uncertainties of a window's estimate: of U (m/s) and the relative ones of
+    sigma_u, sigma_v, sigma_w and (``estimated_scales``) of the integral scales, from the number
+    of independent samples in the window ``window_s`` (s). With the integral time T of u:
+    sd(U) = sigma_u sqrt(2 T / W); delta_u = sqrt(T / 2W) (the estimator's
+    ``sigma_u_rel_uncertainty``); delta_v, delta_w = sqrt(5/16 T_j / W) with T_j = T L_j / L_u
+    (the Dryden transverse correlation); delta_L = the estimator's. Zeros where the estimator
+    has no integral time."""
+    t = e.integral_time_s
+    if not t or not (t > 0) or not math.isfinite(t):
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    lu, lv, lw = scales_m
+    sd_u = e.sigma_u_m_s * math.sqrt(2.0 * t / window_s)
+    du = math.sqrt(t / (2.0 * window_s))
+    dv = math.sqrt(_RHO2_TRANSVERSE * t * lv / lu / window_s)
+    dw = math.sqrt(_RHO2_TRANSVERSE * t * lw / lu / window_s)
+    dl = (e.length_scale_rel_uncertainty or 0.0) if estimated_scales else 0.0
+    return sd_u, du, dv, dw, dl
+
+
+def _moved(pipes: list[SitePipeline], estimates: list[WindEstimate], winds: list[WindState]) -> list[list[WindState]]:
+    """Each update's wind state moved by one standard uncertainty of each uncertain input of its
+    estimate (:func:`estimate_uncertainties`): U, sigma_u, sigma_v, sigma_w, and the scales
+    where any site of the call estimates them."""
+    moved: list[list[WindState]] = [[] for _ in range(4)]
+    estimated = any(p.settings.scales == "estimated" for p in pipes)
+    if estimated:
+        moved.append([])
+    for p, e, w in zip(pipes, estimates, winds, strict=True):
+        s = p.settings
+        sd_u, du, dv, dw, dl = estimate_uncertainties(e, s.window_s, w.scales_m, s.scales == "estimated")
+        su, sv, sw = w.sigmas_m_s
+        lu, lv, lw = w.scales_m
+        moved[0].append(WindState(w.mean_speed_m_s + sd_u, su, sv, sw, lu, lv, lw))
+        moved[1].append(WindState(w.mean_speed_m_s, su * (1 + du), sv, sw, lu, lv, lw))
+        moved[2].append(WindState(w.mean_speed_m_s, su, sv * (1 + dv), sw, lu, lv, lw))
+        moved[3].append(WindState(w.mean_speed_m_s, su, sv, sw * (1 + dw), lu, lv, lw))
+        if estimated:
+            moved[4].append(WindState(w.mean_speed_m_s, su, sv, sw, lu * (1 + dl), lv * (1 + dl), lw * (1 + dl)))
+    return moved
+
+
+def _bands(pipes: list[SitePipeline], every: tuple, n: int) -> tuple[list, list]:
+    """The 5 to 95 % band of every probability from ``every`` (the four probability arrays of
+    :func:`_probabilities` over the central states, rows 0..n-1, then each block of n moved
+    states of :func:`_moved`): in probit space z = Phi^-1(P) the inputs' effects add in
+    quadrature (independent errors, first order), and the band is Phi(z -/+ z_band sd_z)."""
+    zb = np.array([p.settings.band_z for p in pipes])[:, None]
+    lo, hi = [], []
+    for x in every:
+        z = ndtri(np.clip(x, _P_FLOOR, 1.0 - _P_CEIL)).reshape(-1, n, x.shape[1])
+        sd = np.sqrt(((z[1:] - z[0]) ** 2).sum(axis=0))
+        c = x[:n]
+        # the central value inside its band (at the floor and ceiling the probit clips it)
+        lo.append(np.where(np.isnan(c), np.nan, np.fmin(ndtr(z[0] - zb * sd), c)))
+        hi.append(np.where(np.isnan(c), np.nan, np.fmax(ndtr(z[0] + zb * sd), c)))
+    return lo, hi
+
+
+#: probabilities are clipped to [_P_FLOOR, 1 - _P_CEIL] before the probit transform
+_P_FLOOR, _P_CEIL = 1e-300, 1e-16
 
 
 def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
@@ -353,22 +445,14 @@ def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
         pipes = [jobs[i].pipeline for i in idx]
         winds = [p.wind_state(jobs[i].estimate) for p, i in zip(pipes, idx, strict=True)]
         structure = pipes[0].settings.structure
-        n, o = len(idx), len(structure.output_names)
-        static, mom = np.zeros((n, o)), np.zeros((n, 4, o))
-        done = np.zeros(n, bool)
-        tables: dict[int, list[int]] = {}
-        for k, p in enumerate(pipes):
-            if p.table is not None:
-                tables.setdefault(id(p.table), []).append(k)
-        for ks in tables.values():
-            got = pipes[ks[0]].table.evaluate_many([winds[k] for k in ks])  # type: ignore[union-attr]
-            static[ks], mom[ks], done[ks] = got.static, got.moments, got.ok
-        for k in np.flatnonzero(~done):  # no table, or outside it: the exact analysis
-            s = pipes[k].settings
-            res = analyze(s.structure, winds[k], s.method, k_design=s.k_design, describe_modes=0,
-                          grid_points=s.grid_points, peak_points=s.peak_points)
-            m = res.moments
-            static[k], mom[k] = res.static.outputs, (m.m0, m.m1, m.m2, m.m4)
+        n = len(pipes)
+        estimates = [jobs[i].estimate for i in idx]
+        # the wind states: each update's own, then the same moved by one standard uncertainty per
+        # input (_moved): all in one response call and one probability call
+        moved = _moved(pipes, estimates, winds)
+        k_states = 1 + len(moved)
+        all_static, all_mom = _responses(pipes * k_states, winds + [w for ws in moved for w in ws])
+        static, mom = all_static[:n], all_mom[:n]
         k_design = np.array([p.settings.k_design for p in pipes])[:, None]
         exposure = np.array([p.settings.exposure_s for p in pipes])[:, None]
         moments = SpectralMoments(mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3])
@@ -376,18 +460,11 @@ def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
         has = np.stack([p.has_limit for p in pipes])
         limits = np.where(has, np.stack([p.limits for p in pipes]), 0.0)
         line = pipes[0].tension
-
-        args = (static, moments, has, limits, line, exposure)
-        central = _probabilities(*args, 1.0)
-        # the 5 to 95 % band: every sigma at (1 -/+ z delta) with delta the estimate's relative
-        # uncertainty of sigma_u (sqrt(T/2W)); each probability's band is the lower and higher of
-        # its values there (a probability may fall as the RMS grows: a line already slack)
-        delta = np.array([jobs[i].estimate.sigma_u_rel_uncertainty or 0.0 for i in idx])[:, None]
-        z = np.array([p.settings.band_z for p in pipes])[:, None]
-        lo_f, hi_f = np.maximum(1.0 - z * delta, 0.0), 1.0 + z * delta
-        at_lo, at_hi = _probabilities(*args, lo_f ** 2), _probabilities(*args, hi_f ** 2)
-        band_lo = [np.fmin(np.fmin(a, b), c) for a, b, c in zip(at_lo, at_hi, central, strict=True)]
-        band_hi = [np.fmax(np.fmax(a, b), c) for a, b, c in zip(at_lo, at_hi, central, strict=True)]
+        tile = (k_states, 1)
+        every = _probabilities(all_static, SpectralMoments(all_mom[:, 0], all_mom[:, 1], all_mom[:, 2], all_mom[:, 3]),
+                               np.tile(has, tile), np.tile(limits, tile), line, np.tile(exposure, tile))
+        central = tuple(x[:n] for x in every)
+        band_lo, band_hi = _bands(pipes, every, n)
         emax = expected_maxima(static, moments.m0, moments.m2, exposure)
         lists = {"static": static.tolist(), "rms": cols.rms.tolist(), "design": cols.design.tolist(),
                  "ups": cols.upcrossing_rate_hz.tolist(), "valid": cols.linear_valid.tolist(),
