@@ -27,7 +27,15 @@ from moorwatch.model.spec import parse_model_toml
 from moorwatch.model.timebase import NS
 from moorwatch.replay.errors import LogError
 from moorwatch.replay.reader import Scan, read_metadata
-from moorwatch.replay.sources import FieldMapping, Input, RecordedOutput, RejectInput, foreign_inputs, moorwatch_inputs
+from moorwatch.replay.sources import (
+    FieldMapping,
+    Input,
+    RecordedOutput,
+    RejectInput,
+    SilenceInput,
+    foreign_inputs,
+    moorwatch_inputs,
+)
 from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig, explain
 from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.events import Events
@@ -294,6 +302,10 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
             if item.site not in wanted:
                 if topic is None and sites:
                     continue  # filtered out on purpose
+            if isinstance(item, SilenceInput):
+                if item.site in wanted:
+                    monitor.apply_silence(item.site, item.message, item.recv_ns)
+                continue
             if isinstance(item, RejectInput) and not in_range(
                     item.time_ns if item.time_ns is not None else item.recv_ns, start_ns, end_ns):
                 continue  # a rejection without an event time is placed by its log time

@@ -23,7 +23,7 @@ from moorwatch.model.timebase import NS
 from moorwatch.model.wind import REASONS
 from moorwatch.replay.errors import LogError
 from moorwatch.replay.reader import Record
-from moorwatch.service.pipeline.protocol import SonicSample
+from moorwatch.service.pipeline.protocol import SilenceMessage, SonicSample
 
 ESTIMATOR_REASONS = frozenset(REASONS)
 
@@ -60,7 +60,17 @@ class RecordedOutput:
     time_ns: int
 
 
-Input = WindInput | RejectInput | RecordedOutput
+@dataclass(frozen=True)
+class SilenceInput:
+    """A silence, acknowledgement or expiry the recording service applied, at its log time:
+    replay applies it again at the same point of the stream."""
+
+    site: str
+    message: SilenceMessage
+    recv_ns: int
+
+
+Input = WindInput | RejectInput | RecordedOutput | SilenceInput
 
 
 def _site_kind(topic: str) -> tuple[str, str] | None:
@@ -135,6 +145,12 @@ def _one(rec: Record, site: str, kind: str, pending: dict, flush) -> Iterator[In
         done = flush(site, samples) if site in pending else WindInput(site, samples, rec.log_time)
         if done:
             yield done
+    elif kind == "silences" and rec.schema == "moorwatch.Silence":
+        if site in pending:
+            done = flush(site)
+            if done:
+                yield done
+        yield SilenceInput(site, SilenceMessage.model_validate_json(rec.data), rec.log_time)
     elif kind in ("estimate", "loads", "alerts"):
         if site in pending:  # every sample of that message was rejected
             done = flush(site)

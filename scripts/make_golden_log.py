@@ -4,7 +4,8 @@ Twelve minutes of one site's sonic at 10 Hz through the service's own core (moor
 the same code as `moorwatch serve`, without the network), with fixed receive times so the file
 is reproducible: a calm start, a ramp to 28 m/s that fires overload and slack alerts, and back
 down so that they clear. Faults in the stream: spikes, a NaN burst, a malformed message, an
-invalid sample and a message for an unknown site, so every path of the log is exercised.
+invalid sample and a message for an unknown site, so every path of the log is exercised; a
+silence and an acknowledgement mid-storm, so that replay applies them again.
 Beside it, tests/data/golden.summary.json: the log's summary as `moorwatch report` computes it
 (counts, rejections by reason, alert episodes, highest probabilities), to read without tools.
 Regenerate both (and commit them) whenever a change to the pipeline changes its outputs on
@@ -67,6 +68,14 @@ def write(path: Path) -> dict:
             body["samples"][2]["u_m_s"] = "fast"
             payload = json.dumps(body).encode()
         mon.handle(key, payload, recv + i * 10**9)
+        if i == 140:  # a crew silences the lines' slack for two minutes as the wind rises
+            mon.handle(f"moorwatch/{SITE}/silence", json.dumps(
+                {"action": "silence", "kind": "slack", "by": "golden crew", "reason": "drill", "duration_s": 120.0,
+                 "id": "golden-silence"}).encode(), recv + i * 10**9 + 500)
+        if i == 250:  # and acknowledges a condition that fired
+            mon.handle(f"moorwatch/{SITE}/silence", json.dumps(
+                {"action": "acknowledge", "component": "nose_lateral", "kind": "overload", "by": "golden crew",
+                 "duration_s": 600.0, "id": "golden-ack"}).encode(), recv + i * 10**9 + 600)
         if i == 300:
             mon.handle(key, b'{"samples": [', recv + i * 10**9 + 1000)
             mon.handle("moorwatch/elsewhere/wind", batch_payload(b), recv + i * 10**9 + 2000)

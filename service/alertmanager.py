@@ -125,7 +125,10 @@ class AlertmanagerSink:
         ends = now + round(4 * self.resend_s * NS)
         with self._lock:
             self._dirty = False
-            firing = [alert_payload(a, ends, self.generator_url) for a in self.active.values()]
+            # a silenced alert is not routed while its silence holds (moorwatch's silences are the
+            # crew's, set over Zenoh; the Alertmanager's own silences work as ever)
+            firing = [alert_payload(a, ends, self.generator_url) for a in self.active.values()
+                      if not (a.silenced and a.silenced_until_ns is not None and now < a.silenced_until_ns)]
             resolved = list(self._resolved.items())
         return firing + [p for _, p in resolved], [k for k, _ in resolved]
 

@@ -19,6 +19,7 @@ import logging
 import queue
 import threading
 import time
+import uuid
 from collections import deque
 
 import zenoh
@@ -27,6 +28,7 @@ import zenoh.ext
 from moorwatch.service.pipeline.config import ServiceConfig
 from moorwatch.service.pipeline.events import Events
 from moorwatch.service.pipeline.monitor import ErrorPolicy, Monitor
+from moorwatch.service.pipeline.protocol import RejectedInput, parse_silence
 from moorwatch.service.pipeline.sinks import NullSink
 from moorwatch.service.pipeline.site import SitePipeline
 from moorwatch.service.pipeline.sites import build_pipelines
@@ -123,7 +125,7 @@ class ZenohOutput(NullSink):
 
     def __init__(self, session: zenoh.Session, prefix: str, sites: list[str]):
         self.pubs = {(site, kind): blocking_publisher(session, f"{prefix}/{site}/{kind}")
-                     for site in sites for kind in ("estimate", "loads", "alerts")}
+                     for site in sites for kind in ("estimate", "loads", "alerts", "silences")}
 
     def events(self, site: str, ev: Events, recv_ns: int) -> None:
         for e in ev.estimates:
@@ -132,6 +134,8 @@ class ZenohOutput(NullSink):
             self.pubs[(site, "loads")].put(ev.encoded(ld))
         for a in ev.alerts:
             self.pubs[(site, "alerts")].put(ev.encoded(a))
+        for m in ev.silences:
+            self.pubs[(site, "silences")].put(ev.encoded(m))
 
     def close(self) -> None:
         for p in self.pubs.values():
@@ -179,6 +183,8 @@ class Service:
         self.missed = 0  # messages a sensor published that the subscriber could not recover
         self._missed_logged = 0
         self.sub = wind_subscriber(session, f"{prefix}/*/wind", self._on_sample, self._on_miss)
+        # silences and acknowledgements put by a crew, applied by the worker in order with the wind
+        self.silence_sub = session.declare_subscriber(f"{prefix}/*/silence", self._on_sample)
         keys = [f"{prefix}/status"]
         for site in pipelines:
             # a late joiner asks the alerts key itself for the current state of every rule
@@ -191,19 +197,25 @@ class Service:
 
     # ---- Zenoh callbacks: hand off only -------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
+        self._enqueue(str(sample.key_expr), sample.payload.to_bytes())
+
+    def _enqueue(self, key: str, payload: bytes) -> bool:
+        """Hand a message to the worker (never blocks); False, and counted as dropped, beyond
+        the queue's bounds."""
         n = len(payload)
         with self._qlock:
             if self._queued_bytes + n > self.queue_bytes:
                 self.monitor.counts.dropped += 1
-                return
+                return False
             self._queued_bytes += n
         try:
-            self.q.put_nowait((str(sample.key_expr), payload, time.time_ns()))
+            self.q.put_nowait((key, payload, time.time_ns()))
         except queue.Full:
             with self._qlock:
                 self._queued_bytes -= n
                 self.monitor.counts.dropped += 1
+            return False
+        return True
 
     def _on_miss(self, n: int) -> None:
         self.missed += n  # logged by the worker (a callback never blocks)
@@ -213,9 +225,40 @@ class Service:
         so that a wildcard query (``<prefix>/*/status``) gets one reply per site. A site's
         status is encoded here, on demand (its parts are never changed once in a snapshot):
         the worker does not encode 200 sites' statuses every second."""
+        if q.payload is not None and key.endswith("/alerts"):
+            try:
+                self._on_silence_query(q, key)
+            except Exception:
+                log.exception("unexpected error answering a silence request on %s", key)
+                q.reply_err(b"internal error: see the service log")
+            finally:
+                # finished now: an exception's traceback would otherwise keep the query alive
+                # until the garbage collector ran, and the querier would wait for its timeout
+                q.drop()
+            return
         with self._lock:
             body = self._snapshot.get(key, b"{}")
         q.reply(key, _encoded(body))
+
+    def _on_silence_query(self, q: zenoh.Query, key: str) -> None:
+        """A query with a :class:`SilenceRequest` payload on ``<prefix>/<site>/alerts``: checked here
+        (a parse, no waiting), given an id, handed to the worker like a put on the site's
+        ``silence`` key; the reply says what was accepted, or why not."""
+        payload = q.payload.to_bytes()
+        try:
+            req = parse_silence(payload)
+        except RejectedInput as exc:
+            q.reply(key, json.dumps({"accepted": False, "reason": exc.reason, "detail": exc.detail}).encode())
+            return
+        sid = req.id or uuid.uuid4().hex[:12]
+        body = json.dumps({**json.loads(payload), "id": sid}).encode()
+        site_key = key[: -len("/alerts")] + "/silence"
+        if not self._enqueue(site_key, body):
+            q.reply(key, json.dumps({"accepted": False, "reason": "dropped", "detail": "the input queue is full"})
+                    .encode())
+            return
+        q.reply(key, json.dumps({"accepted": True, "id": sid, "action": req.action,
+                                 "detail": f"applied in order with the wind; see {site_key}s and the status"}).encode())
 
     # ---- the worker ------------------------------------------------------------------------
     def _queued(self) -> int:
@@ -330,7 +373,8 @@ class Service:
                 "last_sample_ns": mon.last_sample_ns[site], "counts": dict(mon.site_counts[site]),
                 "estimator_rejections": dict(pipe.estimator.rejections),
                 "last_outage_ns": list(pipe.estimator.outages[-1]) if pipe.estimator.outages else None,
-                "firing": pipe.firing_conditions(), "monitoring": self._rules_status[site], "alerts": cached[1]}
+                "firing": pipe.firing_conditions(), "silences": pipe.silences_status(),
+                "monitoring": self._rules_status[site], "alerts": cached[1]}
             snap[f"{self.prefix}/{site}/alerts"] = cached[2]
         with self._lock:
             self._snapshot = snap
@@ -351,6 +395,7 @@ class Service:
         dropped and counted), wait for it to write what it took, then undeclare and close the
         sinks (the session is the caller's): every accepted sample is in a finished log."""
         self.sub.undeclare()
+        self.silence_sub.undeclare()
         self._stop_by = time.monotonic() + self.stop_s
         self._stop.set()
         self._worker.join()

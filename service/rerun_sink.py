@@ -123,9 +123,11 @@ class RerunSink:
             rec.set_time("event_time", timestamp=a.time_ns / NS)
             level = rr.TextLogLevel.ERROR if (a.to_state == "firing" and a.severity == "critical") else (
                 rr.TextLogLevel.WARN if a.to_state in ("firing", "no_data") else rr.TextLogLevel.INFO)
-            p = "-" if a.probability is None else f"{a.probability:.3g}"
-            rec.log(f"/{site}/alerts", rr.TextLog(f"{a.identity}: {a.from_state} -> {a.to_state} (p = {p})",
-                                                  level=level))
+            marks = "".join(f" [{m}]" for m, on in (("inhibited by critical", a.inhibited), ("silenced", a.silenced),
+                                                    (f"acknowledged by {a.acknowledged_by}", a.acknowledged_by))
+                            if on)
+            rec.log(f"/{site}/alerts", rr.TextLog(f"{a.identity}: {a.from_state} -> {a.to_state}{marks}: "
+                                                  f"{a.summary or a.probability}", level=level))
         if self._rows >= self.max_rows:
             self._send()
 

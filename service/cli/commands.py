@@ -203,6 +203,28 @@ def status(endpoints: list[str], prefix: str, timeout_s: float, as_json: bool, c
     return 0
 
 
+def silence(endpoints: list[str], prefix: str, site: str, request: dict, timeout_s: float,
+            config_file: str | None = None) -> int:
+    """Send a silence request to the service running ``site`` (a query with the request on
+    ``<prefix>/<site>/alerts``) and print its reply; exit code 0 when it was accepted."""
+    import json
+
+    with open_session("client", endpoints, config_file=config_file) as session:
+        replies = list(session.get(f"{prefix}/{site}/alerts", payload=json.dumps(request).encode(),
+                                   timeout=timeout_s))
+    answers = [json.loads(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+    if not answers:
+        print(f"moorwatch: no service running site {site!r} answered on {prefix}/{site}/alerts within "
+              f"{timeout_s:g} s")
+        return 1
+    a = answers[0]
+    if not a.get("accepted"):
+        print(f"moorwatch: refused: {a.get('reason')}: {a.get('detail')}")
+        return 1
+    print(f"{a['action']} {a['id']} accepted: {a.get('detail', '')}")
+    return 0
+
+
 def _utc(time_ns: int) -> str:
     from datetime import UTC, datetime
 
@@ -334,7 +356,8 @@ def _table(pipe, service):
     from rich.table import Table
 
     t = Table(title="moorwatch: live", expand=False)
-    for col in ("event time (UTC)", "U m/s", "TI", "top P(overload)", "top P(slack)", "firing", "samples", "rejected"):
+    for col in ("event time (UTC)", "U m/s", "TI", "top P(overload)", "top P(slack)", "firing", "outside linear model",
+                "samples", "rejected"):
         t.add_column(col, justify="right")
     e, ld = pipe.last_estimate, pipe.last_loads
     when = time.strftime("%H:%M:%S", time.gmtime(e.time_ns / NS)) if e else "-"
@@ -345,9 +368,12 @@ def _table(pipe, service):
         over = max(((c.p_overload or 0.0), c.component) for c in ld.components)
         slack = max(((c.p_slack or 0.0), c.component) for c in ld.components)
         po, ps = f"{over[0]:.3g} {over[1]}", f"{slack[0]:.3g} {slack[1]}"
-    firing = sum(1 for s in pipe.bank.states if s.state in ("firing", "recovering"))
+    conds = pipe.firing_conditions()  # one per condition, at its highest severity
+    crit = sum(1 for c in conds if c["severity"] == "critical")
+    firing = f"{len(conds)} ({crit} critical)" if conds else "0"
+    outside = ", ".join(c.component for c in ld.components if not c.linear_valid) if ld else ""
     nodata = " (no data)" if e is not None and not e.sufficient else ""
-    t.add_row(when + nodata, u, ti, po, ps, str(firing), str(service.monitor.counts.accepted),
+    t.add_row(when + nodata, u, ti, po, ps, firing, outside or "-", str(service.monitor.counts.accepted),
               str(sum(service.monitor.rejections.values())))
     return t
 

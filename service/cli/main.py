@@ -115,6 +115,28 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--timeout", type=_positive, default=3.0, help="seconds to wait for replies (default 3)")
     st.add_argument("--json", action="store_true", help="print the replies as JSON")
 
+    sl = sub.add_parser("silence", help="silence, acknowledge or expire a site's alerts in a running service",
+                        description="Silenced alerts are computed, published and logged as ever, marked silenced, "
+                                    "and not routed to the Alertmanager; an acknowledgement marks one condition's "
+                                    "alerts with who took it, until it clears. Both are time-bounded (at most 7 days), "
+                                    "shown in status, logged to MCAP and applied again by replay.")
+    sl.add_argument("--site", required=True)
+    sl.add_argument("--component", default="*", help="an output name, or * (default)")
+    sl.add_argument("--kind", default="*", choices=["overload", "slack", "*"])
+    sl.add_argument("--severity", default="*", choices=["warning", "critical", "*"])
+    sl.add_argument("--by", required=True, help="who (a name the crew can call)")
+    sl.add_argument("--reason", default="", help="why (required for a silence)")
+    how = sl.add_mutually_exclusive_group()
+    how.add_argument("--for", dest="duration", type=parse_duration, help="how long: 90s, 30m, 2h, 1d")
+    how.add_argument("--until", help="until when: ISO 8601 (UTC when no zone is given) or seconds since the epoch")
+    act = sl.add_mutually_exclusive_group()
+    act.add_argument("--ack", action="store_true", help="acknowledge the condition (--component and --kind) instead")
+    act.add_argument("--expire", metavar="ID", help="end the silence or acknowledgement ID now")
+    sl.add_argument("--endpoint", action="append", help="router endpoint (default tcp/127.0.0.1:7447)")
+    sl.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh json5 file (TLS, credentials); replaces --endpoint")
+    sl.add_argument("--prefix", default="moorwatch")
+    sl.add_argument("--timeout", type=_positive, default=3.0, help="seconds to wait for the service's reply")
+
     de = sub.add_parser("demo", help="router, simulated storm and service in one process; ends by itself")
     de.add_argument("--out", default="demo-output")
     de.add_argument("--speed", type=_positive, default=25.0)
@@ -173,6 +195,19 @@ def build_parser() -> argparse.ArgumentParser:
     rr_.add_argument("log", nargs="+", metavar="LOG.mcap")
     rr_.add_argument("--out", help="folder (default <log>-report beside the log)")
     return ap
+
+
+def parse_duration(text: str) -> float:
+    """'90s', '30m', '2h', '1d' or plain seconds -> seconds (> 0)."""
+    units = {"s": 1.0, "m": 60.0, "h": 3600.0, "d": 86400.0}
+    t = text.strip().lower()
+    try:
+        value = float(t[:-1]) * units[t[-1]] if t and t[-1] in units else float(t)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a duration such as 90s, 30m, 2h or 1d") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a duration > 0")
+    return value
 
 
 def _wind_state(args: argparse.Namespace, speed: float):
@@ -239,6 +274,20 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "status":
             return commands.status(args.endpoint or ["tcp/127.0.0.1:7447"], args.prefix, args.timeout, args.json,
                                    args.zenoh_config)
+        if args.command == "silence":
+            from moorwatch.service.cli.replay import parse_time
+
+            action = "expire" if args.expire else ("acknowledge" if args.ack else "silence")
+            req = {"action": action, "component": args.component, "kind": args.kind, "severity": args.severity,
+                   "by": args.by, "reason": args.reason}
+            if args.expire:
+                req["id"] = args.expire
+            if args.duration is not None:
+                req["duration_s"] = args.duration
+            if args.until is not None:
+                req["until_ns"] = parse_time(args.until)
+            return commands.silence(args.endpoint or ["tcp/127.0.0.1:7447"], args.prefix, args.site, req,
+                                    args.timeout, args.zenoh_config)
         if args.command == "demo":
             commands.demo(args.out, args.speed)
             return 0

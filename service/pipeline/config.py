@@ -23,7 +23,9 @@ MAX_WINDOW_SAMPLES = 2_000_000
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # inf (max_future_s: no check) written as the string "Infinity" in JSON, which reads back
+    # (the default writes null, so that a log's recorded configuration did not)
+    model_config = ConfigDict(extra="forbid", frozen=True, ser_json_inf_nan="strings")
 
 
 class AlertConfig(_Strict):

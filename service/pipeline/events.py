@@ -8,7 +8,14 @@ from dataclasses import dataclass, field
 from moorwatch.model.alerts import Transition
 from moorwatch.model.rules import summary_text
 from moorwatch.model.wind import WindEstimate
-from moorwatch.service.pipeline.protocol import AlertMessage, ComponentLoad, EstimateMessage, LoadsMessage, none_if_nan
+from moorwatch.service.pipeline.protocol import (
+    AlertMessage,
+    ComponentLoad,
+    EstimateMessage,
+    LoadsMessage,
+    SilenceMessage,
+    none_if_nan,
+)
 
 
 @dataclass
@@ -18,14 +25,16 @@ class Events:
     estimates: list[EstimateMessage] = field(default_factory=list)
     loads: list[LoadsMessage] = field(default_factory=list)
     alerts: list[AlertMessage] = field(default_factory=list)
+    silences: list[SilenceMessage] = field(default_factory=list)
     _json: dict[int, bytes] = field(default_factory=dict, repr=False, compare=False)
 
     def extend(self, other: Events) -> None:
         self.estimates += other.estimates
         self.loads += other.loads
         self.alerts += other.alerts
+        self.silences += other.silences
 
-    def encoded(self, msg: EstimateMessage | LoadsMessage | AlertMessage) -> bytes:
+    def encoded(self, msg: EstimateMessage | LoadsMessage | AlertMessage | SilenceMessage) -> bytes:
         """A message's JSON, encoded once for every sink that sends it (MCAP, Zenoh)."""
         key = id(msg)
         out = self._json.get(key)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+import uuid
 from collections import Counter
 from dataclasses import dataclass, field
 from enum import Enum
@@ -23,7 +24,16 @@ import numpy as np
 
 from moorwatch.model.wind import SampleBatch, WindEstimate, verdict_labels
 from moorwatch.service.pipeline.events import Events
-from moorwatch.service.pipeline.protocol import EXPLAINED_SAMPLES, RejectedInput, SonicSample, parse_wind
+from moorwatch.service.pipeline.protocol import (
+    EXPLAINED_SAMPLES,
+    MAX_SILENCE_S,
+    MAX_SILENCES,
+    RejectedInput,
+    SilenceMessage,
+    SonicSample,
+    parse_silence,
+    parse_wind,
+)
 from moorwatch.service.pipeline.site import LoadJob, SiteLoads, SitePipeline, compute_loads
 
 log = logging.getLogger("moorwatch.service")
@@ -116,7 +126,14 @@ class Monitor:
         others through :meth:`feed` together. An unexpected error in one message is logged and
         counted as ``internal_error``; the others go on."""
         inputs: list[SiteInput] = []
+        out: list[FeedResult] = []
         for key, payload, recv_ns in items:
+            if key.endswith("/silence") and not any(c in key for c in "*$#?"):
+                if inputs:  # in the order received: the samples before it first
+                    out += self.feed(inputs)
+                    inputs = []
+                self.silence(key.split("/")[-2] if key.count("/") else "?", payload, recv_ns)
+                continue
             try:
                 got = self._parse(key, payload, recv_ns)
             except Exception:
@@ -126,7 +143,7 @@ class Monitor:
                 continue
             if got is not None:
                 inputs.append(got)
-        return self.feed(inputs) if inputs else []
+        return out + self.feed(inputs) if inputs else out
 
     def _parse(self, key: str, payload: bytes, recv_ns: int) -> SiteInput | None:
         """A message's valid samples, or None when nothing in it is usable (counted here then)."""
@@ -252,6 +269,69 @@ class Monitor:
         else:
             self._write_feed(site, accepted, ev, inp.recv_ns)
         return ev
+
+    # ---- silences and acknowledgements ---------------------------------------------------------
+    def silence(self, site: str, payload: bytes, recv_ns: int, new_id: str | None = None) -> SilenceMessage | None:
+        """A silence request received at ``recv_ns`` (wall clock, ns): validated, given an id
+        (the request's, else ``new_id``, else a fresh one), applied to the site's pipeline and
+        written through every sink as a :class:`SilenceMessage`, which is returned. A bad
+        request is counted and rejected with its reason ('invalid_silence'); None then."""
+        self.counts.received += 1
+        if not self._known(site, payload, recv_ns):
+            return None
+        try:
+            req = parse_silence(payload)
+        except RejectedInput as exc:
+            self.reject(site, exc.reason, exc.detail, None, payload, recv_ns)
+            return None
+        pipe = self.pipelines[site]
+        sid = req.id or new_id or uuid.uuid4().hex[:12]
+        if req.action == "expire":
+            old = pipe.silences.get(sid)
+            if old is None:
+                self.reject(site, "invalid_silence", f"id {sid!r}: no silence or acknowledgement of that id is in "
+                            f"force; in force: {sorted(pipe.silences)}", None, payload, recv_ns)
+                return None
+            msg = old.model_copy(update={"action": "expire", "by": req.by, "reason": req.reason or old.reason,
+                                         "ends_ns": recv_ns, "time_ns": recv_ns})
+        else:
+            if len(pipe.silences) >= MAX_SILENCES and sid not in pipe.silences:
+                self.reject(site, "invalid_silence", f"{MAX_SILENCES} silences and acknowledgements are in force "
+                            "already: expire one first", None, payload, recv_ns)
+                return None
+            if req.component != "*" and req.component not in pipe.components:
+                self.reject(site, "invalid_silence", f"component {req.component!r} is not one of the site's "
+                            f"{pipe.components} or '*'", None, payload, recv_ns)
+                return None
+            ends = req.until_ns if req.until_ns is not None else (
+                recv_ns + round((req.duration_s if req.duration_s is not None else MAX_SILENCE_S) * 1e9))
+            if ends <= recv_ns or ends - recv_ns > round(MAX_SILENCE_S * 1e9):
+                self.reject(site, "invalid_silence", f"until_ns = {ends}: expected a time after the request "
+                            f"({recv_ns}) and at most {MAX_SILENCE_S / 86400:.0f} days later", None, payload, recv_ns)
+                return None
+            msg = SilenceMessage(site=site, id=sid, action=req.action, component=req.component, kind=req.kind,
+                                 severity=req.severity, by=req.by, reason=req.reason, starts_ns=recv_ns, ends_ns=ends,
+                                 time_ns=recv_ns)
+        self.apply_silence(site, msg, recv_ns)
+        return msg
+
+    def apply_silence(self, site: str, msg: SilenceMessage, recv_ns: int) -> None:
+        """Apply an accepted silence message (what :meth:`silence` made, or a log recorded) and
+        write it through the sinks, in order with the samples around it."""
+        pipe = self.pipelines.get(site)
+        if pipe is None:
+            self._known(site, None, recv_ns)
+            return
+        pipe.apply_silence(msg)
+        log.warning("site %s: %s %s of %s/%s/%s by %s until %d: %s", site, msg.action, msg.id, msg.component,
+                    msg.kind, msg.severity, msg.by, msg.ends_ns, msg.reason)
+        ev = Events(silences=[msg])
+        for sink in self.immediate:
+            self._each(sink, "events", site, ev, recv_ns)
+        if self.defer_logs:
+            self._defer(self._write_feed, (site, [], ev, recv_ns))
+        else:
+            self._write_feed(site, [], ev, recv_ns)
 
     # ---- rejections --------------------------------------------------------------------------
     def record_rejected(self, site: str, reason: str, detail: str, time_ns: int | None, payload: bytes | None,

@@ -14,7 +14,7 @@ import json
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 from moorwatch.model.alerts import Kind, Severity, StateName
 from moorwatch.model.analysis import Method
@@ -167,6 +167,86 @@ class AlertMessage(_Msg):
     summary: str = ""
     labels: dict[str, str] = Field(default_factory=dict)
     runbook: str | None = None
+    silenced: bool = Field(False, description="a silence holds it: published, not routed to the Alertmanager")
+    silence_id: str | None = None
+    silenced_until_ns: int | None = None
+    acknowledged_by: str | None = None
+
+
+#: the longest a silence or an acknowledgement may last (s)
+MAX_SILENCE_S = 7 * 86_400.0
+#: the most silences and acknowledgements a site keeps at once
+MAX_SILENCES = 100
+
+
+class SilenceRequest(_Input):
+    """A request on ``<prefix>/<site>/silence`` (a put) or a query with this payload on
+    ``<prefix>/<site>/alerts``: ``silence`` marks the matching alerts silenced (computed and
+    published as ever, not routed to the Alertmanager) until ``until_ns`` or for
+    ``duration_s``; ``acknowledge`` marks one condition's alerts acknowledged by ``by`` until the
+    condition clears or the time is up; ``expire`` ends the silence or acknowledgement ``id``.
+    Times in ns since the epoch (UTC)."""
+
+    v: Version = 1
+    action: Literal["silence", "acknowledge", "expire"]
+    component: str = Field("*", min_length=1, max_length=64, pattern=r"^(\*|[A-Za-z0-9_]+)$")
+    kind: Literal["overload", "slack", "*"] = "*"
+    severity: Literal["warning", "critical", "*"] = "*"
+    by: str = Field(min_length=1, max_length=100, description="who: a name a crew can call")
+    reason: str = Field("", max_length=500)
+    until_ns: int | None = Field(None, ge=0, le=2**63 - 1)
+    duration_s: float | None = Field(None, gt=0, le=MAX_SILENCE_S)
+    id: str | None = Field(None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+
+    @model_validator(mode="after")
+    def _complete(self) -> SilenceRequest:
+        if self.action == "expire":
+            if self.id is None:
+                raise ValueError("action 'expire' needs the id of the silence or acknowledgement to end")
+            return self
+        if self.action == "silence":
+            if (self.until_ns is None) == (self.duration_s is None):
+                raise ValueError("a silence needs exactly one of until_ns or duration_s: silences are time-bounded")
+            if not self.reason:
+                raise ValueError("a silence needs a reason (why the crew will not be told)")
+        if self.action == "acknowledge" and (self.component == "*" or self.kind == "*"):
+            raise ValueError("an acknowledgement names one condition: a component and a kind, not '*'")
+        return self
+
+
+class SilenceMessage(_Msg):
+    """A silence, acknowledgement or expiry as applied (``<prefix>/<site>/silences`` and the MCAP
+    channel ``/<site>/silences``, which replay applies again at the same point of the stream).
+    ``starts_ns``, ``ends_ns``: when it holds (event time, ns); ``time_ns``: when it was received."""
+
+    v: Literal[1] = VERSION
+    site: str
+    id: str
+    action: Literal["silence", "acknowledge", "expire"]
+    component: str
+    kind: Literal["overload", "slack", "*"]
+    severity: Literal["warning", "critical", "*"]
+    by: str
+    reason: str
+    starts_ns: int
+    ends_ns: int
+    time_ns: int
+
+
+def parse_silence(payload: bytes) -> SilenceRequest:
+    """A silence request; raises :class:`RejectedInput` ('invalid_silence') naming the field,
+    the value and what was expected."""
+    if len(payload) > 8192:
+        raise RejectedInput("invalid_silence", f"request of {len(payload)} bytes, expected at most 8192")
+    try:
+        return SilenceRequest.model_validate_json(payload)
+    except ValidationError as exc:
+        errs = []
+        for err in exc.errors(include_url=False):
+            loc = ".".join(str(x) for x in err["loc"]) or "request"
+            shown = repr(err.get("input"))
+            errs.append(f"{loc}: {err['msg']} (got {shown[:80]})")
+        raise RejectedInput("invalid_silence", "; ".join(errs)) from None
 
 
 def none_if_nan(x: float | None) -> float | None:
@@ -272,7 +352,8 @@ def _explain_errors(errors: list, prefix: str = "", skip: int = 0) -> str:
 @functools.cache
 def _schemas() -> str:
     return json.dumps({m.__name__: m.model_json_schema() for m in (SonicSample, WindMessage, EstimateMessage,
-                                                                    LoadsMessage, AlertMessage, ComponentLoad)})
+                                                                    LoadsMessage, AlertMessage, ComponentLoad,
+                                                                    SilenceRequest, SilenceMessage)})
 
 
 def schemas() -> dict[str, dict]:

@@ -256,6 +256,9 @@ class McapSink:
             self._write(f"/{site}/alerts", "moorwatch.Alert", sch["AlertMessage"], ev.encoded(a), recv_ns, a.time_ns)
             self._write(f"/{site}/log", "foxglove.Log", FOXGLOVE_LOG_SCHEMA, json.dumps(foxglove_log(a)).encode(),
                         recv_ns, a.time_ns)
+        for m in ev.silences:
+            self._write(f"/{site}/silences", "moorwatch.Silence", sch["SilenceMessage"], ev.encoded(m), recv_ns,
+                        m.time_ns)
 
     def flush(self) -> None:
         """End the open chunk and write it out, so a crash loses nothing written so far."""
@@ -310,6 +313,7 @@ class MemorySink:
         self.estimates: list[EstimateMessage] = []
         self.loads: list[LoadsMessage] = []
         self.alerts: list[AlertMessage] = []
+        self.silences: list = []
 
     def samples(self, site, samples, recv_ns) -> None:
         self.samples_in += [(site, s) for s in samples]
@@ -321,6 +325,7 @@ class MemorySink:
         self.estimates += ev.estimates
         self.loads += ev.loads
         self.alerts += ev.alerts
+        self.silences += ev.silences
 
     def flush(self) -> None:
         pass
@@ -349,5 +354,8 @@ class AlertLogSink(NullSink):
             rec = {"event": event or "transition", "site": site, "condition": a.condition, "severity": a.severity,
                    "from": a.from_state, "to": a.to_state, "time_ns": a.time_ns, "probability": a.probability,
                    "band": a.band, "basis": a.basis, "linear_valid": a.linear_valid, "inhibited": a.inhibited,
-                   "summary": a.summary}
-            self.log.log(logging.WARNING if event in ("fired", "escalated") else logging.INFO, json.dumps(rec))
+                   "silenced": a.silenced, "acknowledged_by": a.acknowledged_by, "summary": a.summary}
+            loud = event in ("fired", "escalated") and not a.silenced
+            self.log.log(logging.WARNING if loud else logging.INFO, json.dumps(rec))
+        for m in ev.silences:
+            self.log.warning(json.dumps({"event": m.action, **m.model_dump()}))

@@ -35,7 +35,7 @@ from moorwatch.model.turbulence import PAPER_SCALES_M, WindState
 from moorwatch.model.wind import Fed, QualityConfig, SampleBatch, WindEstimate, WindEstimator
 from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.events import Events, alert_message, estimate_message
-from moorwatch.service.pipeline.protocol import AlertMessage, ComponentLoad, LoadsMessage
+from moorwatch.service.pipeline.protocol import AlertMessage, ComponentLoad, LoadsMessage, SilenceMessage
 
 #: 'table': the response through :class:`moorwatch.model.table.ResponseTable`; 'exact': a rerun
 ResponseMode = Literal["table", "exact"]
@@ -177,6 +177,8 @@ class SitePipeline:
         self._has_list, self._tension_list = self.has_limit.tolist(), self.tension.tolist()
         self._limit_list = self.limits.tolist()
         self.bank = AlertBank(rules)
+        #: silences and acknowledgements in force, by id (:meth:`apply_silence`)
+        self.silences: dict[str, SilenceMessage] = {}
         self.alerts_version = 0  # counts the updates that changed an alert state (for status caches)
         self.last_loads: LoadsMessage | None = None
         self.last_estimate = None
@@ -210,6 +212,8 @@ class SitePipeline:
             self.last_loads = lmsg
             ev.loads.append(lmsg)
             ev.alerts += self._alert_messages(self.bank.update(probs[self.rule_index], e.time_ns), lmsg)
+        if self.silences and estimates:
+            self._prune(estimates[-1].time_ns)
         if ev.alerts:
             self.alerts_version += 1
         return ev
@@ -277,8 +281,45 @@ class SitePipeline:
         for t in transitions:
             crit = self._critical_of.get(t.identity)
             inh = crit is not None and inhibited(t.rule.severity, states[crit].state)
-            out.append(alert_message(site, t, comps.get(t.rule.component), self.settings.exposure_s, inhibited=inh))
+            msg = alert_message(site, t, comps.get(t.rule.component), self.settings.exposure_s, inhibited=inh)
+            out.append(self._silenced(msg) if self.silences else msg)
         return out
+
+    # ---- silences and acknowledgements -----------------------------------------------------
+    def apply_silence(self, m: SilenceMessage) -> None:
+        """Take a silence, an acknowledgement or an expiry (as the monitor accepted it: the same
+        message replay applies again). An expiry ends its id at once."""
+        if m.action == "expire":
+            self.silences.pop(m.id, None)
+            return
+        self.silences[m.id] = m
+
+    def _silenced(self, a: AlertMessage) -> AlertMessage:
+        """``a`` with the silence and acknowledgement that hold at its event time."""
+        changes: dict = {}
+        t = a.time_ns
+        for m in self.silences.values():
+            if not (m.starts_ns <= t < m.ends_ns and m.component in ("*", a.component) and m.kind in ("*", a.kind)
+                    and m.severity in ("*", a.severity)):
+                continue
+            if m.action == "silence" and "silenced" not in changes:
+                changes.update(silenced=True, silence_id=m.id, silenced_until_ns=m.ends_ns)
+            elif m.action == "acknowledge" and "acknowledged_by" not in changes:
+                changes["acknowledged_by"] = m.by
+        return a.model_copy(update=changes) if changes else a
+
+    def _prune(self, t: int) -> None:
+        """Drop what has ended by event time ``t``: silences past their end, acknowledgements
+        past theirs or of a condition that is no longer active."""
+        active = {f["condition"] for f in self.firing_conditions()}
+        site = self.settings.site
+        for k, m in list(self.silences.items()):
+            if t >= m.ends_ns or (m.action == "acknowledge" and f"{site}/{m.component}/{m.kind}" not in active):
+                del self.silences[k]
+
+    def silences_status(self) -> list[dict]:
+        """The silences and acknowledgements in force (for status)."""
+        return [m.model_dump() for m in self.silences.values()]
 
     def rules_status(self) -> dict:
         """What status shows of the site's monitoring: each component's limit (None: not monitored
