@@ -65,13 +65,16 @@ class TableBatch:
     """Many queries' answers (:meth:`ResponseTable.evaluate_many`), row i for query i:
     ``static`` (n, o) N or N m, ``moments`` (n, 4, o) the m0, m1, m2, m4 (rad/s) of each output,
     ``bearing_c_eq`` (n,) N m s/rad, ``ok`` (n,) False where the table does not apply (the row
-    is then zeros: run the exact analysis) and ``nodes`` the grid indices interpolated between."""
+    is then zeros: run the exact analysis) and ``nodes`` the grid indices interpolated between;
+    ``shares`` (n, 4, 3, o): each gust input's (u, v, w) share of the moments, with the bearing's
+    friction damper of the row (their sum is ``moments`` to first order in the damper)."""
 
     static: Array
     moments: Array
     bearing_c_eq: Array
     ok: NDArray[np.bool_]
     nodes: list[tuple[int, int]]
+    shares: Array | None = None
 
     def moments_of(self, i: int) -> SpectralMoments:
         m = self.moments[i]
@@ -205,6 +208,7 @@ class ResponseTable:
             nodes.append((j, j + 1))
         static = np.zeros((n, o))
         mk = np.zeros((n, 4, o))
+        sh = np.zeros((n, 4, 3, o))
         c = np.zeros(n)
         rows = np.flatnonzero(ok)
         if rows.size:
@@ -236,9 +240,11 @@ class ResponseTable:
                 ok[rows[beyond]] = False
             static[rows] = st
             mk[rows] = tot[:, :, :-1] + cr[:, None, None] * dtot[:, :, :-1]
+            # each input's share with the row's damper: sigma_j^2 (m_j + c dm_j/dc)
+            sh[rows] = s2[:, None, :, None] * (m[..., :-1] + cr[:, None, None, None] * dm[..., :-1])
             c[rows] = cr
         self.fallbacks += int(n - ok.sum())
-        return TableBatch(static, mk, c, ok, nodes)
+        return TableBatch(static, mk, c, ok, nodes, sh)
 
     def _friction_damper(self, r0: float, r1: float) -> float | None:
         """c with c = sqrt(2/pi) T_c / sigma(c) and sigma(c)^2 = r0 + c r1 (first order in c),

@@ -234,10 +234,12 @@ def test_the_band_follows_its_formula_through_an_independent_response():
     sd_z = math.sqrt(sum((ndtri(p) - ndtri(p0)) ** 2 for p in moved))
     c = next(c for c in ld.components if c.component == "nose_lateral")
     assert 1e-4 < c.p_overload < 0.999  # a probability the band can show
-    # the table against the exact analysis: within 1e-4 (docs/model.md); the band's ends likewise
+    # the table against the exact analysis: within 1e-4 (docs/model.md); the band's ends within
+    # 2 %: the pipeline moves the states to first order (the gust inputs' shares for the sigmas,
+    # (U'/U)^2 for the mean speed: site._responses) where this test reruns the analysis at each
     assert c.p_overload == pytest.approx(p0, rel=1e-3)
-    assert c.p_overload_band[0] == pytest.approx(ndtr(ndtri(p0) - 1.6448536269514722 * sd_z), rel=1e-3)
-    assert c.p_overload_band[1] == pytest.approx(ndtr(ndtri(p0) + 1.6448536269514722 * sd_z), rel=1e-3)
+    assert c.p_overload_band[0] == pytest.approx(ndtr(ndtri(p0) - 1.6448536269514722 * sd_z), rel=0.02)
+    assert c.p_overload_band[1] == pytest.approx(ndtr(ndtri(p0) + 1.6448536269514722 * sd_z), rel=0.02)
 
 
 @pytest.mark.parametrize("old, new, match", [
@@ -254,3 +256,26 @@ def test_a_broken_monitoring_section_of_a_model_file_is_a_clear_error(old, new, 
     assert old in text
     with pytest.raises(ModelError, match=match):
         parse_model_toml(text.replace(old, new), "m.toml")
+
+
+def test_the_exact_path_gives_the_bands_the_table_gives():
+    """Where the response table does not apply (light wind, another scale) the band comes from
+    the exact analysis at the wind (its per-input shares): against the table's bands (the
+    table's shares): the same first-order moves from two responses."""
+    blocks = scenario_blocks(Scenario(name="x", segments=(Segment(150.0, 20.0, None, 0.08),)), 20.0, 5,
+                             1_800_000_000 * 10**9)
+    out = {}
+    for response in ("table", "exact"):
+        st = site_settings(load_config(None, sites=[{"id": "s", "window_s": 120.0, "response": response}]).sites[0])
+        _, _, loads = _run(st, blocks)
+        out[response] = loads[-1]
+    checked = 0
+    for ct, ce in zip(out["table"].components, out["exact"].components, strict=True):
+        for name in ("p_overload_band", "p_slack_band", "p_overload_now_band", "p_slack_now_band"):
+            bt, be = getattr(ct, name), getattr(ce, name)
+            if bt is None or not (1e-6 < bt[1] < 0.999):
+                continue
+            assert be[0] == pytest.approx(bt[0], rel=0.05) and be[1] == pytest.approx(bt[1], rel=0.05), (
+                ct.component, name, bt, be)
+            checked += 1
+    assert checked >= 4

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from scipy.special import ndtr, ndtri
 
 from moorwatch.model.alerts import AlertBank, AlertRule, Transition
-from moorwatch.model.analysis import Method, analyze, load_columns
+from moorwatch.model.analysis import Method, analyze, load_columns, static_solution
 from moorwatch.model.assembly import Structure
 from moorwatch.model.errors import AnalysisInputError
 from moorwatch.model.exceedance import (
@@ -177,6 +177,7 @@ class SitePipeline:
         self._has_list, self._tension_list = self.has_limit.tolist(), self.tension.tolist()
         self._limit_list = self.limits.tolist()
         self.bank = AlertBank(rules)
+        self._calm: NDArray[np.float64] | None = None
         #: silences and acknowledgements in force, by id (:meth:`apply_silence`)
         self.silences: dict[str, SilenceMessage] = {}
         self.alerts_version = 0  # counts the updates that changed an alert state (for status caches)
@@ -321,6 +322,13 @@ class SitePipeline:
         """The silences and acknowledgements in force (for status)."""
         return [m.model_dump() for m in self.silences.values()]
 
+    def calm_static(self) -> NDArray[np.float64]:
+        """The outputs' static values in still air (o,), N or N m: buoyancy, weight, pretension
+        (computed once)."""
+        if self._calm is None:
+            self._calm = static_solution(self.settings.structure, 0.0)[0].outputs
+        return self._calm
+
     def rules_status(self) -> dict:
         """What status shows of the site's monitoring: each component's limit (None: not monitored
         for overload, said explicitly), and each condition's rule (enabled or not, and why)."""
@@ -361,26 +369,62 @@ class SitePipeline:
         return out
 
 
-def _responses(pipes: list[SitePipeline], winds: list[WindState]) -> tuple[NDArray, NDArray]:
-    """Static (n, o) and moments (n, 4, o) m0, m1, m2, m4 of each pipe's structure at its wind:
-    through the pipe's response table where it applies, else the exact analysis."""
+def _responses(pipes: list[SitePipeline], winds: list[WindState],
+               moved: list[list[WindState]]) -> tuple[NDArray, NDArray]:
+    """Static (k, n, o) and moments (k, n, 4, o) m0, m1, m2, m4 of each pipe's structure at its
+    wind (k = 0) and at each of its moved states (``moved``, k = 1.., from :func:`_moved`).
+
+    The response at the wind comes from the pipe's response table where it applies, else the
+    exact analysis; the moved states from it, to first order: a moved sigma_j adds
+    ((sigma_j'/sigma_j)^2 - 1) times gust input j's share of the moments (each share goes as
+    sigma_j^2, Eq. 9); a moved U scales the aerodynamic part of the static (the static less the
+    calm one) and the moments by (U'/U)^2 (the steady forces go as q ~ U^2, Eq. 1, and the gust
+    forces' spectra as (rho U S)^2 sigma^2; the change of the spectra's shape and of the
+    aerodynamic stiffness and damping with U is left out: 1e-4 on the statics for a 1.5 % move
+    at 20 m/s). Moved scales (``scales = 'estimated'``) rerun the analysis."""
     structure = pipes[0].settings.structure
     n, o = len(pipes), len(structure.output_names)
-    static, mom = np.zeros((n, o)), np.zeros((n, 4, o))
+    k = 1 + len(moved)
+    static, mom = np.zeros((k, n, o)), np.zeros((k, n, 4, o))
+    shares = np.zeros((n, 4, 3, o))
     done = np.zeros(n, bool)
     tables: dict[int, list[int]] = {}
-    for k, p in enumerate(pipes):
+    for j, p in enumerate(pipes):
         if p.table is not None:
-            tables.setdefault(id(p.table), []).append(k)
-    for ks in tables.values():
-        got = pipes[ks[0]].table.evaluate_many([winds[k] for k in ks])  # type: ignore[union-attr]
-        static[ks], mom[ks], done[ks] = got.static, got.moments, got.ok
-    for k in np.flatnonzero(~done):  # no table, or outside it: the exact analysis
-        s = pipes[k].settings
-        res = analyze(s.structure, winds[k], s.method, k_design=s.k_design, describe_modes=0,
-                      grid_points=s.grid_points, peak_points=s.peak_points)
+            tables.setdefault(id(p.table), []).append(j)
+    for js in tables.values():
+        got = pipes[js[0]].table.evaluate_many([winds[j] for j in js])  # type: ignore[union-attr]
+        static[0, js], mom[0, js], shares[js], done[js] = got.static, got.moments, got.shares, got.ok
+    for j in np.flatnonzero(~done):  # no table, or outside it: the exact analysis
+        s = pipes[j].settings
+        res = analyze(s.structure, winds[j], s.method, k_design=s.k_design, describe_modes=0,
+                      grid_points=s.grid_points, peak_points=s.peak_points, input_moments=bool(moved))
         m = res.moments
-        static[k], mom[k] = res.static.outputs, (m.m0, m.m1, m.m2, m.m4)
+        static[0, j], mom[0, j] = res.static.outputs, (m.m0, m.m1, m.m2, m.m4)
+        if moved:
+            shares[j] = res.input_moments.m[:, :, :o]
+    if not moved:
+        return static, mom
+    u0 = np.array([w.mean_speed_m_s for w in winds])[:, None]
+    f2 = (np.array([w.mean_speed_m_s for w in moved[0]])[:, None] / u0) ** 2
+    calm = np.stack([p.calm_static() for p in pipes])
+    static[1] = calm + (static[0] - calm) * f2
+    mom[1] = mom[0] * f2[:, :, None]
+    s0 = np.array([w.sigmas_m_s for w in winds])
+    for i in range(3):
+        si = np.array([w.sigmas_m_s[i] for w in moved[1 + i]])
+        g = np.where(s0[:, i] > 0, (si / np.where(s0[:, i] > 0, s0[:, i], 1.0)) ** 2 - 1.0, 0.0)
+        static[2 + i] = static[0]
+        mom[2 + i] = mom[0] + g[:, None, None] * shares[:, :, i]
+    if len(moved) > 4:
+        for j, p in enumerate(pipes):
+            s = p.settings
+            if s.scales != "estimated":  # its scales are the paper's: nothing moves
+                static[5, j], mom[5, j] = static[0, j], mom[0, j]
+                continue
+            r = analyze(s.structure, moved[4][j], s.method, k_design=s.k_design, describe_modes=0,
+                        grid_points=s.grid_points, peak_points=s.peak_points)
+            static[5, j], mom[5, j] = r.static.outputs, (r.moments.m0, r.moments.m1, r.moments.m2, r.moments.m4)
     return static, mom
 
 
@@ -492,7 +536,8 @@ def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
         # input (_moved): all in one response call and one probability call
         moved = _moved(pipes, estimates, winds)
         k_states = 1 + len(moved)
-        all_static, all_mom = _responses(pipes * k_states, winds + [w for ws in moved for w in ws])
+        by_state_static, by_state_mom = _responses(pipes, winds, moved)
+        all_static, all_mom = by_state_static.reshape(k_states * n, -1), by_state_mom.reshape(k_states * n, 4, -1)
         static, mom = all_static[:n], all_mom[:n]
         k_design = np.array([p.settings.k_design for p in pipes])[:, None]
         exposure = np.array([p.settings.exposure_s for p in pipes])[:, None]
