@@ -105,11 +105,16 @@ class Scan:
                                                f"bytes, expected at most {MAX_METADATA_BYTES}")
                         if isinstance(rec, Message | Channel | Schema | Metadata):
                             yield rec
-            except (McapError, EOFError, ValueError, OSError) as exc:
+            except (McapError, EOFError, ValueError, OSError, struct.error) as exc:
                 if isinstance(exc, LogError):
                     raise
                 if self._fh.tell() <= 8 or not seen_any:
-                    raise LogError(f"log {str(self.path)!r} is not an MCAP file: {exc}") from exc
+                    size = self.size
+                    why = ("it is empty" if size == 0 else
+                           f"it is {size} bytes long, shorter than MCAP's 8-byte magic" if size < 8 else
+                           f"{type(exc).__name__}: {exc}" if str(exc) else
+                           f"it does not start with MCAP's magic ({type(exc).__name__})")
+                    raise LogError(f"log {str(self.path)!r} is not an MCAP file: {why}") from exc
                 self.truncated = True
                 self.error = f"{type(exc).__name__}: {exc}"
         finally:

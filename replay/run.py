@@ -274,6 +274,12 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
         structures = recorded_structures(files[0], cfg, models)
     else:
         cfg = config
+    if topic is not None and not sites:
+        # a foreign log's samples belong to one site: the configuration's only one, or say which
+        if len(cfg.sites) != 1:
+            raise ConfigError(f"a log of another recorder (--topic) goes to one site: give --site, one of "
+                              f"{[s.id for s in cfg.sites]}")
+        sites = [cfg.sites[0].id]
     if sites:
         unknown = sorted(set(sites) - {s.id for s in cfg.sites})
         if unknown:

@@ -17,15 +17,18 @@ import gc
 import json
 import logging
 import queue
+import re
 import threading
 import time
 import uuid
 from collections import deque
+from pathlib import Path
 
 import zenoh
 import zenoh.ext
 
 from moorwatch.service.pipeline.config import ServiceConfig
+from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.events import Events
 from moorwatch.service.pipeline.monitor import ErrorPolicy, Monitor
 from moorwatch.service.pipeline.protocol import RejectedInput, parse_silence
@@ -36,10 +39,25 @@ from moorwatch.service.pipeline.sites import build_pipelines
 log = logging.getLogger("moorwatch.service")
 
 
+_SOURCE_PATH = re.compile(r" at /\S+[.]rs:[0-9]+[.]?")
+
+
 def zenoh_config(mode: str, endpoints: list[str] | None = None, listen: list[str] | None = None,
                  config_file: str | None = None) -> zenoh.Config:
-    """A Zenoh configuration: multicast scouting off, fast reconnection."""
-    c = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    """A Zenoh configuration: multicast scouting off, fast reconnection; or ``config_file`` (a
+    json5 file) as it is. Raises :class:`ConfigError` for a file that is missing or not a Zenoh
+    configuration."""
+    if config_file:
+        path = Path(config_file)
+        if not path.is_file():
+            raise ConfigError(f"zenoh config_file {config_file!r} does not exist: expected a Zenoh json5 file")
+        try:
+            c = zenoh.Config.from_file(str(path))
+        except zenoh.ZError as exc:
+            why = _SOURCE_PATH.sub("", " ".join(str(exc).split()))[:300]  # one line, without Rust's file
+            raise ConfigError(f"zenoh config_file {config_file!r} is not a valid Zenoh configuration: {why}") from exc
+    else:
+        c = zenoh.Config()
     if not config_file:
         c.insert_json5("mode", json.dumps(mode))
         c.insert_json5("scouting/multicast/enabled", "false")

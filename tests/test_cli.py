@@ -128,3 +128,54 @@ def test_only_input_errors_become_one_line_messages(monkeypatch, capsys):
     monkeypatch.setattr(cli, "cmd_analyze", lambda args: int("not a number"))
     with pytest.raises(ValueError):  # a ValueError from a bug is not a user's error
         cli.main(["analyze"])
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.startswith("moorwatch 0.")
+
+
+@pytest.mark.parametrize("content, why", [(b"", "it is empty"), (b"abcdef", "it is 6 bytes long, shorter than"),
+                                          (b"\x89notmcap-at-all", "InvalidMagic")])
+@pytest.mark.parametrize("command", ["replay", "report", "recover"])
+def test_a_file_that_is_not_mcap_is_a_one_line_error_saying_why(capsys, tmp_path, content, why, command):
+    f = tmp_path / "x.mcap"
+    f.write_bytes(content)
+    code, out, err = run(capsys, command, str(f))
+    assert code == 2 and err.startswith(f"moorwatch: error: log '{f}' is not an MCAP file: ") and why in err, err
+    assert err.count("\n") == 1
+
+
+def test_compare_of_a_file_that_is_not_mcap_is_a_one_line_error(capsys, tmp_path):
+    (tmp_path / "a.mcap").write_bytes(b"abcdef")
+    code, _, err = run(capsys, "compare", str(tmp_path / "a.mcap"), str(tmp_path / "a.mcap"))
+    assert code == 2 and "shorter than MCAP's 8-byte magic" in err
+
+
+def test_a_missing_or_broken_zenoh_config_file_is_an_error_before_any_network(capsys, tmp_path):
+    bad = tmp_path / "bad.json5"
+    bad.write_text('{ mode: "client", bogus: [ }')
+    for path, why in ((tmp_path / "nope.json5", "does not exist: expected a Zenoh json5 file"),
+                      (bad, "is not a valid Zenoh configuration: ")):
+        cfg = tmp_path / "serve.toml"
+        cfg.write_text(f'[zenoh]\nconfig_file = "{path}"\n')
+        code, _, err = run(capsys, "serve", "--config", str(cfg))
+        assert code == 2 and why in err and ".rs:" not in err, err
+    code, _, err = run(capsys, "router", "--zenoh-config", str(tmp_path / "nope.json5"))
+    assert code == 2 and "does not exist" in err
+
+
+def test_analyze_plots_into_a_file_is_refused_before_the_analysis(capsys, tmp_path):
+    f = tmp_path / "plots.png"
+    f.write_bytes(b"")
+    code, out, err = run(capsys, "analyze", "--plots", str(f))
+    assert code == 2 and "is a file: expected a directory" in err and out == ""
+
+
+def test_serve_checks_limits_and_rules_before_dialling_the_router(capsys, tmp_path):
+    cfg = tmp_path / "serve.toml"
+    cfg.write_text('[[sites]]\nid = "a"\n[[sites.rules]]\ncomponent = "line_9"\n'
+                   '[zenoh]\nendpoints = ["tcp/127.0.0.1:9"]\n')  # nobody listens: it would wait
+    code, _, err = run(capsys, "serve", "--config", str(cfg))
+    assert code == 2 and "'line_9' is not an output of the model" in err

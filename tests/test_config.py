@@ -49,3 +49,15 @@ def test_published_json_schemas_are_current():
     folder = Path(__file__).resolve().parents[1] / "docs" / "schemas"
     for name, sch in schemas().items():
         assert json.loads((folder / f"{name}.json").read_text()) == sch, name
+
+
+def test_a_misspelt_key_gets_a_suggestion_and_positions_count_from_one(tmp_path):
+    f = tmp_path / "typos.toml"
+    f.write_text('[[sites]]\nid = "a"\n[[sites]]\nid = "b"\nwindow = 60\n[[sites.rules]]\nwarnig = 0.1\n'
+                 '[zenoh]\nendpoint = []\n')
+    with pytest.raises(ConfigError) as err:
+        load_config(f)
+    msg = str(err.value)
+    assert "sites[2].window: Extra inputs are not permitted (got 60); did you mean 'window_s'?" in msg
+    assert "sites[2].rules[1].warnig: Extra inputs are not permitted (got 0.1); did you mean 'warning'?" in msg
+    assert "zenoh.endpoint: Extra inputs are not permitted (got []); did you mean 'endpoints'?" in msg

@@ -82,3 +82,24 @@ def test_time_series_bins_stay_bounded():
     assert v[-1] == 99_999.0
     _, u = b.series("U")
     assert u.mean() == pytest.approx(3.0, rel=0.01)
+
+
+def test_the_shipped_example_configurations_load_and_the_what_if_replays_the_demo(demo_log, tmp_path):
+    """docs/examples/site.toml loads with its sites' rules resolved; whatif.toml replays the demo's
+    log with --out, and compare reads both logs (the README's commands)."""
+    from pathlib import Path
+
+    from moorwatch.service.cli.main import main
+    from moorwatch.service.pipeline.config import load_config
+    from moorwatch.service.pipeline.sites import site_settings
+
+    examples = Path(__file__).resolve().parents[1] / "docs" / "examples"
+    cfg = load_config(examples / "site.toml")
+    a = site_settings(cfg.sites[0])
+    assert a.limits["line_1"] == 45_000.0 and a.limits["boom_torque"] is None
+    assert next(r for r in a.rules if r.component == "nose_lateral" and r.kind == "overload").bound == "upper"
+    assert cfg.alertmanager.url and cfg.metrics.address() == ("127.0.0.1", 9464)
+    path, _ = demo_log
+    out = tmp_path / "whatif.mcap"
+    assert main(["replay", str(path), "--config", str(examples / "whatif.toml"), "--out", str(out)]) == 0
+    assert main(["compare", str(path), str(out)]) == 0

@@ -234,3 +234,51 @@ def test_a_sensor_with_a_cache_loses_nothing_across_a_router_restart(tmp_path):
     assert service.monitor.counts.accepted == 90 * 20 and service.missed == 0
     times = [s.time_ns for _, s in mem.samples_in]
     assert times == sorted(times) and service.monitor.site_counts["site-a"]["outages"] == 0
+
+
+def test_a_stderr_nobody_reads_neither_stalls_the_service_nor_keeps_it_from_exiting(tmp_path):
+    """Alert lines on a stderr pipe that is never read: the pipe fills (64 kB), the service goes
+    on taking samples, and SIGTERM still ends it with a finished log (a logging handler blocked
+    in its write held its lock, and the interpreter's shutdown waited for it forever)."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    storm = Scenario(name="loud", segments=(Segment(40.0, 8.0, None, 0.1), Segment(80.0, 30.0, None, 0.2),
+                                            Segment(120.0, 8.0, None, 0.1)))
+    sites = [f"s{i}" for i in range(12)]
+    cfg = tmp_path / "loud.toml"
+    cfg.write_text("".join(f'[[sites]]\nid = "{s}"\nwindow_s = 20.0\n' for s in sites)
+                   + f'[zenoh]\nendpoints = ["{endpoint}"]\n[mcap]\npath = "{tmp_path / "loud.mcap"}"\n')
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    with zenoh.open(zenoh_config("router", listen=[endpoint])):
+        proc = subprocess.Popen([sys.executable, "-m", "moorwatch.service.cli", "serve", "--config", str(cfg)],
+                                cwd=Path(__file__).resolve().parents[1], env=env, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)  # stderr: never read
+        try:
+            assert "serving" in proc.stdout.readline()
+            blocks = scenario_blocks(storm, 20.0, 6, T0)
+            with zenoh.open(zenoh_config("client", [endpoint])) as tx:
+                time.sleep(0.5)
+                for b in blocks:
+                    for s in sites:
+                        tx.put(f"moorwatch/{s}/wind", batch_payload(b))
+            _wait_accepted_site(endpoint, sites[-1], int(0.95 * 20 * len(blocks)))
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(timeout=30) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    with open(tmp_path / "loud.mcap", "rb") as f:
+        assert make_reader(f).get_summary() is not None  # finished
+
+
+def _wait_accepted_site(endpoint: str, site: str, n: int, timeout_s: float = 60.0) -> None:
+    import json
+
+    with zenoh.open(zenoh_config("client", [endpoint])) as q:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            for reply in q.get(f"moorwatch/{site}/status", timeout=2.0):
+                if reply.ok and json.loads(reply.ok.payload.to_bytes())["counts"].get("accepted", 0) >= n:
+                    return
+            time.sleep(0.3)
+    raise AssertionError(f"the service did not take {n} samples of {site} in {timeout_s} s")

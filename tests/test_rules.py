@@ -78,8 +78,8 @@ def test_warning_above_critical_is_refused_naming_both_sources():
     ({"labels": {"severity": "low"}}, r"label 'severity' is set by moorwatch itself"),
     ({"labels": {"9team": "x"}}, r"label name '9team'"),
     ({"summary": "P = {prob}"}, r"summary names \['prob'\]"),
-    ({"warning": 1.5}, r"rules.0.warning"),
-    ({"colour": "red"}, r"rules.0.colour: Extra inputs are not permitted"),
+    ({"warning": 1.5}, r"rules\[1\].warning: Input should be less than 1"),
+    ({"colour": "red"}, r"rules\[1\].colour: Extra inputs are not permitted \(got .red.\); expected one of"),
 ])
 def test_bad_rules_are_clear_errors(rule, match):
     with pytest.raises(ConfigError, match=match):

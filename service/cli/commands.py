@@ -100,24 +100,24 @@ def serve(config_path: str | None, rerun: dict | None = None) -> int:
 class _LogThread:
     """The service's log lines go to stderr from a thread of their own through a bounded queue:
     a stderr that nobody reads (a full pipe) never stalls the pipeline; lines beyond the queue
-    are dropped and counted (:attr:`dropped`)."""
+    are dropped and counted (:attr:`dropped`). The thread writes with ``os.write`` on fd 2 and
+    holds no lock while it waits, so that a process whose stderr is stuck still exits (a
+    logging handler blocked in its write would hold its lock, and logging's shutdown would wait
+    for it forever)."""
 
     def __init__(self, size: int = 10_000):
         import logging
         import queue
-        import sys
 
         self.q: queue.Queue = queue.Queue(maxsize=size)
         self.dropped = 0
-        self.out = logging.StreamHandler(sys.stderr)
-        self.out.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s %(message)s"))
+        self.fmt = logging.Formatter("%(asctime)s %(levelname)s %(name)s %(message)s")
         outer = self
 
         class Handler(logging.Handler):
             def emit(self, record):
                 try:
-                    record.msg, record.args = record.getMessage(), None  # formatted now, on this thread
-                    outer.q.put_nowait(record)
+                    outer.q.put_nowait(outer.fmt.format(record) + "\n")  # formatted now, on this thread
                 except queue.Full:
                     outer.dropped += 1
 
@@ -126,11 +126,18 @@ class _LogThread:
         self.thread.start()
 
     def _run(self) -> None:
+        import os
+
         while True:
-            rec = self.q.get()
-            if rec is None:
+            line = self.q.get()
+            if line is None:
                 return
-            self.out.handle(rec)
+            data = line.encode(errors="replace")
+            try:
+                while data:
+                    data = data[os.write(2, data):]
+            except OSError:
+                self.dropped += 1  # stderr closed: nothing to tell
 
     def close(self, timeout_s: float = 2.0) -> None:
         try:

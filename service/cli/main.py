@@ -7,6 +7,7 @@ import json
 import math
 import os
 import sys
+from pathlib import Path
 
 # the core's matrices are small: one BLAS thread is faster than two fighting over 2 cores
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -63,8 +64,18 @@ def _scales(text: str) -> tuple[float, float, float]:
     return vals  # type: ignore[return-value]
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("moorwatch")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "(not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="moorwatch", description="Gust-load monitoring of moored aerostats.")
+    ap.add_argument("--version", action="version", version=f"moorwatch {_version()}")
     sub = ap.add_subparsers(dest="command", required=True)
     an = sub.add_parser("analyze", help="modal random response at one wind state (the paper's Tables 2 and 3)")
     an.add_argument("--model", help="model file (TOML); default: the embedded aerostat_50m")
@@ -227,6 +238,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from moorwatch.service.cli.analyze import render_sweep, render_tables, result_to_dict, write_plots
     from moorwatch.service.pipeline.modelfile import load_model
 
+    if args.plots and Path(args.plots).exists() and not Path(args.plots).is_dir():
+        raise UsageError(f"--plots {args.plots!r} is a file: expected a directory (made if missing)")
     structure = prepare(load_model(args.model))
     kw = {"method": args.method, "n_modes": args.n_modes, "k_design": args.k_design, "spectrum": args.spectrum,
           "describe_modes": max(args.modes, 6)}

@@ -146,14 +146,49 @@ class ServiceConfig(BaseSettings):
         return (init_settings, env_settings)
 
 
-def explain(exc: ValidationError) -> str:
-    """A configuration's validation errors on one line: each field's path, message and value."""
+def explain(exc: ValidationError, model: type[BaseModel] | None = None) -> str:
+    """A configuration's validation errors on one line: each field's path (list positions from
+    1: ``sites[2].rules[1].warning``), message and value; a key that is not allowed gets the
+    closest allowed one as a suggestion (``model``: the configuration's class, default
+    :class:`ServiceConfig`)."""
+    import difflib
+
     lines = []
     for err in exc.errors(include_url=False):
-        loc = ".".join(str(x) for x in err["loc"])
+        loc = err["loc"]
+        path = "".join(f"[{x + 1}]" if isinstance(x, int) else (f".{x}" if i else str(x)) for i, x in enumerate(loc))
         shown = repr(err.get("input"))
-        lines.append(f"{loc}: {err['msg']} (got {shown[:80] + '...' if len(shown) > 80 else shown})")
+        line = f"{path or 'configuration'}: {err['msg']} (got {shown[:80] + '...' if len(shown) > 80 else shown})"
+        if err["type"] == "extra_forbidden" and loc:
+            allowed = _fields_at(model or ServiceConfig, loc[:-1])
+            close = difflib.get_close_matches(str(loc[-1]), allowed, n=1)
+            line += f"; did you mean {close[0]!r}?" if close else (f"; expected one of {allowed}" if allowed else "")
+        lines.append(line)
     return "; ".join(lines)
+
+
+def _fields_at(model: type[BaseModel], loc: tuple) -> list[str]:
+    """The field names of the model found by following ``loc`` from ``model`` (list positions
+    and dict keys skipped); [] where the path leaves the models."""
+    import typing
+
+    cls: object = model
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        fields = getattr(cls, "model_fields", None)
+        if not fields or part not in fields:
+            return []
+        ann = fields[part].annotation
+        nested = None
+        for cand in (ann, *typing.get_args(ann), *(a for x in typing.get_args(ann) for a in typing.get_args(x))):
+            if isinstance(cand, type) and issubclass(cand, BaseModel):
+                nested = cand
+                break
+        if nested is None:
+            return []
+        cls = nested
+    return sorted(getattr(cls, "model_fields", {}))
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> ServiceConfig:
