@@ -100,17 +100,17 @@ def _feed(endpoint: str, blocks, seconds: float) -> int:
         return n
 
 
-def _wait_accepted(endpoint: str, n: int, timeout_s: float = 60.0) -> None:
+def _wait_accepted(endpoint: str, n: int, timeout_s: float = 60.0, site: str = "site-a") -> None:
     import json
 
     with zenoh.open(zenoh_config("client", [endpoint])) as q:
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            for reply in q.get("moorwatch/site-a/status", timeout=2.0):
+            for reply in q.get(f"moorwatch/{site}/status", timeout=2.0):
                 if reply.ok and json.loads(reply.ok.payload.to_bytes())["counts"].get("accepted", 0) >= n:
                     return
             time.sleep(0.3)
-    raise AssertionError(f"the service did not take {n} samples in {timeout_s} s")
+    raise AssertionError(f"the service did not take {n} samples of {site} in {timeout_s} s")
 
 
 def test_sigkill_leaves_a_log_recoverable_up_to_its_last_second(tmp_path):
@@ -261,7 +261,7 @@ def test_a_stderr_nobody_reads_neither_stalls_the_service_nor_keeps_it_from_exit
                 for b in blocks:
                     for s in sites:
                         tx.put(f"moorwatch/{s}/wind", batch_payload(b))
-            _wait_accepted_site(endpoint, sites[-1], int(0.95 * 20 * len(blocks)))
+            _wait_accepted(endpoint, int(0.95 * 20 * len(blocks)), site=sites[-1])
             proc.send_signal(signal.SIGTERM)
             assert proc.wait(timeout=30) == 0
         finally:
@@ -270,15 +270,3 @@ def test_a_stderr_nobody_reads_neither_stalls_the_service_nor_keeps_it_from_exit
     with open(tmp_path / "loud.mcap", "rb") as f:
         assert make_reader(f).get_summary() is not None  # finished
 
-
-def _wait_accepted_site(endpoint: str, site: str, n: int, timeout_s: float = 60.0) -> None:
-    import json
-
-    with zenoh.open(zenoh_config("client", [endpoint])) as q:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            for reply in q.get(f"moorwatch/{site}/status", timeout=2.0):
-                if reply.ok and json.loads(reply.ok.payload.to_bytes())["counts"].get("accepted", 0) >= n:
-                    return
-            time.sleep(0.3)
-    raise AssertionError(f"the service did not take {n} samples of {site} in {timeout_s} s")

@@ -241,12 +241,7 @@ def parse_silence(payload: bytes) -> SilenceRequest:
     try:
         return SilenceRequest.model_validate_json(payload)
     except ValidationError as exc:
-        errs = []
-        for err in exc.errors(include_url=False):
-            loc = ".".join(str(x) for x in err["loc"]) or "request"
-            shown = repr(err.get("input"))
-            errs.append(f"{loc}: {err['msg']} (got {shown[:80]})")
-        raise RejectedInput("invalid_silence", "; ".join(errs)) from None
+        raise RejectedInput("invalid_silence", _explain(exc)) from None
 
 
 def none_if_nan(x: float | None) -> float | None:

@@ -460,7 +460,7 @@ def estimate_uncertainties(e: WindEstimate, window_s: float, scales_m: tuple[flo
         return 0.0, 0.0, 0.0, 0.0, 0.0
     lu, lv, lw = scales_m
     sd_u = e.sigma_u_m_s * math.sqrt(2.0 * t / window_s)
-    du = math.sqrt(t / (2.0 * window_s))
+    du = e.sigma_u_rel_uncertainty or 0.0  # the estimator's sqrt(T / 2W)
     dv = math.sqrt(_RHO2_TRANSVERSE * t * lv / lu / window_s)
     dw = math.sqrt(_RHO2_TRANSVERSE * t * lw / lu / window_s)
     dl = (e.length_scale_rel_uncertainty or 0.0) if estimated_scales else 0.0
