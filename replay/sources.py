@@ -119,30 +119,32 @@ def _one(rec: Record, site: str, kind: str, pending: dict, flush) -> Iterator[In
     """The inputs one record completes (see :func:`moorwatch_inputs`)."""
     if kind == "rejected" and rec.schema == "moorwatch.Rejected":
         d = rec.json()
+        recv = int(d.get("received_ns", rec.log_time))  # older logs: the log time was the receive time
         pos = d.get("position")
         if d.get("reason") in ESTIMATOR_REASONS and pos is not None and d.get("payload"):
             group = pending.get(site)
-            if group is not None and (group[0] != rec.log_time or any(p == pos for p, _ in group[1])):
+            if group is not None and (group[0] != recv or any(p == pos for p, _ in group[1])):
                 done = flush(site)
                 if done:
                     yield done
                 group = None
             if group is None:
-                group = pending.setdefault(site, (rec.log_time, []))
+                group = pending.setdefault(site, (recv, []))
             group[1].append((int(pos), SonicSample.model_validate(json.loads(d["payload"]))))
             return
         payload = d.get("payload")
         yield RejectInput(site, d.get("reason", "?"), d.get("detail", ""), d.get("time_ns"),
-                          None if payload is None else payload.encode(), rec.log_time, int(d.get("count", 1)))
+                          None if payload is None else payload.encode(), recv, int(d.get("count", 1)))
     elif kind == "wind" and rec.schema == "moorwatch.WindRecord":
         d = rec.json()
+        recv = int(d.get("received_ns", rec.log_time))
         samples = [SonicSample.model_validate(s) for s in d["samples"]]
         group = pending.get(site)
-        if group is not None and group[0] != rec.log_time:
+        if group is not None and group[0] != recv:
             done = flush(site)
             if done:
                 yield done
-        done = flush(site, samples) if site in pending else WindInput(site, samples, rec.log_time)
+        done = flush(site, samples) if site in pending else WindInput(site, samples, recv)
         if done:
             yield done
     elif kind == "silences" and rec.schema == "moorwatch.Silence":

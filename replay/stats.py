@@ -67,10 +67,12 @@ class _Bins:
         self.width_ns *= 2
 
     def series(self, name: str, kind: str = "mean") -> tuple[np.ndarray, np.ndarray]:
-        """(times in s since the first record, values) of one named series."""
+        """(times of the bins' middles in ns since the Unix epoch, UTC; values) of one named
+        series: every plot of a report shares this one clock."""
         src = self.sums if kind == "mean" else self.maxs
         keys = sorted(b for b in src if name in src[b])
-        t = np.array([(b + 0.5) * self.width_ns / NS for b in keys])
+        t0 = self.t0 or 0
+        t = np.array([t0 + (b + 0.5) * self.width_ns for b in keys], dtype=np.int64)
         if kind == "mean":
             v = np.array([src[b][name][0] / src[b][name][1] for b in keys])
         else:
@@ -91,6 +93,8 @@ class SiteStats:
     u_hist: np.ndarray = field(default_factory=lambda: np.zeros(U_EDGES.size - 1))
     ti_hist: np.ndarray = field(default_factory=lambda: np.zeros(TI_EDGES.size - 1))
     loads: int = 0
+    components: list = field(default_factory=list)  # the loads' components, in the model's output order
+    peak_wind: tuple[float, int] | None = None  # (highest mean wind speed m/s, its time ns)
     highest: dict = field(default_factory=dict)  # (component, kind) -> (p, time_ns, wind, linear_valid)
     above_s: dict = field(default_factory=dict)  # (component, kind, severity) -> seconds
     nonlinear_s: dict = field(default_factory=dict)  # component -> seconds outside the linear model
@@ -116,25 +120,35 @@ class SiteStats:
 _BUILTIN_RULE = {"overload": (0.01, 0.10, "exposure"), "slack": (0.05, 0.30, "exposure")}
 
 
-def _rules(meta: dict) -> dict[str, dict[tuple[str, str], tuple[float, float, str]]]:
-    """Per site: each condition's (warning, critical, basis) as the recording resolved them, from
-    its recorded configuration and model texts (conditions whose rule is disabled are absent).
-    An odd log (no configuration, a model that does not parse) gives no site: the built-in
-    defaults apply."""
+def _recorded(meta: dict) -> tuple[dict[str, dict[tuple[str, str], tuple[float, float, str]]], dict[str, dict]]:
+    """Per site, from the log's recorded configuration and model texts: each condition's
+    (warning, critical, basis) as the recording resolved them (conditions whose rule is disabled
+    are absent), and the settings the report shows (model, window, exposure, limits in N or
+    N m, ...). An odd log (no configuration, a model that does not parse) gives no site: the
+    built-in defaults apply and the report says the configuration is unknown."""
     from moorwatch.replay.run import structures_from
     from moorwatch.service.pipeline.config import ServiceConfig
     from moorwatch.service.pipeline.sites import site_settings
 
-    out: dict[str, dict[tuple[str, str], tuple[float, float, str]]] = {}
+    rules: dict[str, dict[tuple[str, str], tuple[float, float, str]]] = {}
+    settings: dict[str, dict] = {}
     try:
         cfg = ServiceConfig.model_validate_json(meta["configuration"]["json"])
         structures = structures_from(meta.get("models") or {"": ""})
         for sc in cfg.sites:
             st = site_settings(sc, structures)
-            out[sc.id] = {(r.component, r.kind): (r.warning, r.critical, r.basis) for r in st.rules if r.enabled}
+            rules[sc.id] = {(r.component, r.kind): (r.warning, r.critical, r.basis) for r in st.rules if r.enabled}
+            settings[sc.id] = {
+                "model": sc.model or "embedded default (aerostat_50m)", "model_name": st.structure.spec.model.name,
+                "rate_hz": st.rate_hz, "heading_deg": st.heading_deg, "window_s": st.window_s,
+                "cadence_s": st.cadence_s, "exposure_s": st.exposure_s, "k_design": st.k_design,
+                "method": st.method, "scales": st.scales, "response": st.response,
+                "limits": {c: st.limits.get(c) for c in st.structure.output_names},
+                "units": dict(zip(st.structure.output_names, st.structure.output_units, strict=True)),
+            }
     except Exception:  # noqa: BLE001 - a report of an odd log still renders, with the defaults
-        return {}
-    return out
+        return {}, {}
+    return rules, settings
 
 
 class LogStats:
@@ -148,7 +162,7 @@ class LogStats:
             if not p.is_file():
                 raise LogError(f"log {str(p)!r} does not exist")
         self.meta: dict = read_metadata(self.paths[0])
-        self.rules = _rules(self.meta)
+        self.rules, self.settings = _recorded(self.meta)
         for p in self.paths:
             scan = Scan(p)
             for rec in scan:
@@ -189,12 +203,14 @@ class LogStats:
             if d["sufficient"]:
                 s.sufficient += 1
                 u, ti = d["mean_speed_m_s"], d["turbulence_intensity"]
+                if u is not None and (s.peak_wind is None or u > s.peak_wind[0]):
+                    s.peak_wind = (u, d["time_ns"])
                 if u is not None:
                     s.u_hist += np.histogram([min(u, U_EDGES[-1] - 1e-9)], U_EDGES)[0]
                 if ti is not None:
                     s.ti_hist += np.histogram([min(ti, TI_EDGES[-1] - 1e-9)], TI_EDGES)[0]
                 s.bins.add(d["time_ns"], {"U": u, "TI": ti, "sigma_u": d["sigma_u_m_s"], "sigma_v": d["sigma_v_m_s"],
-                                          "sigma_w": d["sigma_w_m_s"]}, {})
+                                          "sigma_w": d["sigma_w_m_s"], "availability": d["availability"]}, {})
         elif kind == "loads":
             self._loads(self._site(site), rec.json())
         elif kind == "alerts":
@@ -202,6 +218,8 @@ class LogStats:
 
     def _loads(self, s: SiteStats, d: dict) -> None:
         s.loads += 1
+        if not s.components:
+            s.components = [c["component"] for c in d["components"]]
         t = d["time_ns"]
         dt = 0.0 if s._last_loads_ns is None else min((t - s._last_loads_ns) / NS, 60.0)
         s._last_loads_ns = t
@@ -227,6 +245,11 @@ class LogStats:
                 if rule is None:
                     continue  # the rule is disabled
                 pr = p if rule[2] == "exposure" else c.get(f"p_{kind}_now")
+                if pr is not None:
+                    maxima[f"read_{kind}/{c['component']}"] = pr  # what the rule reads, against its thresholds
+                    for ep in s._open.values():  # an episode still firing: its peak so far
+                        if ep["component"] == c["component"] and ep["kind"] == kind:
+                            ep["peak"] = max(ep["peak"], pr)
                 for sev, limit in zip(("warning", "critical"), rule[:2], strict=True):
                     if pr is not None and pr >= limit:
                         s.above_s[(c["component"], kind, sev)] = s.above_s.get((c["component"], kind, sev), 0.0) + dt
@@ -272,6 +295,8 @@ class LogStats:
                 "accepted": s.accepted, "rejected": dict(s.rejected), "estimates": s.estimates,
                 "sufficient_fraction": s.sufficient / s.estimates if s.estimates else 0.0,
                 "mean_availability": s.availability, "loads": s.loads,
+                "peak_wind": None if s.peak_wind is None else {"m_s": s.peak_wind[0], "time_ns": s.peak_wind[1]},
+                "settings": self.settings.get(s.site),
                 "wind_speed_histogram": {"edges_m_s": U_EDGES.tolist(), "counts": s.u_hist.astype(int).tolist()},
                 "turbulence_intensity_histogram": {"edges": TI_EDGES.round(2).tolist(),
                                                    "counts": s.ti_hist.astype(int).tolist()},

@@ -27,7 +27,8 @@ from moorwatch.service.pipeline.modelfile import default_model_text, load_model
 # - unit: everything else (pure functions and in-process pipelines).
 INTEGRATION = {"test_live", "test_security", "test_replay", "test_mcap_js", "test_sinks", "test_config",
                "test_untrusted_logs", "test_alertmanager", "test_silences"}
-SYSTEM = {"test_load", "test_robustness", "test_report", "test_alerting_service"}
+SYSTEM = {"test_load", "test_robustness", "test_report", "test_alerting_service", "test_views",
+          "test_readme"}
 SLOW_UNIT = {"test_exceedance_monte_carlo", "test_monte_carlo", "test_band_coverage"}
 SLOW_TESTS = {"test_direct_solve_against_a_30_digit_solve", "test_pipeline_with_the_table_matches_the_exact_pipeline"}
 
@@ -44,6 +45,17 @@ def pytest_collection_modifyitems(config, items):
         else:
             item.add_marker(pytest.mark.unit)
 
+
+
+@pytest.fixture(scope="session")
+def demo_log(tmp_path_factory):
+    """The whole demo, once per session (router, simulator and service, 150 times real time):
+    (the MCAP log's path, the demo's summary); its .rrd lies beside the log."""
+    from moorwatch.service.cli.commands import demo
+
+    out = tmp_path_factory.mktemp("demo")
+    summary = demo(str(out), speed=150.0, live=False)
+    return out / "moorwatch-demo.mcap", summary
 
 
 @pytest.fixture(scope="session")

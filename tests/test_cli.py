@@ -38,9 +38,31 @@ def test_analyze_tables_and_plots(capsys, tmp_path):
     assert code == 0
     assert "Table 2" in out and "Table 3" in out and "Weathervane" in out and "nose_axial" in out
     for name in ("mode_shapes.png", "force_spectra.png", "displacement_spectra.png", "nose_force_spectra.png",
-                 "line_force_spectra.png"):
+                 "boom_torque_spectra.png", "line_force_spectra.png"):
         f = tmp_path / name
         assert f.exists() and f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not (tmp_path / "sweep.png").exists()  # only a sweep draws over wind speed
+
+
+def test_sweep_plots_draw_loads_and_probabilities_over_wind_speed(capsys, tmp_path):
+    """`analyze --sweep --plots`: sweep.png, one panel pair per component; the titles state the
+    wind state; symmetric pairs of equal spectra are drawn once and named together."""
+    import matplotlib.image as mpimg
+
+    from moorwatch.model.analysis import analyze, prepare
+    from moorwatch.model.turbulence import WindState
+    from moorwatch.service.cli.analyze import _merge_equal, wind_title
+    from moorwatch.service.pipeline.modelfile import load_model
+
+    code, _, err = run(capsys, "analyze", "--sweep", "10:30:10", "--intensity", "0.1", "--plots", str(tmp_path))
+    assert code == 0 and "sweep.png" in err
+    img = mpimg.imread(tmp_path / "sweep.png")
+    assert img.shape[0] > 900 and img[..., :3].std() > 0.05
+    r = analyze(prepare(load_model(None)), WindState(20.0, 1.5))
+    assert wind_title(r) == "U = 20 m/s, sigma_u/v/w = 1.5/1.09/0.805 m/s, L_u/v/w = 170/98/53 m"
+    names = [ld.component for ld in r.loads]
+    merged = [label for label, _ in _merge_equal([(n, r.output_spectra[i]) for i, n in enumerate(names)])]
+    assert "line_1 = line_4" in merged and "line_2 = line_3" in merged and "spring_line" in merged
 
 
 def test_sweep_json_lists_each_speed(capsys):
@@ -179,3 +201,34 @@ def test_serve_checks_limits_and_rules_before_dialling_the_router(capsys, tmp_pa
                    '[zenoh]\nendpoints = ["tcp/127.0.0.1:9"]\n')  # nobody listens: it would wait
     code, _, err = run(capsys, "serve", "--config", str(cfg))
     assert code == 2 and "'line_9' is not an output of the model" in err
+
+
+def test_the_demo_live_view_fits_80_columns_and_prints_lines_off_a_terminal():
+    """The live table names every firing condition in full at 80 columns (it wraps, it does not
+    cut), and off a terminal the demo prints one line per update, not whole frames."""
+    import io
+
+    from rich.console import Console
+
+    from moorwatch.model.synthesis import Scenario, Segment, scenario_blocks
+    from moorwatch.service.cli.commands import live_line, live_rows, live_table
+    from moorwatch.service.pipeline.config import load_config
+    from moorwatch.service.pipeline.site import SitePipeline
+    from moorwatch.service.pipeline.sites import site_settings
+
+    cfg = load_config(None, sites=[{"id": "s1", "window_s": 60.0}])
+    pipe = SitePipeline(site_settings(cfg.sites[0]))
+    for b in scenario_blocks(Scenario("storm", (Segment(240.0, 30.0, None, 0.2),)), 20.0, 3, 1_800_000_000 * 10**9):
+        pipe.feed(b)
+    rows = live_rows(pipe, 4800, 2)
+    firing = dict(rows)[next(k for k, _ in rows if k.startswith("alerts firing"))]
+    assert "nose_lateral/overload (critical)" in firing
+    out = io.StringIO()
+    Console(file=out, width=80, force_terminal=False).print(live_table(rows))
+    text = out.getvalue()
+    assert max(len(x) for x in text.splitlines()) <= 80
+    flat = "".join(text.split())  # a wrapped value is still all there
+    assert "".join(firing.split()) in flat.replace("│", "")
+    line = live_line(rows)
+    assert "\n" not in line and "event time: 2027-01-15" in line
+    assert "samples accepted / inputs rejected: 4800 / 2" in line

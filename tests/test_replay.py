@@ -305,7 +305,14 @@ def test_replay_to_rerun_with_a_time_range(tmp_path):
     assert main(["replay", str(GOLDEN), "--rerun", "save", str(rrd), "--start", "1800000100",
                  "--end", "2027-01-15T08:04:10Z", "--out", str(tmp_path / "part.mcap")]) == 0
     entities = {ch.entity_path for ch in RrdReader(str(rrd)).stream()}
-    assert {"/golden/wind/U_m_s", "/golden/alerts", "/golden/model/structure"} <= entities
+    assert {"/golden/wind/speed/U_m_s", "/golden/alerts", "/golden/rejected", "/golden/model/structure",
+            "/golden/model/state/line_1"} <= entities
+    # a replay's log is on the samples' clock: log_time is the event time, as publish_time
+    with open(tmp_path / "part.mcap", "rb") as f:
+        times = [(m.log_time, m.publish_time) for _, _, m in make_reader(f).iter_messages()]
+    assert times and all(lt == pt for lt, pt in times)
+    scene = recorded(tmp_path / "part.mcap", "scene")
+    assert scene and {e["id"] for e in scene[0]["entities"]} >= {"structure", "element/line_1", "element/spring_line"}
     est = recorded(tmp_path / "part.mcap", "estimate")
     assert est and all(start <= e["time_ns"] <= end + 10**9 for e in est)
     wind = recorded(tmp_path / "part.mcap", "wind")

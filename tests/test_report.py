@@ -11,17 +11,9 @@ from mcap.reader import make_reader
 
 from moorwatch.replay.report import write_report
 from moorwatch.replay.stats import _Bins
-from moorwatch.service.cli.commands import demo
 
 pytestmark = pytest.mark.timeout(300)
 NS = 1_000_000_000
-
-
-@pytest.fixture(scope="module")
-def demo_log(tmp_path_factory):
-    out = tmp_path_factory.mktemp("demo")
-    summary = demo(str(out), speed=150.0, live=False)
-    return out / "moorwatch-demo.mcap", summary
 
 
 def test_the_report_of_the_demo_log_matches_the_log(demo_log, tmp_path):
@@ -71,6 +63,54 @@ def test_the_report_of_the_demo_log_matches_the_log(demo_log, tmp_path):
     page = (dest / "report.html").read_text()
     assert page.count("<img") == 4 and page.count("data:image/png;base64,") == 4
     assert "demo-site" in page and "Alert episodes" in page
+    # the configuration the log recorded, its limits in their units, and a summary in UTC on top
+    st = rep["settings"]
+    assert st["window_s"] == 300.0 and st["model_name"] == "aerostat_50m"
+    assert st["limits"]["boom_torque"] == 300_000.0 and st["units"]["boom_torque"] == "N m"
+    assert "300,000 N m" in page and "All times are UTC" in page
+    est_u = [(e["mean_speed_m_s"], e["time_ns"]) for e in est if e["sufficient"]]
+    assert rep["peak_wind"] == {"m_s": max(est_u)[0], "time_ns": max(est_u)[1]}
+    assert page.index("Summary") < page.index("Configuration") < page.index("Alert episodes")
+    assert f"Mean wind peaked at {max(est_u)[0]:.1f} m/s" in page
+
+
+def test_one_clock_for_every_plot_and_peaks_of_episodes_still_firing(demo_log, tmp_path):
+    """A log cut in the storm (a replay with --end): the series are on the samples' own UTC
+    clock, the alert bars start where the alerts say, and an episode still firing at the end
+    has the highest probability its rule read to the end of the log, not the one it fired at."""
+    import numpy as np
+
+    from moorwatch.replay.stats import LogStats
+    from moorwatch.service.cli.main import main
+
+    path, _ = demo_log
+    whole = LogStats([path]).sites["demo-site"]
+    start, end = whole.first_ns, whole.last_ns  # event time (the demo's log_time is its compressed wall clock)
+    cut = tmp_path / "cut.mcap"
+    stop_ns = start + int(0.55 * (end - start))
+    assert main(["replay", str(path), "--end", str(stop_ns / NS), "--out", str(cut)]) == 0
+    stats = LogStats([cut])
+    site = stats.sites["demo-site"]
+    t, _ = site.bins.series("U")
+    ests = []
+    with open(cut, "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages(topics=["/demo-site/estimate", "/demo-site/loads"]):
+            ests.append((ch.topic, json.loads(m.data)))
+    est_t = [d["time_ns"] for tp, d in ests if tp.endswith("estimate") and d["sufficient"]]
+    # each bin's middle lies within the sufficient estimates' own times (absolute, not from zero)
+    assert min(est_t) - site.bins.width_ns <= t.min() and t.max() <= max(est_t) + site.bins.width_ns
+    still = [ep for ep in stats.summary()["sites"]["demo-site"]["episodes"] if ep["ended_ns"] is None]
+    assert still, "a log cut in the storm ends with alerts firing"
+    rules = stats.rules_for("demo-site")
+    for ep in still:
+        w, c, basis = rules[(ep["component"], ep["kind"])]
+        key = f"p_{ep['kind']}" + ("" if basis == "exposure" else "_now")
+        read = [x[key] for tp, d in ests if tp.endswith("loads") and d["time_ns"] >= ep["started_ns"]
+                for x in d["components"] if x["component"] == ep["component"]]
+        assert ep["peak"] == pytest.approx(max(read))
+        assert np.isfinite(ep["peak"]) and ep["peak"] >= w
+    page = (write_report(cut, tmp_path / "rep") / "report.html").read_text()
+    assert "still firing at the end:" in page
 
 
 def test_time_series_bins_stay_bounded():

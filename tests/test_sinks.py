@@ -87,17 +87,23 @@ def test_rerun_recording_reads_back(tmp_path):
     rec = rr.RecordingStream("moorwatch-test")
     rec.save(str(path))
     cfg = load_config(None, sites=[{"id": "s1", "window_s": 60.0}])
-    sink = RerunSink(rec, {"s1": site_settings(cfg.sites[0]).structure})
+    sink = RerunSink(rec, {"s1": site_settings(cfg.sites[0])}, stream=False)
     _, _, n_loads = run_pipeline([sink])
     sink.close()
     del rec
-    entities = {}
+    entities: dict[str, int] = {}
+    chunks: dict[str, int] = {}
     for chunk in RrdReader(str(path)).stream():
         entities[chunk.entity_path] = entities.get(chunk.entity_path, 0) + chunk.to_record_batch().num_rows
+        chunks[chunk.entity_path] = chunks.get(chunk.entity_path, 0) + 1
     assert entities["/s1/model/structure"] >= 1
-    assert entities["/s1/wind/U_m_s"] > 50
-    assert entities["/s1/probability/slack/line_1"] == n_loads
-    assert "/s1/rms/nose_axial" in entities
+    assert entities["/s1/wind/speed/U_m_s"] > 50
+    assert entities["/s1/probability/slack/line_1"] >= n_loads  # the style (static) and one row per update
+    assert entities["/s1/probability/overload/threshold/warning_0_01"] >= n_loads
+    assert "/s1/rms/N/nose_axial" in entities and "/s1/rms/N_m/boom_torque" in entities
+    assert any(e.startswith("/s1/model/state/") for e in entities)  # the elements coloured by their state
+    # a saved recording: a few chunks per entity (its style, its rows), not one per flush
+    assert max(chunks.values()) <= 3, chunks
 
 
 def test_mcap_rotates_by_size_and_every_file_is_complete(tmp_path):

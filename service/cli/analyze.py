@@ -104,13 +104,35 @@ def _hull_outline(structure: Structure, n: int = 60) -> tuple[np.ndarray, np.nda
     return x, r
 
 
+def wind_title(result: AnalysisResult) -> str:
+    """The wind state of an analysis, for a plot's title."""
+    w = result.wind
+    su, sv, sw = w.sigmas_m_s
+    return (f"U = {w.mean_speed_m_s:g} m/s, sigma_u/v/w = {su:.3g}/{sv:.3g}/{sw:.3g}"
+            f" m/s, L_u/v/w = {w.length_u_m:.0f}/{w.length_v_m:.0f}/{w.length_w_m:.0f} m")
+
+
+def _merge_equal(curves: list[tuple[str, np.ndarray]]) -> list[tuple[str, np.ndarray]]:
+    """Curves equal to another (a symmetric pair) drawn once, labelled ``a = b``."""
+    out: list[list] = []
+    for label, y in curves:
+        for c in out:
+            if c[1].shape == y.shape and np.allclose(c[1], y, rtol=1e-6, atol=0.0):  # round-off: ~5e-9
+                c[0] += f" = {label}"
+                break
+        else:
+            out.append([label, y])
+    return [(a, b) for a, b in out]
+
+
 def write_plots(structure: Structure, result: AnalysisResult, out_dir: str | Path, n_shapes: int = 6) -> list[Path]:
     """PNG pictures: the lowest mode shapes (the paper's Figures 2 to 4) and the spectra
-    (Figures 5 to 8). Returns the files written."""
+    (Figures 5 to 8), each titled with the wind state. Returns the files written."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -127,17 +149,18 @@ def write_plots(structure: Structure, result: AnalysisResult, out_dir: str | Pat
 
     modes = result.modes
     n_shapes = min(n_shapes, modes.omega_rad_s.size)
-    fig, axes = plt.subplots(n_shapes, 2, figsize=(12, 2.6 * n_shapes), squeeze=False)
+    fig, axes = plt.subplots(n_shapes, 2, figsize=(12, 2.6 * n_shapes + 0.8), squeeze=False, layout="constrained")
     span = float(np.ptp(xyz, axis=0).max())
     for k in range(n_shapes):
         u = (structure.transform @ modes.shapes[:, k]).reshape(-1, 6)[:, :3]
-        scale = 0.12 * span / max(float(np.abs(u).max()), 1e-30)
+        umax = max(float(np.abs(u).max()), 1e-30)
+        scale = 0.12 * span / umax
         d = xyz + scale * u
         for col, (j, label) in enumerate(((2, "Z (down) m"), (1, "Y (port) m"))):
             ax = axes[k, col]
             if outline is not None:
                 ox, orr = outline
-                ax.plot(ox, orr, color="0.85", lw=1)
+                ax.plot(ox, orr + xyz[idx[spec.display.hull_nose], j], color="0.85", lw=1)
             for a, b in segs:
                 ax.plot(xyz[[idx[a], idx[b]], 0], xyz[[idx[a], idx[b]], j], color="0.7", lw=0.8)
                 ax.plot(d[[idx[a], idx[b]], 0], d[[idx[a], idx[b]], j], color="C0", lw=1.4)
@@ -145,10 +168,15 @@ def write_plots(structure: Structure, result: AnalysisResult, out_dir: str | Pat
             if j == 2:
                 ax.invert_yaxis()
             ax.set_ylabel(label)
-            ax.set_title(f"Mode {k + 1}: {modes.descriptions[k]}, {modes.omega_rad_s[k]:.3g} rad/s "
-                         f"({'side' if j == 2 else 'top'} view)", fontsize=9)
+            ax.set_title(f"Mode {k + 1}: {modes.descriptions[k]}, {modes.omega_rad_s[k]:.3g} rad/s, "
+                         f"zeta {modes.damping_ratio[k]:.3f} ({'side' if j == 2 else 'top'} view; drawn x "
+                         f"{scale:.3g}: largest displacement {0.12 * span:.1f} m)", fontsize=8)
         axes[k, 0].set_xlabel("X (aft) m")
-    fig.tight_layout()
+    fig.legend(handles=[Line2D([], [], color="0.7", lw=0.8, label="undeformed"),
+                        Line2D([], [], color="C0", lw=1.4, label="mode shape (scaled as stated)"),
+                        Line2D([], [], color="0.85", lw=1, label="hull outline")], loc="outside lower center",
+               ncol=3, fontsize=8)
+    fig.suptitle(f"Mode shapes ({result.method} modes) at {wind_title(result)}", fontsize=10)
     path = out / "mode_shapes.png"
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -157,17 +185,17 @@ def write_plots(structure: Structure, result: AnalysisResult, out_dir: str | Pat
     w = result.omega_rad_s
 
     def spectra_plot(name: str, title: str, curves: list[tuple[str, np.ndarray]], ylabel: str) -> None:
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        for label, s in curves:
-            ax.loglog(w, np.maximum(s, 1e-30), label=label)
-        ax.set_xlabel("omega, rad/s")
+        fig, ax = plt.subplots(figsize=(8, 5), layout="constrained")
+        styles = ["-", "--", "-.", ":"]
+        for i, (label, s) in enumerate(_merge_equal(curves)):
+            ax.loglog(w, np.maximum(s, 1e-30), label=label, color=f"C{i % 10}", ls=styles[(i // 10) % 4], lw=1.3)
+        ax.set_xlabel("omega (rad/s)")
         ax.set_ylabel(ylabel)
-        ax.set_title(title)
+        ax.set_title(f"{title}\n{wind_title(result)}", fontsize=9)
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="lower left")
         top = max(float(np.max(s)) for _, s in curves)
         ax.set_ylim(top * 1e-8, top * 3)
-        fig.tight_layout()
         p = out / name
         fig.savefig(p, dpi=90)
         plt.close(fig)
@@ -178,11 +206,88 @@ def write_plots(structure: Structure, result: AnalysisResult, out_dir: str | Pat
     spectra_plot("displacement_spectra.png", "Displacement spectra at the volumetric centre (Fig. 6)",
                  [(f"{c}", result.displacement_spectra[i]) for i, c in enumerate("XYZ")], "m^2/(rad/s)")
     names = [ld.component for ld in result.loads]
-    nose = [(n, result.output_spectra[i]) for i, n in enumerate(names) if not result.loads[i].tension_only]
+    nose = [(n, result.output_spectra[i]) for i, n in enumerate(names)
+            if not result.loads[i].tension_only and result.loads[i].unit == "N"]
+    torque = [(n, result.output_spectra[i]) for i, n in enumerate(names) if result.loads[i].unit == "N m"]
     lines = [(n, result.output_spectra[i]) for i, n in enumerate(names) if result.loads[i].tension_only]
     if nose:
-        spectra_plot("nose_force_spectra.png", "Nose force and boom torque spectra (Fig. 7)", nose,
-                     "N^2/(rad/s) or (N m)^2/(rad/s)")
+        spectra_plot("nose_force_spectra.png", "Nose force spectra (Fig. 7)", nose, "N^2/(rad/s)")
+    if torque:
+        spectra_plot("boom_torque_spectra.png", "Torque spectra (Fig. 7)", torque, "(N m)^2/(rad/s)")
     if lines:
         spectra_plot("line_force_spectra.png", "Line force spectra (Fig. 8)", lines, "N^2/(rad/s)")
     return written
+
+
+def write_sweep_plots(structure: Structure, results: list[AnalysisResult], out_dir: str | Path,
+                      exposure_s: float = 600.0) -> list[Path]:
+    """``sweep.png``: over the sweep's mean wind speeds, per component (small multiples) its
+    static load, RMS and design value (in its unit) and, with the model file's limits, the
+    probabilities the default alert rules read (overload within ``exposure_s``, a line's slack
+    now: the pipeline's own :func:`component_probabilities`) on a log scale with the default
+    thresholds. Returns the files written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from moorwatch.model.moments import SpectralMoments
+    from moorwatch.service.pipeline.site import component_probabilities
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    u = np.array([r.wind.mean_speed_m_s for r in results])
+    order = np.argsort(u)
+    u = u[order]
+    res = [results[i] for i in order]
+    names = [ld.component for ld in res[0].loads]
+    static = np.array([[ld.static for ld in r.loads] for r in res])
+    mom = SpectralMoments(*(np.array([[getattr(ld, m) for ld in r.loads] for r in res])
+                            for m in ("m0", "m1", "m2", "m4")))
+    lim_map = structure.spec.monitoring.limits or {}
+    limits = np.array([np.inf if lim_map.get(n) in (None, "none") else float(lim_map[n]) for n in names])
+    has = np.isfinite(limits)
+    line = np.array([ld.tension_only for ld in res[0].loads])
+    p_over, _, _, now_slack = component_probabilities(static, mom, has, np.where(has, limits, 1.0), line, exposure_s)
+    ncol = 3
+    nrow = int(np.ceil(len(names) / ncol))
+    fig, axes = plt.subplots(2 * nrow, ncol, figsize=(13, 4.2 * nrow + 1), squeeze=False, sharex=True,
+                             layout="constrained")
+    for i, n in enumerate(names):
+        a = axes[2 * (i // ncol)][i % ncol]
+        b = axes[2 * (i // ncol) + 1][i % ncol]
+        unit = res[0].loads[i].unit
+        a.plot(u, static[:, i], color="0.3", lw=1.2, label="static")
+        a.plot(u, np.sqrt(mom.m0[:, i]), color="#2166ac", lw=1.2, label="RMS")
+        a.plot(u, [r.loads[i].design for r in res], color="#b2182b", lw=1.2, ls="--",
+               label="design (static + k RMS)")
+        if has[i]:
+            a.axhline(limits[i], color="k", lw=0.8, ls=":", label=f"limit {limits[i]:,.0f} {unit}")
+        a.set_title(n, fontsize=9)
+        a.set_ylabel(unit, fontsize=8)
+        a.grid(alpha=0.3)
+        a.legend(fontsize=6, frameon=False)
+        if has[i]:
+            b.semilogy(u, np.maximum(p_over[:, i], 1e-12), color="#b2182b", lw=1.3,
+                       label=f"P(overload) in {exposure_s:g} s")
+        if line[i]:
+            b.semilogy(u, np.maximum(now_slack[:, i], 1e-12), color="#2166ac", lw=1.3, ls="--",
+                       label="P(slack) now")
+        for value, sev, color in ((0.01, "overload warning", "#e08214"), (0.1, "overload critical", "#b2182b")):
+            if has[i]:
+                b.axhline(value, color=color, lw=0.7, ls=":")
+                b.annotate(f"{sev} {value:g}", (u[0], value), fontsize=6, color=color, va="bottom")
+        b.set_ylim(1e-8, 1.5)
+        b.grid(alpha=0.3)
+        b.legend(fontsize=6, frameon=False, loc="lower right")
+        b.set_xlabel("mean wind speed (m/s)", fontsize=8)
+    for j in range(len(names), nrow * ncol):
+        axes[2 * (j // ncol)][j % ncol].set_visible(False)
+        axes[2 * (j // ncol) + 1][j % ncol].set_visible(False)
+    w = res[0].wind
+    fig.suptitle(f"Loads and probabilities over mean wind speed (sigma_u = {w.sigma_u_m_s:.3g} m/s at "
+                 f"{w.mean_speed_m_s:g} m/s; the model file's limits; default alert thresholds)", fontsize=10)
+    path = out / "sweep.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return [path]

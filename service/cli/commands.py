@@ -27,17 +27,19 @@ def log_metadata(cfg: ServiceConfig) -> dict[str, dict[str, str]]:
     return {"configuration": {"json": cfg.model_dump_json()}, "models": models}
 
 
-def _sinks(cfg: ServiceConfig, structures: dict, extra: list | None = None) -> list:
+def _sinks(cfg: ServiceConfig, settings: dict, extra: list | None = None) -> list:
+    """The configured sinks; ``settings``: each site's SiteSettings (the Rerun view draws its rules)."""
     sinks: list = list(extra or [])
     if cfg.mcap.path:
         sinks.append(McapSink(cfg.mcap.path, metadata=log_metadata(cfg),
                               rotate_bytes=int(cfg.mcap.rotate_mb * 1e6) if cfg.mcap.rotate_mb else None,
-                              rotate_s=cfg.mcap.rotate_s))
+                              rotate_s=cfg.mcap.rotate_s, log_time=cfg.mcap.log_time,
+                              structures={s: st.structure for s, st in settings.items()}))
     if cfg.rerun.mode != "off":
         from moorwatch.service.rerun_sink import RerunSink, open_recording
 
         rec = open_recording("moorwatch", cfg.rerun.mode, cfg.rerun.url, cfg.rerun.path or "moorwatch.rrd")
-        sinks.append(RerunSink(rec, structures))
+        sinks.append(RerunSink(rec, settings, stream=cfg.rerun.mode != "save"))
     return sinks
 
 
@@ -48,7 +50,7 @@ def serve(config_path: str | None, rerun: dict | None = None) -> int:
 
     cfg = load_config(config_path, **({"rerun": rerun} if rerun else {}))
     cache: dict = {}
-    structures = {sc.id: site_settings(sc, cache).structure for sc in cfg.sites}
+    settings = {sc.id: site_settings(sc, cache) for sc in cfg.sites}
     metrics_addr = cfg.metrics.address() if cfg.metrics.listen else None
     logs = _log_alerts()
     stop = stop_on_signals()
@@ -72,7 +74,7 @@ def serve(config_path: str | None, rerun: dict | None = None) -> int:
             metrics = MetricsSink({sc.id: sc.window_s for sc in cfg.sites}, extra=lambda: _service_counts(holder))
             extra.append(metrics)
             server = MetricsServer(metrics, *metrics_addr)
-        service = build_service(cfg, session, _sinks(cfg, structures, extra))
+        service = build_service(cfg, session, _sinks(cfg, settings, extra))
         holder["service"] = service
         # what exists now (modules, models, pipelines) lives as long as the process: out of the
         # garbage collector's full passes, which otherwise scan it all, 35 ms each at 200 sites,
@@ -290,7 +292,8 @@ def demo(out_dir: str = "demo-output", speed: float = 25.0, seed: int = 7, live:
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     site = "demo-site"
     cfg = load_config(None, sites=[SiteConfig(id=site, window_s=300.0)], zenoh={"endpoints": [endpoint]},
-                      mcap={"path": str(mcap_path)}, rerun={"mode": "save", "path": str(rrd_path)})
+                      mcap={"path": str(mcap_path), "log_time": "event"},
+                      rerun={"mode": "save", "path": str(rrd_path)})
     console = Console()
     storm = scenario_by_name("storm")
     memory = MemorySink()
@@ -298,8 +301,9 @@ def demo(out_dir: str = "demo-output", speed: float = 25.0, seed: int = 7, live:
             open_session("client", [endpoint]) as sim_session:
         settings = site_settings(cfg.sites[0])
         rec = open_recording("moorwatch-demo", "save", path=str(rrd_path))
-        sinks = [memory, McapSink(mcap_path, metadata=log_metadata(cfg)),
-                 RerunSink(rec, {site: settings.structure})]
+        sinks = [memory, McapSink(mcap_path, metadata=log_metadata(cfg), log_time=cfg.mcap.log_time,
+                                 structures={site: settings.structure}),
+                 RerunSink(rec, {site: settings}, stream=False)]
         service = build_service(cfg, svc_session, sinks)
         time.sleep(0.3)
         blocks = scenario_blocks(storm, 20.0, seed, first_sample_ns(storm.duration_s, speed))
@@ -311,19 +315,19 @@ def demo(out_dir: str = "demo-output", speed: float = 25.0, seed: int = 7, live:
         sender.start()
         pipe = service.pipelines[site]
         if live and console.is_terminal:
-            with Live(_table(pipe, service), console=console, refresh_per_second=4) as lv:
+            with Live(live_table(_rows(pipe, service)), console=console, refresh_per_second=4) as lv:
                 while not done.wait(0.25):
-                    lv.update(_table(pipe, service))
+                    lv.update(live_table(_rows(pipe, service)))
                 service.wait_idle()
-                lv.update(_table(pipe, service))
-        else:
+                lv.update(live_table(_rows(pipe, service)))
+        else:  # not a terminal: a line every 10 s, never a redrawn frame
             last = 0.0
             while not done.wait(0.25):
                 if time.monotonic() - last > 10:
-                    console.print(_table(pipe, service))
+                    print(live_line(_rows(pipe, service)), flush=True)
                     last = time.monotonic()
             service.wait_idle()
-            console.print(_table(pipe, service))
+            print(live_line(_rows(pipe, service)), flush=True)
         time.sleep(0.5)
         service.close()
     summary = _summary(memory)
@@ -359,30 +363,54 @@ def _summary(mem: MemorySink) -> dict:
             "loads": len(mem.loads), "alerts": [a.model_dump() for a in mem.alerts]}
 
 
-def _table(pipe, service):
-    from rich.table import Table
-
-    t = Table(title="moorwatch: live", expand=False)
-    for col in ("event time (UTC)", "U m/s", "TI", "top P(overload)", "top P(slack)", "firing", "outside linear model",
-                "samples", "rejected"):
-        t.add_column(col, justify="right")
+def live_rows(pipe, accepted: int, rejected: int) -> list[tuple[str, str]]:
+    """What the demo's live view shows of a site's pipeline, as (label, value) rows: event time,
+    wind, the highest probabilities with their components, the conditions firing (one per
+    condition at its highest severity), the components outside the linear model, the counts."""
     e, ld = pipe.last_estimate, pipe.last_loads
-    when = time.strftime("%H:%M:%S", time.gmtime(e.time_ns / NS)) if e else "-"
-    u = f"{e.mean_speed_m_s:.1f}" if e and e.mean_speed_m_s else "-"
+    when = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(e.time_ns / NS)) if e else "-"
+    if e is not None and not e.sufficient:
+        when += " (not enough data)"
+    u = f"{e.mean_speed_m_s:.1f} m/s" if e and e.mean_speed_m_s else "-"
     ti = f"{e.turbulence_intensity:.3f}" if e and e.turbulence_intensity else "-"
     po = ps = "-"
+    # the components whose rules are on (the spring line's slack rule is off by default: slack by design)
+    watched = {(r.component, r.kind) for r in pipe.settings.rules if r.enabled}
     if ld:
-        over = max(((c.p_overload or 0.0), c.component) for c in ld.components)
-        slack = max(((c.p_slack or 0.0), c.component) for c in ld.components)
-        po, ps = f"{over[0]:.3g} {over[1]}", f"{slack[0]:.3g} {slack[1]}"
-    conds = pipe.firing_conditions()  # one per condition, at its highest severity
-    crit = sum(1 for c in conds if c["severity"] == "critical")
-    firing = f"{len(conds)} ({crit} critical)" if conds else "0"
+        over = max((((c.p_overload or 0.0), c.component) for c in ld.components
+                    if (c.component, "overload") in watched), default=None)
+        slack = max((((c.p_slack_now or 0.0), c.component) for c in ld.components
+                     if (c.component, "slack") in watched), default=None)
+        po = "-" if over is None else f"{over[0]:.3g} ({over[1]})"
+        ps = "-" if slack is None else f"{slack[0]:.3g} ({slack[1]})"
+    conds = pipe.firing_conditions()
+    firing = ", ".join(f"{c['condition'].split('/', 1)[-1]} ({c['severity']})" for c in conds) or "none"
     outside = ", ".join(c.component for c in ld.components if not c.linear_valid) if ld else ""
-    nodata = " (no data)" if e is not None and not e.sufficient else ""
-    t.add_row(when + nodata, u, ti, po, ps, firing, outside or "-", str(service.monitor.counts.accepted),
-              str(sum(service.monitor.rejections.values())))
+    return [("event time", when), ("mean wind U", u), ("turbulence intensity", ti),
+            ("highest P(overload) within the exposure", po), ("highest P(slack) now", ps),
+            (f"alerts firing ({len(conds)})", firing), ("outside the linear model", outside or "none"),
+            ("samples accepted / inputs rejected", f"{accepted} / {rejected}")]
+
+
+def live_table(rows: list[tuple[str, str]]):
+    """The rows as a two-column table: fits 80 columns, long values wrap instead of being cut."""
+    from rich.table import Table
+
+    t = Table(title="moorwatch: live", show_header=False, expand=False)
+    t.add_column("", style="bold", no_wrap=True)
+    t.add_column("", overflow="fold")
+    for k, v in rows:
+        t.add_row(k, v)
     return t
+
+
+def live_line(rows: list[tuple[str, str]]) -> str:
+    """The rows as one line of text (a log or a pipe gets lines, not redrawn frames)."""
+    return "; ".join(f"{k}: {v}" for k, v in rows)
+
+
+def _rows(pipe, service) -> list[tuple[str, str]]:
+    return live_rows(pipe, service.monitor.counts.accepted, sum(service.monitor.rejections.values()))
 
 
 def recover(path: str, out: str | None) -> tuple[int, Path]:

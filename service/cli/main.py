@@ -205,7 +205,31 @@ def build_parser() -> argparse.ArgumentParser:
     rr_ = sub.add_parser("report", help="a log's wind, alerts and probabilities: PNG plots and an HTML page")
     rr_.add_argument("log", nargs="+", metavar="LOG.mcap")
     rr_.add_argument("--out", help="folder (default <log>-report beside the log)")
+
+    la = sub.add_parser("layout", help="a Foxglove layout (JSON) for a site's log: plots, 3D scene, alert log")
+    la.add_argument("--site", required=True, help="the site's id, as its topics (/<site>/...) name it")
+    la.add_argument("--model", metavar="MODEL.toml", help="its model file (default the embedded aerostat_50m)")
+    la.add_argument("--out", metavar="LAYOUT.json", help="where to write it (default: standard output)")
     return ap
+
+
+def _layout(args: argparse.Namespace) -> int:
+    import json
+    import re
+
+    from moorwatch.model.analysis import prepare
+    from moorwatch.service.foxglove_layout import layout
+    from moorwatch.service.pipeline.modelfile import load_model
+
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", args.site):
+        raise UsageError(f"--site {args.site!r}: expected a site id (letters, digits, _ . -)")
+    text = json.dumps(layout(args.site, prepare(load_model(args.model))), indent=2) + "\n"
+    if args.out:
+        Path(args.out).write_text(text)
+        print(f"wrote {args.out}: open it in Foxglove (Layouts, Import from file) with the site's log")
+    else:
+        print(text, end="")
+    return 0
 
 
 def parse_duration(text: str) -> float:
@@ -235,7 +259,13 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from moorwatch.model.analysis import analyze, prepare
-    from moorwatch.service.cli.analyze import render_sweep, render_tables, result_to_dict, write_plots
+    from moorwatch.service.cli.analyze import (
+        render_sweep,
+        render_tables,
+        result_to_dict,
+        write_plots,
+        write_sweep_plots,
+    )
     from moorwatch.service.pipeline.modelfile import load_model
 
     if args.plots and Path(args.plots).exists() and not Path(args.plots).is_dir():
@@ -260,6 +290,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
             console.print(f"[yellow]outside the linear model (line may go slack): {', '.join(invalid)}[/yellow]")
     if args.plots:
         files = write_plots(structure, results[-1], args.plots)
+        if args.sweep:
+            files += write_sweep_plots(structure, results, args.plots)
         print("wrote " + ", ".join(str(f) for f in files), file=sys.stderr)
     return 0
 
@@ -308,6 +340,8 @@ def main(argv: list[str] | None = None) -> int:
             from moorwatch.service.cli import replay as rc
 
             return {"replay": rc.run_replay, "compare": rc.run_compare, "report": rc.run_report}[args.command](args)
+        if args.command == "layout":
+            return _layout(args)
         if args.command == "recover":
             n, dst = commands.recover(args.file, args.out)
             print(f"recovered {n} messages into {dst}")

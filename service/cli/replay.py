@@ -102,27 +102,28 @@ def run_replay(args) -> int:
         check_recorded_models(files[0], rec_cfg, models)  # before anything is written
     eff = cfg or rec_cfg
     sinks: list = []
+    settings: dict = {}
+    if eff is not None and (args.out or args.rerun):
+        from moorwatch.replay.run import recorded_structures
+        from moorwatch.service.pipeline.sites import site_settings
+
+        cache = recorded_structures(files[0], eff, models) if cfg is None else {}
+        settings = {sc.id: site_settings(sc, cache) for sc in eff.sites}
     if args.out:
         if eff is None:
             from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig
 
             eff = ServiceConfig(sites=[SiteConfig(id=args.site[0] if args.site else "replay")])
-        sinks.append(McapSink(args.out, metadata=_metadata(eff, models, files)))
+        sinks.append(McapSink(args.out, metadata=_metadata(eff, models, files), log_time="event",
+                              structures={s: st.structure for s, st in settings.items()}))
     if args.rerun:
         from moorwatch.service.pipeline.config import rerun_override
-        from moorwatch.service.pipeline.sites import site_settings
         from moorwatch.service.rerun_sink import RerunSink, open_recording
 
         ov = rerun_override(args.rerun)
         if ov["mode"] != "off":
             rec = open_recording("moorwatch-replay", ov["mode"], ov.get("url"), ov.get("path"))
-            structures = {}
-            if eff is not None:
-                from moorwatch.replay.run import recorded_structures
-
-                cache = recorded_structures(files[0], eff, models) if cfg is None else {}
-                structures = {sc.id: site_settings(sc, cache).structure for sc in eff.sites}
-            sinks.append(RerunSink(rec, structures))
+            sinks.append(RerunSink(rec, settings, stream=ov["mode"] != "save"))
     bar, update = _progress_bar()
     try:
         with bar:

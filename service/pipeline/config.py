@@ -99,6 +99,9 @@ class ZenohConfig(_Strict):
 
 class McapConfig(_Strict):
     path: str | None = "logs/moorwatch.mcap"
+    log_time: Literal["received", "event"] = Field(
+        "received", description="each record's MCAP log_time: when the service received it (wall clock) or its "
+        "event time (the samples' own); publish_time is always the event time")
     rotate_mb: float | None = Field(None, gt=0)
     rotate_s: float | None = Field(None, gt=0)
 

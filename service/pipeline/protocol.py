@@ -344,11 +344,122 @@ def _explain_errors(errors: list, prefix: str = "", skip: int = 0) -> str:
     return "; ".join(parts)
 
 
+#: every message field's title (with its unit) and description, for the JSON Schemas that
+#: Foxglove and other tools show (pydantic's automatic titles read "U M S", "Time Ns")
+FIELDS: dict[str, tuple[str, str]] = {
+    "v": ("Protocol version", "the message format's version: 1"),
+    "site": ("Site", "the site's id, as in the configuration"),
+    "sensor": ("Sensor", "the sender's name for the sonic (free text)"),
+    "samples": ("Samples", "the sonic samples of the block, in time order"),
+    "time_ns": ("Time (ns, UTC)", "event time: the sample's own timestamp, integer nanoseconds since the Unix "
+                "epoch (UTC)"),
+    "u_m_s": ("u (m/s)", "wind along the sensor's x axis (its heading), m/s"),
+    "v_m_s": ("v (m/s)", "wind along the sensor's y axis (to the left of x), m/s"),
+    "w_m_s": ("w (m/s)", "wind along the sensor's z axis (up), m/s"),
+    "temperature_k": ("Sonic temperature (K)", "the sonic's virtual temperature, K"),
+    "diagnostic": ("Diagnostic word", "the vendor's diagnostic word (0 = good)"),
+    "valid": ("Valid", "the vendor's validity flag (false: the sample is rejected)"),
+    "window_start_ns": ("Window start (ns, UTC)", "the first sample time of the estimation window, ns since the "
+                        "Unix epoch (UTC)"),
+    "mean_speed_m_s": ("Mean wind speed (m/s)", "the window's mean horizontal wind speed U, m/s"),
+    "direction_deg": ("Wind direction (deg)", "where the mean wind comes from, degrees clockwise from north"),
+    "sigma_u_m_s": ("sigma_u (m/s)", "RMS of the longitudinal turbulence (along the mean wind), m/s"),
+    "sigma_v_m_s": ("sigma_v (m/s)", "RMS of the lateral turbulence, m/s"),
+    "sigma_w_m_s": ("sigma_w (m/s)", "RMS of the vertical turbulence, m/s"),
+    "turbulence_intensity": ("Turbulence intensity (-)", "sigma_u / U, dimensionless"),
+    "count": ("Samples in the window", "accepted samples in the estimation window"),
+    "availability": ("Availability (-)", "accepted samples over those expected in the window, 0 to 1"),
+    "integral_time_s": ("Integral time scale (s)", "T_u of the longitudinal turbulence, s"),
+    "length_scale_u_m": ("Length scale L_u (m)", "the longitudinal integral length scale U T_u, m"),
+    "length_scale_rel_uncertainty": ("L_u relative uncertainty (-)", "one standard uncertainty of L_u over L_u"),
+    "sigma_u_rel_uncertainty": ("sigma_u relative uncertainty (-)", "one standard uncertainty of sigma_u over "
+                                "sigma_u, sqrt(T_u / 2 W)"),
+    "sufficient": ("Sufficient", "the window holds enough good data for loads to be computed"),
+    "flags": ("Flags", "why an estimate is not sufficient or what is doubtful about it"),
+    "exposure_s": ("Exposure (s)", "the time the exposure probabilities refer to, s"),
+    "wind_m_s": ("Mean wind speed (m/s)", "the mean wind speed the loads were computed at, m/s"),
+    "method": ("Response method", "how the modal response was computed (complex or real modes)"),
+    "components": ("Components", "one entry per load component of the model"),
+    "component": ("Component", "the load component's name in the model file (line_1, nose_axial, ...)"),
+    "unit": ("Unit", "the component's unit: N, or N m for a torque"),
+    "static": ("Static load (N or N m)", "the static (mean-wind) load, in the component's unit"),
+    "rms": ("Load RMS (N or N m)", "the RMS of the gust response, in the component's unit"),
+    "design": ("Design value (N or N m)", "static + k_design RMS (the paper's design value), in the component's "
+               "unit"),
+    "upcrossing_rate_hz": ("Up-crossing rate (Hz)", "the mean rate of zero up-crossings of the dynamic load, Hz"),
+    "limit": ("Limit (N or N m)", "the allowable |load|, in the component's unit; null: not monitored"),
+    "p_overload": ("P(overload) within the exposure (-)", "probability that |load| exceeds the limit at least once "
+                   "within the exposure"),
+    "p_slack": ("P(slack) within the exposure (-)", "probability that a tension-only line goes slack at least "
+                "once within the exposure"),
+    "p_overload_now": ("P(overload) now (-)", "point-in-time probability that |load| exceeds the limit (the "
+                       "fraction of time)"),
+    "p_slack_now": ("P(slack) now (-)", "point-in-time probability that the line is slack (the fraction of time): "
+                    "the paper's slack-line criterion"),
+    "expected_max": ("Expected maximum (N or N m)", "the expected largest load within the exposure"),
+    "linear_valid": ("Linear model valid", "false where a line's static tension is less than k_design RMS: the "
+                     "line goes slack and the linear model no longer holds"),
+    "validity": ("Validity", "why the linear model does not hold (null where it does)"),
+    "p_overload_band": ("P(overload) band (-)", "5 to 95 % band of p_overload from the estimate's uncertainty"),
+    "p_slack_band": ("P(slack) band (-)", "5 to 95 % band of p_slack from the estimate's uncertainty"),
+    "p_overload_now_band": ("P(overload) now band (-)", "5 to 95 % band of p_overload_now"),
+    "p_slack_now_band": ("P(slack) now band (-)", "5 to 95 % band of p_slack_now"),
+    "identity": ("Alert identity", "site/component/kind/severity: stable across restarts"),
+    "kind": ("Kind", "overload or slack"),
+    "severity": ("Severity", "warning or critical"),
+    "from_state": ("From state", "the alert's state before the transition"),
+    "to_state": ("To state", "the alert's state after the transition"),
+    "probability": ("Probability (-)", "the probability the rule read at the transition"),
+    "peak_probability": ("Peak probability (-)", "the highest probability the rule read in this episode"),
+    "started_ns": ("Episode start (ns, UTC)", "when the episode began (pending), ns since the Unix epoch (UTC)"),
+    "ended_ns": ("Episode end (ns, UTC)", "when the episode cleared, ns since the Unix epoch (UTC)"),
+    "current": ("Current", "a reply to a query of the current state, not a transition"),
+    "condition": ("Condition", "site/component/kind: one alert per condition at its highest severity"),
+    "inhibited": ("Inhibited", "a warning whose condition's critical alert is active"),
+    "basis": ("Basis", "what the rule reads: exposure (within the exposure) or now (point in time)"),
+    "bound": ("Bound", "central (the estimate) or upper (the top of its band)"),
+    "band": ("Band (-)", "5 to 95 % band of the probability the rule reads"),
+    "summary": ("Summary", "one line for a person"),
+    "labels": ("Labels", "the rule's own labels, for routing"),
+    "runbook": ("Runbook", "where the crew's instructions are"),
+    "silenced": ("Silenced", "a silence holds it: published, not routed to the Alertmanager"),
+    "silence_id": ("Silence id", "the silence or acknowledgement that holds it"),
+    "silenced_until_ns": ("Silenced until (ns, UTC)", "when the silence ends, ns since the Unix epoch (UTC)"),
+    "acknowledged_by": ("Acknowledged by", "who acknowledged it (until its condition clears)"),
+    "action": ("Action", "silence, acknowledge or expire"),
+    "by": ("By", "who: a name a crew can call"),
+    "reason": ("Reason", "why (a silence needs one)"),
+    "until_ns": ("Until (ns, UTC)", "the end, ns since the Unix epoch (UTC)"),
+    "duration_s": ("Duration (s)", "how long, s (at most 7 days)"),
+    "id": ("Id", "the silence's id"),
+    "starts_ns": ("Starts (ns, UTC)", "ns since the Unix epoch (UTC)"),
+    "ends_ns": ("Ends (ns, UTC)", "ns since the Unix epoch (UTC)"),
+}
+#: each message's schema name: the same in the MCAP log, the JSON Schema's title and docs/schemas
+SCHEMA_NAMES = {"SonicSample": "moorwatch.SonicSample", "WindMessage": "moorwatch.Wind",
+                "EstimateMessage": "moorwatch.Estimate", "LoadsMessage": "moorwatch.Loads",
+                "AlertMessage": "moorwatch.Alert", "ComponentLoad": "moorwatch.ComponentLoad",
+                "SilenceRequest": "moorwatch.SilenceRequest", "SilenceMessage": "moorwatch.Silence"}
+
+
+def _annotate(schema: dict) -> dict:
+    """Titles and descriptions from :data:`FIELDS` on every property (a model's own description
+    of a field is kept), and the schema names of :data:`SCHEMA_NAMES` as titles."""
+    for sub in [schema, *schema.get("$defs", {}).values()]:
+        if sub.get("title") in SCHEMA_NAMES:
+            sub["title"] = SCHEMA_NAMES[sub["title"]]
+        for name, prop in sub.get("properties", {}).items():
+            title, desc = FIELDS[name]  # a new field without an entry fails here, at the first schema
+            prop["title"] = title
+            prop.setdefault("description", desc)
+    return schema
+
+
 @functools.cache
 def _schemas() -> str:
-    return json.dumps({m.__name__: m.model_json_schema() for m in (SonicSample, WindMessage, EstimateMessage,
-                                                                    LoadsMessage, AlertMessage, ComponentLoad,
-                                                                    SilenceRequest, SilenceMessage)})
+    return json.dumps({m.__name__: _annotate(m.model_json_schema()) for m in (
+        SonicSample, WindMessage, EstimateMessage, LoadsMessage, AlertMessage, ComponentLoad, SilenceRequest,
+        SilenceMessage)})
 
 
 def schemas() -> dict[str, dict]:

@@ -1,8 +1,11 @@
 """Sinks: where the pipeline's inputs and outputs are written (MCAP; Zenoh in moorwatch.service.live).
 
 A sink takes: accepted raw samples, rejected inputs with their reasons, and the pipeline's
-events (estimates, loads, alert transitions). Every record carries log_time = when the service
-received (or produced) it, wall clock, and publish_time = its event time.
+events (estimates, loads, alert transitions). Every MCAP record carries publish_time = its event
+time and log_time = either when the service received (or produced) it, wall clock (``log_time =
+"received"``, the live service's default: a viewer's timeline then shows what the crew saw when,
+lags included) or its event time (``"event"``: replays and the demo, so that a replayed day
+spans a day on Foxglove's timeline, not the minute it took to replay).
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import logging
 import os
 import time
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 from mcap.writer import CompressionType, Writer
 
@@ -46,6 +49,8 @@ REJECTED_SCHEMA = {
     "type": "object",
     "properties": {"site": {"type": "string"}, "reason": {"type": "string"}, "detail": {"type": "string"},
                    "time_ns": {"type": ["integer", "null"]}, "payload": {"type": ["string", "null"]},
+                   "received_ns": {"type": "integer", "description": "when the service received the message "
+                                   "(wall clock, ns since the Unix epoch)"},
                    "position": {"type": "integer", "description": "a sample the estimator rejected: its index "
                                 "among the message's valid samples (its JSON is the payload)"},
                    "count": {"type": "integer", "description": "how many rejections of this reason the record "
@@ -55,7 +60,10 @@ REJECTED_SCHEMA = {
 WIND_RECORD_SCHEMA = {
     "title": "moorwatch.WindRecord",
     "type": "object",
-    "properties": {"site": {"type": "string"}, "samples": {"type": "array", "items": schemas()["SonicSample"]}},
+    "properties": {"site": {"type": "string"}, "samples": {"type": "array", "items": schemas()["SonicSample"]},
+                   "received_ns": {"type": "integer", "description": "when the service received the message, ns "
+                                   "since the Unix epoch (wall clock): what replay feeds the pipeline as the "
+                                   "receive time, whatever the record's log_time"}},
     "required": ["site", "samples"],
 }
 
@@ -95,7 +103,9 @@ class NullSink:
 class McapSink:
     """An MCAP log: per site the channels ``/<site>/wind`` (accepted raw samples),
     ``/<site>/rejected`` (rejected inputs with reason), ``/<site>/estimate``, ``/<site>/loads``,
-    ``/<site>/alerts`` and ``/<site>/log`` (alerts as foxglove.Log); JSON schemas on every
+    ``/<site>/alerts``, ``/<site>/log`` (alerts as foxglove.Log) and, for the sites of
+    ``structures`` (site -> Structure), ``/<site>/scene`` (the structure as a foxglove.SceneUpdate,
+    whole at the first loads, then each element whose state changes); JSON schemas on every
     channel; a metadata record with the configuration and the model; zstd chunks; flushed at
     least every ``flush_s`` of wall time; rotated to a new numbered file past ``rotate_bytes``
     or ``rotate_s``; finished on :meth:`close`.
@@ -108,7 +118,15 @@ class McapSink:
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
                  flush_s: float = 1.0, rotate_bytes: int | None = None, rotate_s: float | None = None,
-                 chunk_size: int = 256 * 1024, retry_s: float = 5.0, opener=open):
+                 chunk_size: int = 256 * 1024, retry_s: float = 5.0, opener=open,
+                 log_time: Literal["received", "event"] = "received", structures: dict | None = None):
+        from moorwatch.service.pipeline.scene import SceneState
+
+        self.structures = dict(structures or {})
+        self._scenes = {site: SceneState.of(st) for site, st in self.structures.items()}
+        if log_time not in ("received", "event"):
+            raise ValueError(f"log_time {log_time!r}: expected 'received' or 'event'")
+        self.event_log_time = log_time == "event"
         self.base = Path(path)
         self.base.parent.mkdir(parents=True, exist_ok=True)
         self.metadata = metadata or {}
@@ -149,6 +167,8 @@ class McapSink:
 
     def _write(self, topic: str, schema_name: str, schema: dict[str, Any], payload: bytes, log_ns: int,
                pub_ns: int) -> None:
+        if self.event_log_time:
+            log_ns = pub_ns
         if self._broken_since is not None and not self._reopen():
             self.records_lost += 1
             return
@@ -229,14 +249,15 @@ class McapSink:
         if not samples:
             return
         # the samples are finite (the estimator accepted them): pydantic's JSON is exact
-        body = b'{"site": ' + json.dumps(site).encode() + b', "samples": ' + SAMPLES.dump_json(
-            samples, exclude_none=True) + b"}"
+        body = b'{"site": ' + json.dumps(site).encode() + b', "received_ns": ' + str(int(recv_ns)).encode() + \
+            b', "samples": ' + SAMPLES.dump_json(samples, exclude_none=True) + b"}"
         self._write(f"/{site}/wind", "moorwatch.WindRecord", WIND_RECORD_SCHEMA, body, recv_ns, samples[0].time_ns)
 
     def rejected(self, site: str, reason: str, detail: str, time_ns: int | None, payload: bytes | None,
                  recv_ns: int, position: int | None = None, count: int = 1) -> None:
         text = None if payload is None else payload[:2048].decode("utf-8", errors="replace")
-        rec = {"site": site, "reason": reason, "detail": detail, "time_ns": time_ns, "payload": text}
+        rec = {"site": site, "reason": reason, "detail": detail, "time_ns": time_ns, "payload": text,
+               "received_ns": int(recv_ns)}
         if position is not None:
             rec["position"] = position
         if count != 1:
@@ -259,6 +280,16 @@ class McapSink:
         for m in ev.silences:
             self._write(f"/{site}/silences", "moorwatch.Silence", sch["SilenceMessage"], ev.encoded(m), recv_ns,
                         m.time_ns)
+        scene = self._scenes.get(site)
+        if scene is not None and (ev.loads or ev.alerts):
+            from moorwatch.service.pipeline.scene import SCENE_UPDATE_SCHEMA, scene_update
+
+            full = not scene.states
+            changed = scene.update(ev)
+            if changed or full:
+                t = ev.loads[-1].time_ns if ev.loads else ev.alerts[-1].time_ns
+                body = json.dumps(scene_update(site, self.structures[site], t, changed, full)).encode()
+                self._write(f"/{site}/scene", "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA, body, recv_ns, t)
 
     def flush(self) -> None:
         """End the open chunk and write it out, so a crash loses nothing written so far."""

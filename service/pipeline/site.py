@@ -428,9 +428,14 @@ def _responses(pipes: list[SitePipeline], winds: list[WindState],
     return static, mom
 
 
-def _probabilities(static, moments: SpectralMoments, has, limits, line, exposure):
-    """(p_over, p_slack, now_over, now_slack), each (n, o). NaN without a limit (overload) or
-    where the component is not a line (slack)."""
+def component_probabilities(static, moments: SpectralMoments, has, limits, line, exposure):
+    """The published probabilities of ``o`` components at ``n`` wind states: ``static`` (n, o)
+    in N or N m, ``moments`` of the dynamic parts (n, o), ``has`` (o,) bool: a limit is set,
+    ``limits`` (o,) N or N m (> 0), ``line`` (o,) bool: tension-only, ``exposure`` s. Returns
+    (p_over, p_slack, now_over, now_slack), each (n, o): overload is |load| beyond the limit
+    (two-sided, within the exposure), slack a line's tension below zero (within the exposure);
+    the ``now`` ones are point-in-time. NaN without a limit (overload) or where the component is
+    not a line (slack)."""
     m0, m1, m2 = moments.m0, moments.m1, moments.m2
     # overload: |load| beyond the limit, the band [-limit, limit] left at least once (two-sided)
     p_over = np.where(has, two_sided_exceedance_probabilities(static, m0, m1, m2, limits, -limits, exposure), np.nan)
@@ -491,7 +496,7 @@ def _moved(pipes: list[SitePipeline], estimates: list[WindEstimate], winds: list
 
 def _bands(pipes: list[SitePipeline], every: tuple, n: int) -> tuple[list, list]:
     """The 5 to 95 % band of every probability from ``every`` (the four probability arrays of
-    :func:`_probabilities` over the central states, rows 0..n-1, then each block of n moved
+    :func:`component_probabilities` over the central states, rows 0..n-1, then each block of n moved
     states of :func:`_moved`): in probit space z = Phi^-1(P) the inputs' effects add in
     quadrature (independent errors, first order), and the band is Phi(z -/+ z_band sd_z)."""
     zb = np.array([p.settings.band_z for p in pipes])[:, None]
@@ -547,8 +552,9 @@ def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
         limits = np.where(has, np.stack([p.limits for p in pipes]), 0.0)
         line = pipes[0].tension
         tile = (k_states, 1)
-        every = _probabilities(all_static, SpectralMoments(all_mom[:, 0], all_mom[:, 1], all_mom[:, 2], all_mom[:, 3]),
-                               np.tile(has, tile), np.tile(limits, tile), line, np.tile(exposure, tile))
+        every = component_probabilities(all_static, SpectralMoments(all_mom[:, 0], all_mom[:, 1], all_mom[:, 2],
+                                                                    all_mom[:, 3]),
+                                        np.tile(has, tile), np.tile(limits, tile), line, np.tile(exposure, tile))
         central = tuple(x[:n] for x in every)
         band_lo, band_hi = _bands(pipes, every, n)
         emax = expected_maxima(static, moments.m0, moments.m2, exposure)
