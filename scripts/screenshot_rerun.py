@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -38,9 +39,12 @@ def _wait_port(port: int, timeout_s: float) -> None:
     raise TimeoutError(f"nothing listens on 127.0.0.1:{port} after {timeout_s:.0f} s")
 
 
-def screenshot(rrd: Path, out: Path, wait_s: float = 40.0, size: tuple[int, int] = (1600, 1000)) -> Path:
+def screenshot(rrd: Path, out: Path, wait_s: float = 40.0, size: tuple[int, int] = (1600, 1000),
+               ready=None) -> Path:
     """Serve ``rrd`` with the web viewer on loopback, open it in chromium, wait ``wait_s``
-    seconds and write the page's PNG to ``out``. Raises FileNotFoundError without chromium."""
+    seconds and write the page's PNG to ``out``. With ``ready`` (a function of the PNG's path),
+    take a picture every 3 s instead and stop at the first it accepts (or at ``wait_s``).
+    Raises FileNotFoundError without chromium."""
     from playwright.sync_api import sync_playwright
 
     if not Path(CHROMIUM).exists():
@@ -50,7 +54,7 @@ def screenshot(rrd: Path, out: Path, wait_s: float = 40.0, size: tuple[int, int]
     env = {**os.environ, "RERUN_ANALYTICS": "0"}
     server = subprocess.Popen([str(rerun), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web),
                                "--port", str(grpc), str(rrd)], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, env=env)
+                              stderr=subprocess.DEVNULL, env=env, start_new_session=True)
     try:
         _wait_port(web, 30.0)
         _wait_port(grpc, 30.0)
@@ -61,17 +65,35 @@ def screenshot(rrd: Path, out: Path, wait_s: float = 40.0, size: tuple[int, int]
             try:
                 page = browser.new_page(viewport={"width": size[0], "height": size[1]})
                 page.goto(url)
-                time.sleep(wait_s)
                 out.parent.mkdir(parents=True, exist_ok=True)
+                deadline = time.monotonic() + wait_s
+                if ready is None:
+                    time.sleep(wait_s)
+                else:
+                    while time.monotonic() < deadline:
+                        time.sleep(3.0)
+                        page.screenshot(path=str(out))
+                        if ready(out):
+                            return out
                 page.screenshot(path=str(out))
             finally:
                 browser.close()
     finally:
-        server.terminate()
+        # the rerun command is a wrapper that starts the viewer's binary: end the whole group
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            try:
+                os.killpg(server.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                server.wait(10)
+                break
+            except subprocess.TimeoutExpired:
+                continue
         try:
-            server.wait(10)
-        except subprocess.TimeoutExpired:
-            server.kill()
+            os.killpg(server.pid, signal.SIGKILL)  # whatever of the group outlived the wrapper
+        except ProcessLookupError:
+            pass
     return out
 
 

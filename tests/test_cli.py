@@ -44,20 +44,14 @@ def test_analyze_tables_and_plots(capsys, tmp_path):
     assert not (tmp_path / "sweep.png").exists()  # only a sweep draws over wind speed
 
 
-def test_sweep_plots_draw_loads_and_probabilities_over_wind_speed(capsys, tmp_path):
-    """`analyze --sweep --plots`: sweep.png, one panel pair per component; the titles state the
-    wind state; symmetric pairs of equal spectra are drawn once and named together."""
-    import matplotlib.image as mpimg
-
+def test_plot_titles_state_the_wind_and_equal_spectra_are_drawn_once():
+    """The titles state the wind state; symmetric pairs of equal spectra are drawn once and
+    named together (`analyze --sweep --plots` itself runs in tests/test_readme.py)."""
     from moorwatch.model.analysis import analyze, prepare
     from moorwatch.model.turbulence import WindState
     from moorwatch.service.cli.analyze import _merge_equal, wind_title
     from moorwatch.service.pipeline.modelfile import load_model
 
-    code, _, err = run(capsys, "analyze", "--sweep", "10:30:10", "--intensity", "0.1", "--plots", str(tmp_path))
-    assert code == 0 and "sweep.png" in err
-    img = mpimg.imread(tmp_path / "sweep.png")
-    assert img.shape[0] > 900 and img[..., :3].std() > 0.05
     r = analyze(prepare(load_model(None)), WindState(20.0, 1.5))
     assert wind_title(r) == "U = 20 m/s, sigma_u/v/w = 1.5/1.09/0.805 m/s, L_u/v/w = 170/98/53 m"
     names = [ld.component for ld in r.loads]

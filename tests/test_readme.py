@@ -60,4 +60,9 @@ def test_every_readme_command_runs_as_shown(demo_log, tmp_path, monkeypatch, cap
             assert "IDENTICAL" in out.upper()
     assert (work / "demo-output" / "moorwatch-demo-report" / "report.html").is_file()
     assert (work / "whatif.mcap").is_file() and (work / "out" / "mode_shapes.png").is_file()
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(work / "sweep" / "sweep.png")  # loads and probabilities over wind speed
+    assert img.shape[0] > 900 and img[..., :3].std() > 0.05
+    assert (work / "demo-layout.json").is_file()
     assert (work / "my_aerostat.calibrated.toml").is_file() and (work / "fit.json").is_file()

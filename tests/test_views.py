@@ -155,14 +155,27 @@ def test_the_rerun_view_as_a_user_sees_it(demo_log, tmp_path):
     import numpy as np
     from screenshot_rerun import screenshot
 
-    shot = screenshot(Path(demo_log[0]).with_suffix(".rrd"), tmp_path / "rerun.png", wait_s=40.0)
-    img = (mpimg.imread(shot)[..., :3] * 255).astype(int)
-    assert img.shape[0] >= 900 and img.shape[1] >= 1500
-    assert img.std() > 20  # not a blank canvas
-
-    def pixels(rgb, tol=30):
+    def pixels(img, rgb, tol=30):
         return int((np.abs(img - np.array(rgb)).max(axis=-1) <= tol).sum())
 
-    # the threshold lines (orange warning, red critical) and the model's normal and slack colours
-    assert pixels(STATE_RGB["warning"]) > 200 and pixels(STATE_RGB["critical"]) > 200
-    assert pixels(STATE_RGB["normal"]) > 200 and pixels(STATE_RGB["slack"]) > 50
+    def shown(path):
+        img = (mpimg.imread(path)[..., :3] * 255).astype(int)
+        # the threshold lines (orange warning, red critical) and the model's normal and slack colours
+        return (img.std() > 20 and pixels(img, STATE_RGB["warning"]) > 200 and pixels(img, STATE_RGB["critical"]) > 200
+                and pixels(img, STATE_RGB["normal"]) > 200 and pixels(img, STATE_RGB["slack"]) > 50)
+
+    rrd = Path(demo_log[0]).with_suffix(".rrd")
+    shot = screenshot(rrd, tmp_path / "rerun.png", wait_s=90.0, ready=shown)
+    img = mpimg.imread(shot)
+    assert img.shape[0] >= 900 and img.shape[1] >= 1500
+    assert shown(shot)
+    # the viewer's server (a wrapper and the binary it starts) is gone, not left running
+    left = []
+    for cmd in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            text = cmd.read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if "--serve-web" in text and str(rrd) in text:
+            left.append(text)
+    assert not left, left
