@@ -10,7 +10,14 @@ peak resident memory is its own:
 Then the shortcut's accuracy: a slice replayed with the response table and with the exact
 rerun at every update, compared component by component.
 
+``--case foreign``: a log of another recorder instead, one sample per message on /anemometer
+(ROS-like JSON, fields mapped by --fields), replayed with --topic; ``--case sites``: a log of
+``--sites`` sites (default 20) at once, whose figure is the aggregate rate (site-seconds per
+wall second). ``--baseline DIR`` runs every phase a second time with the code of another
+checkout (its own .venv), printed beside.
+
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_replay.py [--hours 24] [--check-minutes 20]
+        [--case own|foreign|sites] [--sites 20] [--baseline /tmp/before]
 """
 
 from __future__ import annotations
@@ -61,15 +68,84 @@ def generate(path: Path, hours: float) -> dict:
     return {"samples": n, "bytes": path.stat().st_size, "event_s": hours * 3600}
 
 
+def generate_foreign(path: Path, hours: float) -> dict:
+    """One sample per message on /anemometer, as another recorder writes it (a steady 14 m/s
+    at 12 % turbulence)."""
+    import numpy as np
+    from mcap.writer import CompressionType, Writer
+
+    from moorwatch.model.synthesis import SensorPose, scenario_from_dict, scenario_record
+
+    sc = scenario_from_dict({"name": "steady", "segments": [
+        {"duration_s": hours * 3600, "speed_m_s": 14.0, "intensity": 0.12}]})
+    batch, _, _ = scenario_record(sc, 20.0, np.random.default_rng(3), SensorPose(0.0, 2.0, -1.0), T0)
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="ros2ish", library="bench_replay")
+        ch = w.register_channel("/anemometer", "json", w.register_schema("acme/Sonic", "jsonschema", b"{}"))
+        for t, u, v, x in zip(batch.time_ns.tolist(), batch.u_m_s.tolist(), batch.v_m_s.tolist(),
+                              batch.w_m_s.tolist(), strict=True):
+            msg = {"header": {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}, "frame_id": "sonic"},
+                   "Ux": u, "Uy": v, "Uz": x}
+            w.add_message(ch, log_time=t + 5_000_000, data=json.dumps(msg).encode(), publish_time=t)
+        w.finish()
+    return {"samples": len(batch), "bytes": path.stat().st_size, "event_s": hours * 3600}
+
+
+def generate_sites(path: Path, hours: float, n_sites: int) -> dict:
+    """``n_sites`` sites' one-second blocks, interleaved second by second as one service logs
+    them (each site its own seeded record, 8 to 20 m/s)."""
+    import numpy as np
+
+    from moorwatch.model.synthesis import SensorPose, scenario_from_dict, scenario_record, split
+    from moorwatch.service.cli.commands import log_metadata
+    from moorwatch.service.pipeline.config import load_config
+    from moorwatch.service.pipeline.protocol import SonicSample
+    from moorwatch.service.pipeline.sinks import McapSink
+
+    names = [f"site-{k:02d}" for k in range(n_sites)]
+    cfg = load_config(None, sites=[{"id": s} for s in names], mcap={"path": None})
+    sink = McapSink(path, metadata=log_metadata(cfg), flush_s=1e9, chunk_size=1024 * 1024)
+    per_site = []
+    for k in range(n_sites):
+        u0 = 8.0 + 12.0 * k / max(n_sites - 1, 1)
+        sc = scenario_from_dict({"name": "s", "segments": [
+            {"duration_s": hours * 3600, "speed_m_s": u0, "speed_end_m_s": u0 * 0.8, "intensity": 0.14}]})
+        batch, _, _ = scenario_record(sc, 20.0, np.random.default_rng(100 + k), SensorPose(0.0, 2.0, -1.0), T0)
+        per_site.append(list(split(batch)))
+    n = 0
+    for i in range(min(len(b) for b in per_site)):
+        for name, blocks in zip(names, per_site, strict=True):
+            b = blocks[i]
+            samples = [SonicSample(time_ns=int(t), u_m_s=float(u), v_m_s=float(v), w_m_s=float(w))
+                       for t, u, v, w in zip(b.time_ns, b.u_m_s, b.v_m_s, b.w_m_s, strict=True)]
+            sink.samples(name, samples, int(b.time_ns[-1]) + 50_000_000)
+            n += len(samples)
+    sink.close()
+    return {"samples": n, "bytes": path.stat().st_size, "event_s": hours * 3600 * n_sites}
+
+
+FOREIGN_FIELDS = "u=Ux,v=Uy,w=Uz,time=header.stamp"
+
+
 def phase(name: str, log: str, out: str | None) -> dict:
     t0 = time.perf_counter()
-    if name == "raw":
+    if name == "replay-foreign":
+        from moorwatch.replay.run import replay
+        from moorwatch.replay.sources import FieldMapping
+        from moorwatch.service.pipeline.config import load_config
+
+        cfg = load_config(None, sites=[{"id": SITE}], mcap={"path": None})
+        r = replay([log], [], cfg, topic="/anemometer", mapping=FieldMapping.parse(FOREIGN_FIELDS), sites=[SITE])
+        res = {"samples": r.samples, "loads": r.loads, "alerts": r.alerts}
+    elif name == "raw":
         from mcap.reader import make_reader
 
         n = 0
         with open(log, "rb") as f:
             for _, _, m in make_reader(f).iter_messages():
-                n += len(json.loads(m.data)["samples"])
+                d = json.loads(m.data)
+                n += len(d["samples"]) if "samples" in d else 1  # a block, or another recorder's one sample
         res = {"samples": n}
     else:
         from moorwatch.replay.run import replay
@@ -92,9 +168,11 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def run_phase(name: str, log: Path, out: Path | None = None) -> dict:
-    cmd = [sys.executable, __file__, "--phase", name, "--log", str(log)] + (["--out", str(out)] if out else [])
-    p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, check=True)
+def run_phase(name: str, log: Path, out: Path | None = None, code: Path | None = None) -> dict:
+    """One phase in a fresh process: this checkout's code, or that of ``code`` (its .venv)."""
+    python = str(code / ".venv" / "bin" / "python") if code else sys.executable
+    cmd = [python, __file__, "--phase", name, "--log", str(log)] + (["--out", str(out)] if out else [])
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=code or ROOT, check=True)
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
@@ -135,8 +213,11 @@ def check(log: Path, minutes: float) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--hours", type=float, default=24.0)
+    ap.add_argument("--hours", type=float, default=None, help="event hours (default 24, foreign 3, sites 1)")
+    ap.add_argument("--case", choices=("own", "foreign", "sites"), default="own")
+    ap.add_argument("--sites", type=int, default=20, help="sites of --case sites")
     ap.add_argument("--check-minutes", type=float, default=20.0)
+    ap.add_argument("--baseline", type=Path, help="another checkout whose code runs each phase too")
     ap.add_argument("--keep", type=Path, help="keep the generated log here (and reuse it if present)")
     ap.add_argument("--phase", help=argparse.SUPPRESS)
     ap.add_argument("--log", help=argparse.SUPPRESS)
@@ -145,31 +226,40 @@ def main() -> None:
     if args.phase:
         print(json.dumps(phase(args.phase, args.log, args.out)))
         return
+    hours = args.hours if args.hours is not None else {"own": 24.0, "foreign": 3.0, "sites": 1.0}[args.case]
     with tempfile.TemporaryDirectory() as tmp:
-        log = args.keep or Path(tmp) / "day.mcap"
+        log = args.keep or Path(tmp) / f"{args.case}.mcap"
+        t0 = time.perf_counter()
         if log.exists():
-            from mcap.reader import make_reader
-
-            with open(log, "rb") as f:
-                stats = make_reader(f).get_summary().statistics
-            gen = {"samples": None, "bytes": log.stat().st_size, "event_s": args.hours * 3600,
-                   "messages": stats.message_count}
-            t_gen = 0.0
+            gen = {"bytes": log.stat().st_size,
+                   "event_s": hours * 3600 * (args.sites if args.case == "sites" else 1)}
+        elif args.case == "foreign":
+            gen = generate_foreign(log, hours)
+        elif args.case == "sites":
+            gen = generate_sites(log, hours, args.sites)
         else:
-            t0 = time.perf_counter()
-            gen = generate(log, args.hours)
-            t_gen = time.perf_counter() - t0
-        rows = [("raw read+decode", run_phase("raw", log)), ("replay", run_phase("replay", log)),
-                ("replay --out", run_phase("replay", log, Path(tmp) / "out.mcap"))]
-        print(f"log: {args.hours:g} h at 20 Hz, {rows[0][1]['samples']} samples, {gen['bytes'] / 1e6:.1f} MB "
+            gen = generate(log, hours)
+        t_gen = time.perf_counter() - t0
+        if args.case == "foreign":
+            plan = [("raw read+decode", "raw", None), ("replay --topic", "replay-foreign", None)]
+        else:
+            plan = [("raw read+decode", "raw", None), ("replay", "replay", None),
+                    ("replay --out", "replay", Path(tmp) / "out.mcap")]
+        codes = [("this", None)] + ([("baseline", args.baseline)] if args.baseline else [])
+        rows = [(f"{name} ({who})" if args.baseline else name, run_phase(ph, log, out, code))
+                for name, ph, out in plan for who, code in codes]
+        what = {"own": "one site", "foreign": "one sample per message on /anemometer",
+                "sites": f"{args.sites} sites"}[args.case]
+        print(f"log: {hours:g} h at 20 Hz, {what}, {rows[0][1]['samples']} samples, {gen['bytes'] / 1e6:.1f} MB "
               f"(generated in {t_gen:.0f} s)")
-        print(f"{'':18s} {'wall s':>8s} {'x real time':>12s} {'vs raw':>7s} {'peak RSS MB':>12s} "
+        rate = "site-s per s" if args.case == "sites" else "x real time"
+        print(f"{'':28s} {'wall s':>8s} {rate:>12s} {'vs raw':>7s} {'peak RSS MB':>12s} "
               f"{'samples':>9s} {'loads':>7s} {'alerts':>7s}")
         raw = rows[0][1]["wall_s"]
         for name, r in rows:
-            print(f"{name:18s} {r['wall_s']:8.1f} {gen['event_s'] / r['wall_s']:12,.0f} {r['wall_s'] / raw:7.1f} "
+            print(f"{name:28s} {r['wall_s']:8.1f} {gen['event_s'] / r['wall_s']:12,.0f} {r['wall_s'] / raw:7.1f} "
                   f"{r['maxrss_mb']:12.0f} {r['samples']:9d} {r.get('loads', 0):7d} {r.get('alerts', 0):7d}")
-        if args.check_minutes > 0:
+        if args.case == "own" and args.check_minutes > 0:
             c = check(log, args.check_minutes)
             print(f"shortcut vs exact rerun over {c['updates']} updates ({c['wall_s']:.0f} s): largest relative "
                   f"difference RMS {c['rms']:.2e}, static {c['static']:.2e}, probabilities (> 1e-6) {c['p']:.2e}")

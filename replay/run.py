@@ -222,6 +222,13 @@ def in_range(t: int, start_ns: int | None, end_ns: int | None) -> bool:
     return (start_ns is None or t >= start_ns) and (end_ns is None or t < end_ns)
 
 
+#: wind inputs fed to the monitor together in an unpaced replay: the estimator still takes them
+#: one by one, in order, but the loads of all their updates are one vectorised step and the
+#: sinks see the same records in the same order (the outputs are those of one at a time:
+#: tests/test_replay.py compares them)
+BATCH = 128
+
+
 class Pacer:
     """Paces a replay against the wall clock: ``speed`` recorded seconds per wall second (None:
     as fast as possible), by the inputs' recorded receive times (a sensor's clock, however
@@ -299,6 +306,25 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
     wall0 = time.perf_counter()
     pacer = Pacer(speed)
     last_report = 0.0
+    batch: list[SiteInput] = []  # consecutive wind inputs, fed together (see BATCH)
+    batch_max = 1 if speed is not None else BATCH
+
+    def feed_batch() -> None:
+        nonlocal n_samples, first, last
+        if not batch:
+            return
+        results = monitor.feed(batch)
+        for inp, result in zip(batch, results, strict=True):
+            if inp.site not in pipelines:
+                continue
+            n_samples += len(inp.samples)
+            taken = [s.time_ns for s, v in zip(inp.samples, result.verdicts, strict=True) if not v] \
+                if result.verdicts else []  # no verdicts: an internal error, counted by the monitor
+            if taken:  # the event span of the accepted samples (a wrong clock's samples do not stretch it)
+                first = min(taken) if first is None else min(first, min(taken))
+                last = max(taken) if last is None else max(last, max(taken))
+        batch.clear()
+
     try:
         for item in iter_inputs(files, scans, topic, (sites or [None])[0], mapping):
             if isinstance(item, RecordedOutput):
@@ -310,6 +336,7 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
                     continue  # filtered out on purpose
             if isinstance(item, SilenceInput):
                 if item.site in wanted:
+                    feed_batch()  # in order with the samples around it
                     monitor.apply_silence(item.site, item.message, item.recv_ns)
                 continue
             if isinstance(item, RejectInput) and not in_range(
@@ -317,6 +344,7 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
                 continue  # a rejection without an event time is placed by its log time
             n_inputs += 1
             if isinstance(item, RejectInput):
+                feed_batch()
                 monitor.record_rejected(item.site, item.reason, item.detail, item.time_ns, item.payload, item.recv_ns,
                                         item.count)
                 continue
@@ -324,21 +352,16 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
             if not samples:
                 continue
             pacer.due(item.recv_ns, time.sleep)
-            (result,) = monitor.feed([SiteInput(item.site, samples, item.recv_ns)])
-            if item.site not in pipelines:
-                continue
-            n_samples += len(samples)
-            taken = [s.time_ns for s, v in zip(samples, result.verdicts, strict=True) if not v] if result.verdicts \
-                else []  # no verdicts: an internal error, counted by the monitor
-            if taken:  # the event span of the accepted samples (a wrong clock's samples do not stretch it)
-                first = min(taken) if first is None else min(first, min(taken))
-                last = max(taken) if last is None else max(last, max(taken))
+            batch.append(SiteInput(item.site, samples, item.recv_ns))
+            if len(batch) >= batch_max:
+                feed_batch()
             if progress is not None and time.perf_counter() - last_report > 0.1:
                 last_report = time.perf_counter()
                 pos = scans[-1].position if scans else 0
                 if len(scans) > 1:
                     done_before = sum(p.stat().st_size for p in files[: len(scans) - 1])
                 progress(done_before + pos, total, last)
+        feed_batch()
     finally:
         monitor.close()
     if comparison is not None:

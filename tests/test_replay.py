@@ -214,19 +214,27 @@ def test_a_foreign_log_replays_with_the_field_mapping(tmp_path):
     res = replay([path], [mem], cfg, topic="/anemometer", mapping=mapping, sites=["mast-1"])
     assert res.accepted == n
     assert res.rejected == {"invalid_sample": 3}
-    # the same samples straight into the pure pipeline give the same estimates
+    # the same samples straight into the pure pipeline, grouped by second of event time as the
+    # replay groups one-sample messages, give the same estimates to the bit; one at a time, the
+    # same to round-off (the estimator's running sums add in another order)
+    from moorwatch.service.pipeline.protocol import SonicSample
     from moorwatch.service.pipeline.sites import build_pipelines
 
+    samples = [SonicSample(time_ns=int(b.time_ns[i]), u_m_s=float(b.u_m_s[i]), v_m_s=float(b.v_m_s[i]),
+                           w_m_s=float(b.w_m_s[i])) for b in blocks for i in range(len(b))]
+    by_second: dict[int, list] = {}
+    for x in samples:
+        by_second.setdefault(x.time_ns // 10**9, []).append(x)
     pipe: SitePipeline = build_pipelines(cfg)["mast-1"]
-    direct = []
-    for b in blocks:
-        for i in range(len(b)):
-            from moorwatch.service.pipeline.protocol import SonicSample
-
-            s = SonicSample(time_ns=int(b.time_ns[i]), u_m_s=float(b.u_m_s[i]), v_m_s=float(b.v_m_s[i]),
-                            w_m_s=float(b.w_m_s[i]))
-            direct += pipe.feed(to_batch([s])).estimates
-    assert [e.model_dump() for e in mem.estimates] == [e.model_dump() for e in direct]
+    grouped = [e for g in by_second.values() for e in pipe.feed(to_batch(g)).estimates]
+    assert [e.model_dump() for e in mem.estimates] == [e.model_dump() for e in grouped]
+    pipe = build_pipelines(cfg)["mast-1"]
+    single = [e for x in samples for e in pipe.feed(to_batch([x])).estimates]
+    assert len(single) == len(grouped)
+    for a, b in zip(single, grouped, strict=True):
+        assert a.time_ns == b.time_ns and a.count == b.count and a.sufficient == b.sufficient
+        assert a.sigma_u_m_s == pytest.approx(b.sigma_u_m_s, rel=1e-12)
+        assert a.mean_speed_m_s == pytest.approx(b.mean_speed_m_s, rel=1e-12)
     assert mem.loads
 
     # and from the command line, with a clear error when the topic holds nothing
@@ -422,3 +430,24 @@ def test_a_log_with_a_sensor_clock_gone_wrong_replays_identically_and_paced(tmp_
     assert res.comparison["identical"], res.comparison["examples"]
     assert res.rejected == {"future": 2} and res.event_span_s < 61.0
     assert [x.model_dump() for x in mem.loads] == [x.model_dump() for x in live.loads]
+
+
+def test_batched_replay_gives_the_outputs_of_one_message_at_a_time(monkeypatch):
+    """An unpaced replay feeds consecutive wind messages together (replay.run.BATCH): every
+    estimate, loads message and alert transition is the same, in the same order, as feeding
+    them one at a time (the golden log: two sites' worth of inputs, rejections, a silence and
+    an acknowledgement between the messages)."""
+    import moorwatch.replay.run as run_mod
+
+    def outputs(batch: int) -> tuple:
+        monkeypatch.setattr(run_mod, "BATCH", batch)
+        mem = MemorySink()
+        replay([GOLDEN], [mem])
+        return ([e.model_dump_json() for e in mem.estimates], [x.model_dump_json() for x in mem.loads],
+                [a.model_dump_json() for a in mem.alerts], mem.rejections, [s.model_dump_json() for s in mem.silences])
+
+    default = run_mod.BATCH
+    assert default > 1
+    one, many = outputs(1), outputs(default)
+    assert one == many
+    assert len(one[0]) > 500 and len(one[2]) > 20 and one[4]

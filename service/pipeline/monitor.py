@@ -41,15 +41,20 @@ log = logging.getLogger("moorwatch.service")
 
 def to_batch(samples: list[SonicSample]) -> SampleBatch:
     """Valid wire samples as the estimator's :class:`moorwatch.model.wind.SampleBatch`."""
-    def col(name, dtype=float, fill=None):
-        vals = [getattr(s, name) for s in samples]
-        if all(v is None for v in vals):
-            return None
-        return np.array([fill if v is None else v for v in vals], dtype=dtype)
-
-    return SampleBatch(np.array([s.time_ns for s in samples], dtype=np.int64), col("u_m_s"), col("v_m_s"),
-                       col("w_m_s"), col("temperature_k", float, np.nan), col("diagnostic", np.int64, 0),
-                       col("valid", bool, True))
+    n = len(samples)
+    t = np.fromiter([s.time_ns for s in samples], dtype=np.int64, count=n)
+    uvw = np.array([(s.u_m_s, s.v_m_s, s.w_m_s) for s in samples], dtype=float).reshape(n, 3)
+    extra = [(s.temperature_k, s.diagnostic, s.valid) for s in samples]
+    temp = diag = valid = None
+    if any(x != (None, None, None) for x in extra):  # a vendor's optional fields, where given
+        temp_l, diag_l, valid_l = zip(*extra, strict=True)
+        if any(v is not None for v in temp_l):
+            temp = np.array([np.nan if v is None else v for v in temp_l], dtype=float)
+        if any(v is not None for v in diag_l):
+            diag = np.array([0 if v is None else v for v in diag_l], dtype=np.int64)
+        if any(v is not None for v in valid_l):
+            valid = np.array([True if v is None else v for v in valid_l], dtype=bool)
+    return SampleBatch(t, uvw[:, 0], uvw[:, 1], uvw[:, 2], temp, diag, valid)
 
 
 class ErrorPolicy(Enum):
