@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -80,6 +81,21 @@ class Structure:
     @property
     def n(self) -> int:
         return self.m.shape[0]
+
+    @cached_property
+    def beam_energy_blocks(self) -> tuple[tuple[str, Array, tuple[tuple[str, NDArray[np.intp], Array], ...]], ...]:
+        """Per beam of :attr:`beam_groups`: its group (its id where it has none), its
+        ``tte`` (12, n) and, per kind of local deformation (``axial``: DOFs 0, 6; ``twist``: 3,
+        9; ``bend``: the rest), the local DOF indices and that (k, k) block of its local
+        stiffness (N/m, N m/rad): what :func:`moorwatch.model.modes.energy_shares` sums, taken
+        out once instead of at every mode of every analysis."""
+        groups = {b.id: b.group or b.id for b in self.spec.beams}
+        kinds = (("axial", [0, 6]), ("twist", [3, 9]), ("bend", [1, 2, 4, 5, 7, 8, 10, 11]))
+        out = []
+        for bid, kl, tte in self.beam_groups:
+            blocks = tuple((kind, np.array(idx, dtype=np.intp), kl[np.ix_(idx, idx)]) for kind, idx in kinds)
+            out.append((groups[bid], tte, blocks))
+        return tuple(out)
 
 
 def _dof(name: str) -> int:

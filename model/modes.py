@@ -206,13 +206,11 @@ def energy_shares(structure: Structure, phi: Array) -> dict[str, float]:
             shares[name] = float(val)
     rest = max(0.0, 1.0 - hull_ke)
     se: dict[str, float] = {}
-    for bid, kl, tte in structure.beam_groups:
-        beam = next(b for b in structure.spec.beams if b.id == bid)
-        group = beam.group or bid
+    for group, tte, blocks in structure.beam_energy_blocks:
         ul = tte @ phi
-        for kind, idx in (("axial", [0, 6]), ("twist", [3, 9]), ("bend", [1, 2, 4, 5, 7, 8, 10, 11])):
-            sub = np.ix_(idx, idx)
-            se[f"{group} {kind}"] = se.get(f"{group} {kind}", 0.0) + 0.5 * float(ul[idx] @ kl[sub] @ ul[idx])
+        for kind, idx, sub in blocks:
+            u = ul[idx]
+            se[f"{group} {kind}"] = se.get(f"{group} {kind}", 0.0) + 0.5 * float(u @ sub @ u)
     total_se = sum(se.values())
     if total_se > 0:
         interface = {f"{b.group or b.id} {kind}" for b in structure.spec.beams if b.group == "nose"
