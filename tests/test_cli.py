@@ -226,3 +226,23 @@ def test_the_demo_live_view_fits_80_columns_and_prints_lines_off_a_terminal():
     line = live_line(rows)
     assert "\n" not in line and "event time: 2027-01-15" in line
     assert "samples accepted / inputs rejected: 4800 / 2" in line
+
+
+def test_every_option_and_argument_of_every_command_has_help():
+    import argparse
+
+    from moorwatch.service.cli.main import build_parser
+
+    missing = []
+
+    def walk(p, path):
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for name, sp in a.choices.items():
+                    walk(sp, [*path, name])
+            elif not isinstance(a, argparse._HelpAction) and (not a.help or a.help == argparse.SUPPRESS) \
+                    and a.dest not in ("phase",):
+                missing.append((" ".join(path), a.option_strings or a.dest))
+
+    walk(build_parser(), ["moorwatch"])
+    assert not missing

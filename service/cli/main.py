@@ -110,14 +110,14 @@ def build_parser() -> argparse.ArgumentParser:
                     "docs/zenoh/router-acl.json5); replaces --listen")
 
     si = sub.add_parser("simulate", help="publish synthetic sonic samples (a stand-in for a sensor)")
-    si.add_argument("--site", required=True)
+    si.add_argument("--site", required=True, help="the site id to publish as (<prefix>/<site>/wind)")
     si.add_argument("--scenario", default="storm", help="storm (default), steady, or a scenario TOML file")
     si.add_argument("--rate", type=_positive, default=20.0, help="sample rate, Hz")
     si.add_argument("--speed", default="1", help="event time per wall time, or 'max'")
     si.add_argument("--endpoint", action="append", help="router endpoint (default tcp/127.0.0.1:7447)")
     si.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh json5 file (TLS, credentials); replaces --endpoint")
-    si.add_argument("--prefix", default="moorwatch")
-    si.add_argument("--seed", type=int, default=1)
+    si.add_argument("--prefix", default="moorwatch", help="the key prefix (default moorwatch)")
+    si.add_argument("--seed", type=int, default=1, help="the synthetic turbulence's seed (default 1)")
 
     st = sub.add_parser("status", help="ask running services for their status over Zenoh (sites, health, alerts)")
     st.add_argument("--endpoint", action="append", help="router endpoint (default tcp/127.0.0.1:7447)")
@@ -131,10 +131,11 @@ def build_parser() -> argparse.ArgumentParser:
                                     "and not routed to the Alertmanager; an acknowledgement marks one condition's "
                                     "alerts with who took it, until it clears. Both are time-bounded (at most 7 days), "
                                     "shown in status, logged to MCAP and applied again by replay.")
-    sl.add_argument("--site", required=True)
+    sl.add_argument("--site", required=True, help="the site whose alerts it acts on")
     sl.add_argument("--component", default="*", help="an output name, or * (default)")
-    sl.add_argument("--kind", default="*", choices=["overload", "slack", "*"])
-    sl.add_argument("--severity", default="*", choices=["warning", "critical", "*"])
+    sl.add_argument("--kind", default="*", choices=["overload", "slack", "*"], help="which kind (default all)")
+    sl.add_argument("--severity", default="*", choices=["warning", "critical", "*"],
+                    help="which severity (default both)")
     sl.add_argument("--by", required=True, help="who (a name the crew can call)")
     sl.add_argument("--reason", default="", help="why (required for a silence)")
     how = sl.add_mutually_exclusive_group()
@@ -145,22 +146,22 @@ def build_parser() -> argparse.ArgumentParser:
     act.add_argument("--expire", metavar="ID", help="end the silence or acknowledgement ID now")
     sl.add_argument("--endpoint", action="append", help="router endpoint (default tcp/127.0.0.1:7447)")
     sl.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh json5 file (TLS, credentials); replaces --endpoint")
-    sl.add_argument("--prefix", default="moorwatch")
+    sl.add_argument("--prefix", default="moorwatch", help="the services' key prefix (default moorwatch)")
     sl.add_argument("--timeout", type=_positive, default=3.0, help="seconds to wait for the service's reply")
 
     de = sub.add_parser("demo", help="router, simulated storm and service in one process; ends by itself")
-    de.add_argument("--out", default="demo-output")
-    de.add_argument("--speed", type=_positive, default=25.0)
+    de.add_argument("--out", default="demo-output", help="folder of the MCAP log and .rrd (default demo-output)")
+    de.add_argument("--speed", type=_positive, default=25.0, help="times real time (default 25)")
 
     rc = sub.add_parser("recover", help="copy a cut-off MCAP log into a complete file")
-    rc.add_argument("file")
-    rc.add_argument("--out")
+    rc.add_argument("file", metavar="LOG.mcap", help="the MCAP file cut off or damaged")
+    rc.add_argument("--out", metavar="FILE.mcap", help="where to write the copy (default <log>.recovered.mcap)")
 
     rp = sub.add_parser("replay", help="recorded wind through the same pipeline and sinks as serve",
                         description="Replay MCAP logs through the live pipeline. With the configuration recorded in "
                                     "the log it reproduces the recorded outputs exactly (--compare checks it); with "
                                     "--config another one it gives the what-if outputs.")
-    rp.add_argument("logs", nargs="*", metavar="LOG.mcap")
+    rp.add_argument("logs", nargs="*", metavar="LOG.mcap", help="the log(s), replayed in the order given")
     rp.add_argument("--config", help="a service configuration (TOML); default the one recorded in the log")
     rp.add_argument("--site", action="append", help="only this site (repeatable); names a foreign log's site")
     rp.add_argument("--start", help="event time to start at: ISO 8601 (UTC) or seconds since the epoch")
@@ -180,8 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--time-unit", default="auto", help="a foreign log's integer times: auto, ns, us, ms or s")
 
     cp = sub.add_parser("compare", help="two logs side by side (a run and its what-if replay)")
-    cp.add_argument("a")
-    cp.add_argument("b")
+    cp.add_argument("a", metavar="A.mcap", help="a log (the recording, say)")
+    cp.add_argument("b", metavar="B.mcap", help="another log (its what-if replay, say)")
 
     ca = sub.add_parser("calibrate", help="fit a model file's declared parameters to measured modes and loads",
                         description="Fit the free parameters a parameters file declares (bounds, scale, prior, "
@@ -203,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--max-evaluations", type=int, default=200, help="least-squares iterations at most (200)")
 
     rr_ = sub.add_parser("report", help="a log's wind, alerts and probabilities: PNG plots and an HTML page")
-    rr_.add_argument("log", nargs="+", metavar="LOG.mcap")
+    rr_.add_argument("log", nargs="+", metavar="LOG.mcap", help="the log(s) of one run, in order")
     rr_.add_argument("--out", help="folder (default <log>-report beside the log)")
 
     la = sub.add_parser("layout", help="a Foxglove layout (JSON) for a site's log: plots, 3D scene, alert log")
