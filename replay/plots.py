@@ -89,13 +89,6 @@ def _thresholds(ax, rule: tuple[float, float, str] | None, kind: str, label_side
                         color=SEVERITY_STYLE[sev]["color"], annotation_clip=False)
 
 
-def _rule(stats: LogStats, site: str, comp: str, kind: str):
-    from moorwatch.replay.stats import _BUILTIN_RULE
-
-    rules = stats.rules_for(site)
-    return rules.get((comp, kind)) if rules is not None else _BUILTIN_RULE[kind]
-
-
 def _basis_label(rule) -> str:
     return "" if rule is None else (" (within the exposure)" if rule[2] == "exposure" else " (now)")
 
@@ -169,7 +162,7 @@ def _loads(plt, stats: LogStats, s: SiteStats, out: Path) -> Path:
         ar.set_ylabel(f"RMS ({units.get(c, 'N or N m')})", fontsize=7)
         ar.set_title(name, fontsize=8, loc="left")
         for kind in ("overload", "slack"):
-            rule = _rule(stats, s.site, c, kind)
+            rule = stats.rule_for(s.site, c, kind)
             tt, v = s.bins.series(f"read_{kind}/{c}", "max")
             if v.size:
                 ap.plot(_datetimes(tt), np.maximum(v, P_FLOOR), label=f"P({kind}){_basis_label(rule)}",

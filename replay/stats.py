@@ -223,7 +223,6 @@ class LogStats:
         t = d["time_ns"]
         dt = 0.0 if s._last_loads_ns is None else min((t - s._last_loads_ns) / NS, 60.0)
         s._last_loads_ns = t
-        rules = self.rules_for(s.site)
         means, maxima = {}, {}
         ubin = math.floor(d["wind_m_s"] * 2) / 2
         for c in d["components"]:
@@ -241,7 +240,7 @@ class LogStats:
                 maxima[f"p_{kind}/{c['component']}"] = p
                 pv = s.p_vs_u.setdefault(key, {})
                 pv[ubin] = max(pv.get(ubin, 0.0), p)
-                rule = rules.get(key) if rules is not None else _BUILTIN_RULE[kind]
+                rule = self.rule_for(s.site, c["component"], kind)
                 if rule is None:
                     continue  # the rule is disabled
                 pr = p if rule[2] == "exposure" else c.get(f"p_{kind}_now")
@@ -259,6 +258,12 @@ class LogStats:
         """A site's recorded rules: (component, kind) -> (warning, critical, basis); None where
         the log does not say (the built-in defaults apply)."""
         return self.rules.get(site)
+
+    def rule_for(self, site: str, component: str, kind: str) -> tuple[float, float, str] | None:
+        """The (warning, critical, basis) of one condition as the log recorded it (the built-in
+        defaults where the log does not say); None where its rule is disabled."""
+        rules = self.rules_for(site)
+        return rules.get((component, kind)) if rules is not None else _BUILTIN_RULE[kind]
 
     def thresholds_for(self, site: str) -> dict[str, dict[str, float | str]]:
         """A site's thresholds as plain data: 'component/kind' -> warning, critical, basis."""

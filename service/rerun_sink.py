@@ -122,6 +122,10 @@ class RerunSink:
         self._rules = {s: {(r.component, r.kind): r for r in st.rules if r.enabled} for s, st in sites.items()}
         self._units = {s: dict(zip(st.structure.output_names, st.structure.output_units, strict=True))
                        for s, st in sites.items()}
+        #: each site's distinct (kind, severity, threshold) lines, drawn at every loads update
+        self._lines = {s: sorted({(r.kind, sev, v) for r in self._rules[s].values()
+                                  for sev, v in (("warning", r.warning), ("critical", r.critical))})
+                       for s in sites}
         rec.send_blueprint(blueprint(sites))
         for site, st in sites.items():
             self._static_styles(site, st)
@@ -148,13 +152,9 @@ class RerunSink:
                 if (comp, kind) in self._rules[site]:
                     rec.log(f"/{site}/probability/{kind}/{comp}", rr.SeriesLines(names=comp, colors=[rgb], widths=1.5),
                             static=True)
-        for (kind, sev, value) in self._thresholds(site):
+        for (kind, sev, value) in self._lines[site]:
             rec.log(self._threshold_entity(site, kind, sev, value),
                     rr.SeriesLines(names=f"{sev} {value:g}", colors=[SEVERITY_RGB[sev]], widths=1.0), static=True)
-
-    def _thresholds(self, site: str) -> list[tuple[str, str, float]]:
-        return sorted({(r.kind, sev, v) for r in self._rules[site].values()
-                       for sev, v in (("warning", r.warning), ("critical", r.critical))})
 
     @staticmethod
     def _threshold_entity(site: str, kind: str, sev: str, value: float) -> str:
@@ -193,7 +193,7 @@ class RerunSink:
                     self._scalar(f"/{site}/wind/{WIND_SERIES[name][2]}/{name}", e.time_ns, val)
         rules = self._rules.get(site, {})
         units = self._units.get(site, {})
-        thresholds = self._thresholds(site) if site in self._rules else []
+        thresholds = self._lines.get(site, [])
         for ld in ev.loads:
             for c in ld.components:
                 self._scalar(f"/{site}/rms/{_unit_dir(units.get(c.component, c.unit))}/{c.component}", ld.time_ns,

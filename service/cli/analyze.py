@@ -92,16 +92,15 @@ def render_sweep(results: list[AnalysisResult]):
 
 
 def _hull_outline(structure: Structure, n: int = 60) -> tuple[np.ndarray, np.ndarray] | None:
-    spec = structure.spec
-    if spec.display is None:
+    """The hull's closed outline in a plane through its axis: x (2n,) and the offset from the
+    axis (2n,), m (:func:`moorwatch.service.pipeline.scene.hull_profile`, both sides)."""
+    from moorwatch.service.pipeline.scene import hull_profile
+
+    prof = hull_profile(structure, n)
+    if prof is None:
         return None
-    pos = spec.node_positions()
-    nose = np.asarray(pos[spec.display.hull_nose])
-    a, b = spec.display.hull_length_m / 2, spec.display.hull_diameter_m / 2
-    t = np.linspace(0, 2 * np.pi, n)
-    x = nose[0] + a * (1 - np.cos(t))
-    r = b * np.sin(t)
-    return x, r
+    x, r = prof
+    return np.concatenate([x, x[::-1]]), np.concatenate([r, -r[::-1]])
 
 
 def wind_title(result: AnalysisResult) -> str:
@@ -223,16 +222,17 @@ def write_sweep_plots(structure: Structure, results: list[AnalysisResult], out_d
                       exposure_s: float = 600.0) -> list[Path]:
     """``sweep.png``: over the sweep's mean wind speeds, per component (small multiples) its
     static load, RMS and design value (in its unit) and, with the model file's limits, the
-    probabilities the default alert rules read (overload within ``exposure_s``, a line's slack
-    now: the pipeline's own :func:`component_probabilities`) on a log scale with the default
-    thresholds. Returns the files written."""
+    probabilities its alert rules read (the built-in defaults and the model file's
+    ``[monitoring]``, as a site gets them: overload within ``exposure_s``, a line's slack now, by
+    the pipeline's own :func:`component_probabilities`) on a log scale with their thresholds.
+    Returns the files written."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from moorwatch.model.moments import SpectralMoments
-    from moorwatch.service.pipeline.site import component_probabilities
+    from moorwatch.service.pipeline.site import component_probabilities, default_rules
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -248,11 +248,18 @@ def write_sweep_plots(structure: Structure, results: list[AnalysisResult], out_d
     limits = np.array([np.inf if lim_map.get(n) in (None, "none") else float(lim_map[n]) for n in names])
     has = np.isfinite(limits)
     line = np.array([ld.tension_only for ld in res[0].loads])
-    p_over, _, _, now_slack = component_probabilities(static, mom, has, np.where(has, limits, 1.0), line, exposure_s)
+    probs = dict(zip(("overload/exposure", "slack/exposure", "overload/now", "slack/now"), component_probabilities(
+        static, mom, has, np.where(has, limits, 1.0), line, exposure_s), strict=True))
+    # the alert rules this model file gives a site (the built-in defaults, then its [monitoring])
+    rules = {(r.component, r.kind): r for r in default_rules(
+        "analyze", structure, {n: (float(v) if np.isfinite(v) else None) for n, v in zip(names, limits, strict=True)})
+        if r.enabled}
     ncol = 3
     nrow = int(np.ceil(len(names) / ncol))
     fig, axes = plt.subplots(2 * nrow, ncol, figsize=(13, 4.2 * nrow + 1), squeeze=False, sharex=True,
                              layout="constrained")
+    style = {"overload": {"color": "#b2182b", "ls": "-"}, "slack": {"color": "#2166ac", "ls": "--"}}
+    sev_color = {"warning": "#e08214", "critical": "#b2182b"}
     for i, n in enumerate(names):
         a = axes[2 * (i // ncol)][i % ncol]
         b = axes[2 * (i // ncol) + 1][i % ncol]
@@ -267,16 +274,16 @@ def write_sweep_plots(structure: Structure, results: list[AnalysisResult], out_d
         a.set_ylabel(unit, fontsize=8)
         a.grid(alpha=0.3)
         a.legend(fontsize=6, frameon=False)
-        if has[i]:
-            b.semilogy(u, np.maximum(p_over[:, i], 1e-12), color="#b2182b", lw=1.3,
-                       label=f"P(overload) in {exposure_s:g} s")
-        if line[i]:
-            b.semilogy(u, np.maximum(now_slack[:, i], 1e-12), color="#2166ac", lw=1.3, ls="--",
-                       label="P(slack) now")
-        for value, sev, color in ((0.01, "overload warning", "#e08214"), (0.1, "overload critical", "#b2182b")):
-            if has[i]:
-                b.axhline(value, color=color, lw=0.7, ls=":")
-                b.annotate(f"{sev} {value:g}", (u[0], value), fontsize=6, color=color, va="bottom")
+        for kind in ("overload", "slack"):
+            r = rules.get((n, kind))
+            if r is None:
+                continue
+            reads = f"in {exposure_s:g} s" if r.basis == "exposure" else "now"
+            b.semilogy(u, np.maximum(probs[f"{kind}/{r.basis}"][:, i], 1e-12), lw=1.3, label=f"P({kind}) {reads}",
+                       **style[kind])
+            for sev, value in (("warning", r.warning), ("critical", r.critical)):
+                b.axhline(value, color=sev_color[sev], lw=0.7, ls=":")
+                b.annotate(f"{kind} {sev} {value:g}", (u[0], value), fontsize=6, color=sev_color[sev], va="bottom")
         b.set_ylim(1e-8, 1.5)
         b.grid(alpha=0.3)
         b.legend(fontsize=6, frameon=False, loc="lower right")
@@ -286,7 +293,7 @@ def write_sweep_plots(structure: Structure, results: list[AnalysisResult], out_d
         axes[2 * (j // ncol) + 1][j % ncol].set_visible(False)
     w = res[0].wind
     fig.suptitle(f"Loads and probabilities over mean wind speed (sigma_u = {w.sigma_u_m_s:.3g} m/s at "
-                 f"{w.mean_speed_m_s:g} m/s; the model file's limits; default alert thresholds)", fontsize=10)
+                 f"{w.mean_speed_m_s:g} m/s; the model file's limits and alert rules)", fontsize=10)
     path = out / "sweep.png"
     fig.savefig(path, dpi=90)
     plt.close(fig)

@@ -46,17 +46,27 @@ def monitored_elements(structure: Structure) -> dict[str, tuple[str, ...]]:
     return {k: tuple(v) for k, v in out.items()}
 
 
-def hull_outline(structure: Structure, n: int = 48) -> list[np.ndarray]:
-    """Eight meridians of the hull's ellipsoid ((n, 3) arrays, m, paper frame), from the model
-    file's ``[display]``; none without it."""
+def hull_profile(structure: Structure, n: int = 48) -> tuple[np.ndarray, np.ndarray] | None:
+    """The hull's ellipsoid of revolution from the model file's ``[display]``: (x (n,), r (n,)),
+    m, its meridian from the nose (x along the axis, paper frame) and the radius there; None
+    without ``[display]``."""
     d = structure.spec.display
     if d is None:
-        return []
-    nose = np.array(structure.spec.node_positions()[d.hull_nose])
+        return None
+    x0 = structure.spec.node_positions()[d.hull_nose][0]
     a, r = d.hull_length_m / 2, d.hull_diameter_m / 2
     t = np.linspace(0, np.pi, n)
-    x = nose[0] + a * (1 - np.cos(t))
-    rad = r * np.sin(t)
+    return x0 + a * (1 - np.cos(t)), r * np.sin(t)
+
+
+def hull_outline(structure: Structure, n: int = 48) -> list[np.ndarray]:
+    """Eight meridians of the hull (:func:`hull_profile`) as (n, 3) arrays, m, paper frame,
+    around its axis through the nose; none without ``[display]``."""
+    prof = hull_profile(structure, n)
+    if prof is None:
+        return []
+    x, rad = prof
+    nose = np.array(structure.spec.node_positions()[structure.spec.display.hull_nose])
     return [np.column_stack([x, nose[1] + rad * np.cos(phi), nose[2] + rad * np.sin(phi)])
             for phi in np.linspace(0, 2 * np.pi, 9)[:-1]]
 

@@ -29,6 +29,7 @@ from moorwatch.service.pipeline.protocol import (
     SonicSample,
     schemas,
 )
+from moorwatch.service.pipeline.scene import SCENE_UPDATE_SCHEMA, SceneState, scene_update
 
 log = logging.getLogger("moorwatch.service")
 
@@ -120,8 +121,6 @@ class McapSink:
                  flush_s: float = 1.0, rotate_bytes: int | None = None, rotate_s: float | None = None,
                  chunk_size: int = 256 * 1024, retry_s: float = 5.0, opener=open,
                  log_time: Literal["received", "event"] = "received", structures: dict | None = None):
-        from moorwatch.service.pipeline.scene import SceneState
-
         self.structures = dict(structures or {})
         self._scenes = {site: SceneState.of(st) for site, st in self.structures.items()}
         if log_time not in ("received", "event"):
@@ -282,8 +281,6 @@ class McapSink:
                         m.time_ns)
         scene = self._scenes.get(site)
         if scene is not None and (ev.loads or ev.alerts):
-            from moorwatch.service.pipeline.scene import SCENE_UPDATE_SCHEMA, scene_update
-
             full = not scene.states
             changed = scene.update(ev)
             if changed or full:
