@@ -24,6 +24,7 @@ import threading
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Callable
 from datetime import UTC, datetime
 
 from moorwatch.model.alerts import cleared, fired
@@ -71,7 +72,11 @@ class AlertmanagerSink:
         self.timeout_s = timeout_s
         self.generator_url = generator_url
         self.active: dict[str, AlertMessage] = {}  # identity -> its latest message, while firing
-        self._resolved: dict[str, dict] = {}  # identity -> payload, until delivered
+        self._resolved: dict[str, tuple[str, dict, float]] = {}  # identity -> site, payload, when; until delivered
+        #: which sites' alerts are posted (a fleet's instance posts those it publishes; None: all).
+        #: The others' transitions are still followed, so that a take-over posts what is active
+        self.routed: Callable[[str], bool] | None = None
+        self._monitor: dict[str, dict] = {}  # a fleet's monitor alerts, by identity: firing, or until delivered
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -102,12 +107,36 @@ class AlertmanagerSink:
                     self._dirty = True
                 elif cleared(a.from_state, a.to_state):
                     self.active.pop(a.identity, None)
-                    self._resolved[a.identity] = alert_payload(a, a.ended_ns or a.time_ns, self.generator_url)
+                    self._resolved[a.identity] = (a.site, alert_payload(a, a.ended_ns or a.time_ns, self.generator_url),
+                                                  time.monotonic())
                     self._dirty = True
                 elif a.identity in self.active:
                     self.active[a.identity] = a  # its latest probability, band and validity
         if self._dirty:
             self._wake.set()
+
+    def reroute(self) -> None:
+        """The sites routed here changed (a take-over): post what is active for them now."""
+        self._dirty = True
+        self._wake.set()
+
+    def monitor_alert(self, msg: dict) -> None:
+        """A fleet's ``monitor`` alert (``moorwatch.service.fleet``): an instance gone (posted
+        while firing, like any alert) or back (posted resolved once). Labels: ``alertname``
+        ``moorwatch_monitor``, ``instance``, ``kind`` monitor, ``severity`` critical."""
+        payload = {"labels": {"alertname": "moorwatch_monitor", "instance": msg["instance"], "kind": "monitor",
+                              "severity": msg.get("severity", "critical")},
+                   "annotations": {"summary": msg.get("summary", ""), "raised_by": str(msg.get("raised_by", "")),
+                                   "sites": ", ".join(msg.get("sites", []))},
+                   "startsAt": rfc3339(msg.get("started_ns") or msg["time_ns"])}
+        if msg.get("state") != "firing":
+            payload["endsAt"] = rfc3339(msg.get("ended_ns") or msg["time_ns"])
+        if self.generator_url:
+            payload["generatorURL"] = self.generator_url
+        with self._lock:
+            self._monitor[msg["identity"]] = payload
+            self._dirty = True
+        self._wake.set()
 
     def flush(self) -> None:
         """Post what is pending now (on the sink's thread); returns once it was tried."""
@@ -123,14 +152,26 @@ class AlertmanagerSink:
     def _batch(self) -> tuple[list[dict], list[str]]:
         now = time.time_ns()
         ends = now + round(4 * self.resend_s * NS)
+        routed = self.routed or (lambda site: True)
+        old = time.monotonic() - 4 * self.resend_s
         with self._lock:
             self._dirty = False
             # a silenced alert is not routed while its silence holds (moorwatch's silences are the
             # crew's, set over Zenoh; the Alertmanager's own silences work as ever)
             firing = [alert_payload(a, ends, self.generator_url) for a in self.active.values()
-                      if not (a.silenced and a.silenced_until_ns is not None and now < a.silenced_until_ns)]
-            resolved = list(self._resolved.items())
-        return firing + [p for _, p in resolved], [k for k, _ in resolved]
+                      if routed(a.site)
+                      and not (a.silenced and a.silenced_until_ns is not None and now < a.silenced_until_ns)]
+            for k, (site, _, when) in list(self._resolved.items()):
+                if not routed(site) and when < old:  # another instance's to post: long delivered
+                    del self._resolved[k]
+            resolved = [(k, p) for k, (site, p, _) in self._resolved.items() if routed(site)]
+            monitors = []
+            for k, p in list(self._monitor.items()):
+                if "endsAt" in p:
+                    resolved.append((("monitor", k), p))
+                else:
+                    monitors.append({**p, "endsAt": rfc3339(ends)})
+        return firing + monitors + [p for _, p in resolved], [k for k, _ in resolved]
 
     def _run(self) -> None:
         last = 0.0
@@ -143,7 +184,10 @@ class AlertmanagerSink:
                 if batch and self._post(batch):
                     with self._lock:
                         for k in resolved:
-                            self._resolved.pop(k, None)
+                            if isinstance(k, tuple):
+                                self._monitor.pop(k[1], None)
+                            else:
+                                self._resolved.pop(k, None)
                 last = time.monotonic()
             if stopping:
                 return

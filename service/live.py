@@ -27,6 +27,7 @@ from pathlib import Path
 import zenoh
 import zenoh.ext
 
+from moorwatch.service.fleet import Fleet, FleetSettings
 from moorwatch.service.pipeline.config import ServiceConfig
 from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.events import Events
@@ -43,7 +44,7 @@ _SOURCE_PATH = re.compile(r" at /\S+[.]rs:[0-9]+[.]?")
 
 
 def zenoh_config(mode: str, endpoints: list[str] | None = None, listen: list[str] | None = None,
-                 config_file: str | None = None) -> zenoh.Config:
+                 config_file: str | None = None, lease_s: float | None = None) -> zenoh.Config:
     """A Zenoh configuration: multicast scouting off, fast reconnection; or ``config_file`` (a
     json5 file) as it is. Raises :class:`ConfigError` for a file that is missing or not a Zenoh
     configuration."""
@@ -69,6 +70,8 @@ def zenoh_config(mode: str, endpoints: list[str] | None = None, listen: list[str
             c.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
         if mode != "router":
             c.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 500}))
+        if lease_s is not None:  # how soon the far end sees this session gone when the link goes silent
+            c.insert_json5("transport/link/tx/lease", json.dumps(round(lease_s * 1000)))
     return c
 
 
@@ -136,6 +139,25 @@ def open_with_retry(cfg: zenoh.Config, stop: threading.Event, first_wait_s: floa
     return None
 
 
+class _Gate(NullSink):
+    """The Zenoh outputs of the sites this instance publishes; a held site's others go to its
+    hand-over (:meth:`Fleet.kept`) instead."""
+
+    def __init__(self, output: ZenohOutput, fleet_of):
+        self.output = output
+        self.fleet_of = fleet_of
+
+    def events(self, site: str, ev: Events, recv_ns: int) -> None:
+        fleet = self.fleet_of()
+        if fleet is None or site in fleet.publishing:
+            self.output.events(site, ev, recv_ns)
+        else:
+            fleet.kept(site, ev, recv_ns)
+
+    def close(self) -> None:
+        self.output.close()
+
+
 class ZenohOutput(NullSink):
     """A sink that publishes estimates, loads and alerts on ``<prefix>/<site>/{estimate,loads,alerts}``.
     Publishers block rather than drop under congestion (Zenoh's default drops): a slow
@@ -176,16 +198,23 @@ class Service:
 
     def __init__(self, session: zenoh.Session, pipelines: dict[str, SitePipeline], sinks: list, prefix: str,
                  queue_size: int = 10_000, config: dict | None = None, queue_bytes: int = 64 * 1024 * 1024,
-                 stop_s: float = 4.0):
+                 stop_s: float = 4.0, fleet: FleetSettings | None = None):
         """``queue_size``, ``queue_bytes``: the input queue's bound in messages and in payload
         bytes (memory: what is queued is at most ``queue_bytes`` of payloads; beyond either bound
         a message is dropped and counted). ``stop_s``: how long :meth:`close` lets the worker
-        drain its queue before it drops (and counts) the rest."""
+        drain its queue before it drops (and counts) the rest. ``fleet``: share the sites with
+        the other instances on ``prefix`` (:mod:`moorwatch.service.fleet`); None: this instance
+        alone runs and publishes every site."""
         self.session = session
         self.prefix = prefix
         self.pipelines = pipelines
-        self.monitor = Monitor(pipelines, sinks, config, immediate=[ZenohOutput(session, prefix, list(pipelines))],
+        self.fleet: Fleet | None = None
+        self.output = ZenohOutput(session, prefix, list(pipelines))
+        self.monitor = Monitor(pipelines, sinks, config, immediate=[_Gate(self.output, lambda: self.fleet)],
                                errors=ErrorPolicy.ISOLATE, defer_logs=True)
+        for sink in sinks:  # the Alertmanager posts for the sites this instance publishes
+            if hasattr(sink, "routed"):
+                sink.routed = self.publishes
         self.q: queue.Queue = queue.Queue(maxsize=queue_size)
         self.queue_bytes = queue_bytes
         self.stop_s = stop_s
@@ -195,7 +224,7 @@ class Service:
         self._stop_by: float | None = None
         self._stop = threading.Event()
         self._snapshot: dict[str, bytes | dict] = {}
-        self._alerts_cache: dict[str, tuple[int, list, bytes, float]] = {}  # version, alerts, JSON, when
+        self._alerts_cache: dict[str, tuple[tuple, list, bytes, float]] = {}  # (pipeline, version), alerts, JSON, when
         self._rules_status = {site: p.rules_status() for site, p in pipelines.items()}
         self._lock = threading.Lock()
         self.missed = 0  # messages a sensor published that the subscriber could not recover
@@ -203,19 +232,67 @@ class Service:
         self.sub = wind_subscriber(session, f"{prefix}/*/wind", self._on_sample, self._on_miss)
         # silences and acknowledgements put by a crew, applied by the worker in order with the wind
         self.silence_sub = session.declare_subscriber(f"{prefix}/*/silence", self._on_sample)
-        keys = [f"{prefix}/status"]
-        for site in pipelines:
-            # a late joiner asks the alerts key itself for the current state of every rule
-            keys += [f"{prefix}/{site}/status", f"{prefix}/{site}/alerts"]
-        self.queryables = [session.declare_queryable(k, lambda q, k=k: self._on_query(q, k)) for k in keys]
+        self.queryables = [self._queryable(f"{prefix}/status")]
+        self._site_queryables: dict[str, list] = {}
+        if fleet is None:
+            for site in pipelines:
+                self._declare_site(site)
         self._tables = list({id(p.table): p.table for p in pipelines.values() if p.table is not None}.values())
         self._worker = threading.Thread(target=self._run, name="moorwatch-pipeline", daemon=True)
         self._refresh_snapshot()
+        if fleet is not None:
+            self.fleet = Fleet(session, prefix, fleet, self)
         self._worker.start()
+
+    def _queryable(self, key: str):
+        return self.session.declare_queryable(key, lambda q, k=key: self._on_query(q, k))
+
+    def _declare_site(self, site: str) -> None:
+        # a late joiner asks the alerts key itself for the current state of every rule
+        self._site_queryables[site] = [self._queryable(f"{self.prefix}/{site}/{k}") for k in ("status", "alerts")]
+
+    # ---- the fleet's calls (on the worker thread) -----------------------------------------
+    def publishes(self, site: str) -> bool:
+        """Whether this instance publishes ``site`` now (always, outside a fleet)."""
+        return self.fleet is None or site in self.fleet.publishing
+
+    def start_publishing(self, site: str, unsent: list) -> None:
+        """Start publishing ``site``: first what was computed after the previous publisher's
+        last message (``unsent``: (events, receive time) in order), then everything."""
+        for ev, recv_ns in unsent:
+            self.output.events(site, ev, recv_ns)
+        if site not in self._site_queryables:
+            self._declare_site(site)
+        for sink in self.monitor.sinks:
+            if hasattr(sink, "reroute"):
+                sink.reroute()
+
+    def stop_publishing(self, site: str) -> None:
+        for q in self._site_queryables.pop(site, []):
+            q.undeclare()
+
+    def monitor_alert(self, msg: dict) -> None:
+        """A fleet's ``monitor`` alert (an instance gone or back), to the sinks that route alerts."""
+        for sink in self.monitor.sinks:
+            if hasattr(sink, "monitor_alert"):
+                try:
+                    sink.monitor_alert(msg)
+                except Exception:
+                    log.exception("sink %s failed on a monitor alert", type(sink).__name__)
+
+    def backlog(self) -> int:
+        """Messages taken in and not yet handled."""
+        return self._queued()
 
     # ---- Zenoh callbacks: hand off only -------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._enqueue(str(sample.key_expr), sample.payload.to_bytes())
+        key = str(sample.key_expr)
+        fleet = self.fleet
+        if fleet is not None:
+            parts = key.split("/")
+            if len(parts) >= 2 and parts[-2] in self.pipelines and not fleet.accepts(parts[-2]):
+                return  # another instance's site: not held here
+        self._enqueue(key, sample.payload.to_bytes())
 
     def _enqueue(self, key: str, payload: bytes) -> bool:
         """Hand a message to the worker (never blocks); False, and counted as dropped, beyond
@@ -271,7 +348,10 @@ class Service:
         sid = req.id or uuid.uuid4().hex[:12]
         body = json.dumps({**json.loads(payload), "id": sid}).encode()
         site_key = key[: -len("/alerts")] + "/silence"
-        if not self._enqueue(site_key, body):
+        if self.fleet is not None:
+            # a put, not a hand-off: every instance holding the site applies it (this one too)
+            self.session.put(site_key, body)
+        elif not self._enqueue(site_key, body):
             q.reply(key, json.dumps({"accepted": False, "reason": "dropped", "detail": "the input queue is full"})
                     .encode())
             return
@@ -327,7 +407,7 @@ class Service:
                     log.warning("stopping: %d queued messages dropped after %.0f s of draining", left, self.stop_s)
                     break
             # a short wait while there are response-table nodes to warm in idle time
-            items = self._round(0.001 if any(t.warming for t in self._tables) else 0.1)
+            items = self._round(0.001 if any(t.warming for t in self._tables) else (0.05 if self.fleet else 0.1))
             if items:
                 # the garbage collector waits for the end of the burst (at most a second): its
                 # passes otherwise land in the middle, on the last sites' latency
@@ -335,6 +415,11 @@ class Service:
                     gc.disable()
                     gc_off_since = time.monotonic()
                 mon.handle_many(items)
+            if self.fleet is not None:
+                try:
+                    self.fleet.step()
+                except Exception:
+                    log.exception("fleet: unexpected error; the instance runs on")
             now = time.monotonic()
             idle = self.q.empty() and not self._rounds
             if gc_off_since is not None and (idle or now - gc_off_since > 1.0):
@@ -378,11 +463,11 @@ class Service:
         snap[f"{self.prefix}/status"] = json.dumps(total).encode()
         for site, pipe in self.pipelines.items():
             cached = self._alerts_cache.get(site)
-            if cached is None or cached[0] != pipe.alerts_version or time.monotonic() - cached[3] > 10.0:
+            if cached is None or cached[0] != (id(pipe), pipe.alerts_version) or time.monotonic() - cached[3] > 10.0:
                 # rebuilt when an alert state changed, and every 10 s for the peaks: 36 rules x 200
                 # sites of pydantic dumps each second was an eighth of the worker's time
                 alerts = [a.model_dump() for a in pipe.current_alerts()]
-                cached = (pipe.alerts_version, alerts, json.dumps(alerts).encode(), time.monotonic())
+                cached = ((id(pipe), pipe.alerts_version), alerts, json.dumps(alerts).encode(), time.monotonic())
                 self._alerts_cache[site] = cached
             est = pipe.last_estimate
             # encoded when asked (_on_query): a fresh dict each time, the cached alerts list as is
@@ -393,6 +478,10 @@ class Service:
                 "last_outage_ns": list(pipe.estimator.outages[-1]) if pipe.estimator.outages else None,
                 "firing": pipe.firing_conditions(), "silences": pipe.silences_status(),
                 "monitoring": self._rules_status[site], "alerts": cached[1]}
+            if self.fleet is not None:
+                d = self.fleet.decisions.get(site)
+                snap[f"{self.prefix}/{site}/status"].update(
+                    instance=self.fleet.me, role=d.role if d else None, holders=list(d.holders) if d else [])
             snap[f"{self.prefix}/{site}/alerts"] = cached[2]
         with self._lock:
             self._snapshot = snap
@@ -418,13 +507,21 @@ class Service:
         self._stop.set()
         self._worker.join()
         self._refresh_snapshot()
+        if self.fleet is not None:  # its token last: the others take over where this one stopped
+            self.fleet.close()
         for s in self.monitor.sinks:
             s.close()
-        for qb in self.queryables:
+        for qb in self.queryables + [q for qs in self._site_queryables.values() for q in qs]:
             qb.undeclare()
+
+
+def fleet_settings(cfg: ServiceConfig) -> FleetSettings | None:
+    """The configuration's ``[fleet]`` as the service takes it (None: not enabled)."""
+    f = cfg.fleet
+    return FleetSettings(f.instance_id(), f.replicas, f.heartbeat_s) if f.enabled else None
 
 
 def build_service(cfg: ServiceConfig, session: zenoh.Session, sinks: list) -> Service:
     pipelines = build_pipelines(cfg)
     return Service(session, pipelines, sinks, cfg.zenoh.prefix, cfg.zenoh.queue_size,
-                   json.loads(cfg.model_dump_json()))
+                   json.loads(cfg.model_dump_json()), fleet=fleet_settings(cfg))

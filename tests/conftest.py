@@ -27,7 +27,7 @@ from moorwatch.service.pipeline.modelfile import default_model_text, load_model
 # - unit: everything else (pure functions and in-process pipelines).
 INTEGRATION = {"test_live", "test_security", "test_replay", "test_mcap_js", "test_sinks", "test_config",
                "test_untrusted_logs", "test_alertmanager", "test_silences"}
-SYSTEM = {"test_load", "test_robustness", "test_report", "test_alerting_service", "test_views",
+SYSTEM = {"test_load", "test_robustness", "test_report", "test_alerting_service", "test_views", "test_fleet",
           "test_readme"}
 SLOW_UNIT = {"test_exceedance_monte_carlo", "test_monte_carlo", "test_band_coverage"}
 SLOW_TESTS = {"test_direct_solve_against_a_30_digit_solve", "test_pipeline_with_the_table_matches_the_exact_pipeline"}

@@ -69,13 +69,13 @@ def test_the_numerical_core_imports_nothing_above_it():
             assert all(d.startswith("moorwatch.model") for d in deps), (m, deps)
 
 
-def test_zenoh_is_imported_only_by_the_live_service_and_the_simulator():
+def test_zenoh_is_imported_only_by_the_live_service_its_fleet_and_the_simulator():
     for m, f in _modules().items():
         tree = ast.parse(f.read_text())
         names = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
         names |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
         if any(x.split(".")[0] == "zenoh" for x in names):
-            assert m in ("moorwatch.service.live", "moorwatch.service.simulate"), m
+            assert m in ("moorwatch.service.live", "moorwatch.service.fleet", "moorwatch.service.simulate"), m
 
 
 def test_every_package_is_installed_under_the_one_import_name():

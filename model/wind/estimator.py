@@ -139,6 +139,12 @@ class WindEstimator:
         self._reset_bin: int | None = None  # the first interval after the last clock reset
         self._reset()
 
+    @property
+    def started_ns(self) -> int | None:
+        """The start of the first interval this estimator (or its last reset) took samples in
+        (event time, ns since the epoch; None before its first sample)."""
+        return None if self._first_bin is None else self._first_bin * self.cadence_ns
+
     def _reset(self) -> None:
         """The window's state, empty: at the start, and after the sensor's clock jumped back."""
         self._bins = IntervalBins(self.n_bins + self.spike_bins + 4)

@@ -14,6 +14,7 @@ from moorwatch.replay.errors import LogError
 from moorwatch.service.cli.signals import stop_on_signals
 from moorwatch.service.live import build_service, open_session, open_with_retry, zenoh_config
 from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig, load_config
+from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.sinks import AlertLogSink, McapSink, MemorySink
 
 
@@ -27,35 +28,70 @@ def log_metadata(cfg: ServiceConfig) -> dict[str, dict[str, str]]:
     return {"configuration": {"json": cfg.model_dump_json()}, "models": models}
 
 
+def instance_path(path: str, cfg: ServiceConfig) -> str:
+    """``path`` as this instance writes it: in a fleet, with the instance's id before the suffix
+    (``logs/moorwatch.mcap`` -> ``logs/moorwatch.<instance>.mcap``), so that instances sharing a
+    configuration and a disk write files of their own."""
+    if not cfg.fleet.enabled:
+        return path
+    p = Path(path)
+    return str(p.with_name(f"{p.stem}.{cfg.fleet.instance_id()}{p.suffix}"))
+
+
 def _sinks(cfg: ServiceConfig, settings: dict, extra: list | None = None) -> list:
     """The configured sinks; ``settings``: each site's SiteSettings (the Rerun view draws its rules)."""
     sinks: list = list(extra or [])
     if cfg.mcap.path:
-        sinks.append(McapSink(cfg.mcap.path, metadata=log_metadata(cfg),
+        sinks.append(McapSink(instance_path(cfg.mcap.path, cfg), metadata=log_metadata(cfg),
                               rotate_bytes=int(cfg.mcap.rotate_mb * 1e6) if cfg.mcap.rotate_mb else None,
                               rotate_s=cfg.mcap.rotate_s, log_time=cfg.mcap.log_time,
                               structures={s: st.structure for s, st in settings.items()}))
     if cfg.rerun.mode != "off":
         from moorwatch.service.rerun_sink import RerunSink, open_recording
 
-        rec = open_recording("moorwatch", cfg.rerun.mode, cfg.rerun.url, cfg.rerun.path or "moorwatch.rrd")
+        rec = open_recording("moorwatch", cfg.rerun.mode, cfg.rerun.url,
+                             instance_path(cfg.rerun.path or "moorwatch.rrd", cfg))
         sinks.append(RerunSink(rec, settings, stream=cfg.rerun.mode != "save"))
     return sinks
 
 
-def serve(config_path: str | None, rerun: dict | None = None) -> int:
+def _as_instance(cfg: ServiceConfig, instance: str | None, metrics_offset: int) -> ServiceConfig:
+    """``cfg`` for fleet instance ``instance`` (None: as it is), its metrics port moved up by
+    ``metrics_offset`` (instances on one host)."""
+    from pydantic import ValidationError
+
+    from moorwatch.service.pipeline.config import FleetConfig, MetricsConfig, explain
+
+    if instance is None:
+        return cfg
+    try:
+        fleet = FleetConfig(**{**cfg.fleet.model_dump(), "enabled": True, "instance": instance})
+    except ValidationError as exc:
+        raise ConfigError(f"--instance {instance!r}: {explain(exc, FleetConfig)}") from exc
+    metrics = cfg.metrics
+    if metrics.listen and metrics_offset:
+        host, port = metrics.address()
+        if port:
+            metrics = MetricsConfig(listen=f"{host}:{port + metrics_offset}")
+    return cfg.model_copy(update={"fleet": fleet, "metrics": metrics})
+
+
+def serve(config_path: str | None, rerun: dict | None = None, instance: str | None = None,
+          metrics_offset: int = 0) -> int:
     """The live service until a signal. The configuration, every site's model, limits and rules
-    are checked before the router is dialled: a broken one is an error at once."""
+    are checked before the router is dialled: a broken one is an error at once. ``instance``:
+    run as that instance of a fleet (``[fleet]`` enabled with that id)."""
     from moorwatch.service.pipeline.sites import site_settings
 
-    cfg = load_config(config_path, **({"rerun": rerun} if rerun else {}))
+    cfg = _as_instance(load_config(config_path, **({"rerun": rerun} if rerun else {})), instance, metrics_offset)
     cache: dict = {}
     settings = {sc.id: site_settings(sc, cache) for sc in cfg.sites}
     metrics_addr = cfg.metrics.address() if cfg.metrics.listen else None
     logs = _log_alerts()
     stop = stop_on_signals()
     z = cfg.zenoh
-    session = open_with_retry(zenoh_config(z.mode, z.endpoints, config_file=z.config_file), stop)
+    lease = cfg.fleet.lease_s if cfg.fleet.enabled else None
+    session = open_with_retry(zenoh_config(z.mode, z.endpoints, config_file=z.config_file, lease_s=lease), stop)
     if session is None:
         logs.close()
         return 0
@@ -81,8 +117,12 @@ def serve(config_path: str | None, rerun: dict | None = None) -> int:
         # in the middle of a burst (what is allocated later is still collected)
         gc.collect()
         gc.freeze()
-        print(f"moorwatch: serving {', '.join(s.id for s in cfg.sites)} on {z.prefix}/*/wind; Ctrl-C to stop",
-              flush=True)
+        if cfg.fleet.enabled:
+            print(f"moorwatch: instance {cfg.fleet.instance_id()} of the fleet on {z.prefix}/@fleet, sharing "
+                  f"{len(cfg.sites)} sites with {cfg.fleet.replicas} holders each; Ctrl-C to stop", flush=True)
+        else:
+            print(f"moorwatch: serving {', '.join(s.id for s in cfg.sites)} on {z.prefix}/*/wind; Ctrl-C to stop",
+                  flush=True)
         if cfg.alertmanager.url:
             print(f"moorwatch: alerts to the Alertmanager at {cfg.alertmanager.url}", flush=True)
         if server is not None:
@@ -96,6 +136,58 @@ def serve(config_path: str | None, rerun: dict | None = None) -> int:
             server.close()
         session.close()
         logs.close()
+    return 0
+
+
+def serve_workers(config_path: str | None, workers: int, rerun_words: list[str] | None = None,
+                  base: str | None = None) -> int:
+    """``serve --workers N``: N instances of a fleet on this host, each its own process (one core
+    each), ids ``<base>-0`` .. ``<base>-N-1`` (base: ``[fleet] instance``, else the host name),
+    metrics ports counted up from the configured one. An instance that dies is started again
+    (after 1 s, then up to 30 s between tries); a signal stops them all."""
+    import subprocess
+    import sys
+
+    cfg = load_config(config_path)  # checked here once: a broken file is an error before any start
+    base = base or cfg.fleet.instance_id()
+    stop = stop_on_signals()
+
+    def start(i: int) -> subprocess.Popen:
+        cmd = [sys.executable, "-m", "moorwatch.service.cli", "serve", "--instance", f"{base}-{i}",
+               "--metrics-offset", str(i)]
+        if config_path:
+            cmd += ["--config", config_path]
+        if rerun_words:
+            cmd += ["--rerun", *rerun_words]
+        return subprocess.Popen(cmd)
+
+    procs = {i: start(i) for i in range(workers)}
+    wait = dict.fromkeys(procs, 1.0)
+    due: dict[int, float] = {}
+    print(f"moorwatch: {workers} instances {base}-0..{workers - 1} started; Ctrl-C to stop", flush=True)
+    try:
+        while not stop.wait(0.2):
+            for i, p in procs.items():
+                if i in due:
+                    if time.monotonic() >= due.pop(i):
+                        procs[i] = start(i)
+                    continue
+                rc = p.poll()
+                if rc is not None:
+                    print(f"moorwatch: instance {base}-{i} exited ({rc}); starting it again in {wait[i]:.0f} s",
+                          flush=True)
+                    due[i] = time.monotonic() + wait[i]
+                    wait[i] = min(30.0, wait[i] * 2)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.terminate()
+        for p in procs.values():
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
     return 0
 
 
@@ -185,10 +277,13 @@ def status(endpoints: list[str], prefix: str, timeout_s: float, as_json: bool, c
     with open_session("client", endpoints, config_file=config_file) as session:
         services = get_replies(session, f"{prefix}/status", timeout_s)
         sites = get_replies(session, f"{prefix}/*/status", timeout_s)
+        fleet = get_replies(session, f"{prefix}/@fleet/*/status", timeout_s)
     if as_json:
-        print(json.dumps({"services": services, "sites": sites}, indent=2))
-        return 0 if services else 1
+        print(json.dumps({"services": services, "sites": sites, "instances": fleet}, indent=2))
+        return 0 if services or fleet else 1
     console = Console()
+    if fleet:
+        _print_fleet(console, fleet)
     if not services:
         console.print(f"moorwatch: no service answered on {prefix}/status within {timeout_s:g} s "
                       f"(router {', '.join(endpoints)})")
@@ -199,7 +294,8 @@ def status(endpoints: list[str], prefix: str, timeout_s: float, as_json: bool, c
         console.print(f"[bold]{key}[/bold]: {s.get('health')}; received {c.get('received')}, accepted "
                       f"{c.get('accepted')}, dropped {c.get('dropped')}, rejected {rejected}, "
                       f"sink errors {c.get('sink_errors')}, missed {c.get('missed')}")
-    t = Table("site", "health", "last sample (UTC)", "accepted", "firing", "not monitored for overload")
+    t = Table("site", "health", "last sample (UTC)", "accepted", "firing", "not monitored for overload",
+              *(["published by"] if fleet else []))
     now = time.time_ns()
     for key, s in sorted(sites.items()):
         last = s.get("last_sample_ns")
@@ -207,9 +303,28 @@ def status(endpoints: list[str], prefix: str, timeout_s: float, as_json: bool, c
         firing = ", ".join(f"{f['condition'].split('/', 1)[-1]} ({f['severity']})" for f in s.get("firing", [])) \
             or "none"
         t.add_row(s.get("site", key), s.get("health", "?"), when, str(s.get("counts", {}).get("accepted", 0)), firing,
-                  ", ".join(s.get("monitoring", {}).get("unmonitored", [])) or "-")
+                  ", ".join(s.get("monitoring", {}).get("unmonitored", [])) or "-",
+                  *([f"{s.get('instance', '?')} (of {', '.join(s.get('holders', []))})"] if fleet else []))
     console.print(t)
     return 0
+
+
+def _print_fleet(console, fleet: dict[str, dict]) -> None:
+    """The instances of a fleet: their roles, heartbeat, backlog and lag."""
+    from rich.table import Table
+
+    t = Table("instance", "up since (UTC)", "publishes", "replica of", "warming", "heartbeat", "backlog",
+              "max lag s", "take-overs", "instances down", title="instances")
+    now = time.time_ns()
+    for _, v in sorted(fleet.items(), key=lambda kv: kv[1].get("instance", "")):
+        roles = list((v.get("roles") or {}).values())
+        beat = v.get("time_ns")
+        t.add_row(v.get("instance", "?"), _utc(v["started_ns"]) if v.get("started_ns") else "?",
+                  str(len(v.get("publishing", []))), str(roles.count("replica")), str(roles.count("warming")),
+                  "starting" if v.get("starting") else (f"{(now - beat) / NS:.1f} s ago" if beat else "?"),
+                  str(v.get("backlog", "?")), "-" if v.get("max_lag_s") is None else f"{v['max_lag_s']:.2f}",
+                  str(v.get("takeovers", 0)), ", ".join(sorted(v.get("down") or {})) or "-")
+    console.print(t)
 
 
 def silence(endpoints: list[str], prefix: str, site: str, request: dict, timeout_s: float,

@@ -103,6 +103,12 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--config", help="configuration file (TOML); environment MOORWATCH_* overrides it")
     sv.add_argument("--rerun", nargs="+", metavar="MODE", help="spawn | connect URL | save FILE | off "
                     "(overrides the configuration's [rerun])")
+    sv.add_argument("--workers", type=int, metavar="N", help="run N instances of a fleet on this host, one "
+                    "process each, sharing the sites ([fleet]; ids <instance>-0 ..)")
+    sv.add_argument("--instance", metavar="ID", help="run as this instance of a fleet ([fleet] enabled with this "
+                    "id; ids are unique among the live instances)")
+    sv.add_argument("--metrics-offset", type=int, default=0, metavar="K",
+                    help="serve metrics on the configured port + K (instances on one host; default 0)")
 
     ro = sub.add_parser("router", help="a Zenoh router, on loopback by default")
     ro.add_argument("--listen", action="append", help="endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
@@ -309,7 +315,12 @@ def main(argv: list[str] | None = None) -> int:
         from moorwatch.service.cli import commands
 
         if args.command == "serve":
-            return commands.serve(args.config, rerun_override(args.rerun))
+            if args.workers is not None:
+                if args.workers < 1:
+                    raise ConfigError(f"--workers {args.workers}: expected at least 1")
+                rerun_override(args.rerun)  # checked before any instance starts
+                return commands.serve_workers(args.config, args.workers, args.rerun, args.instance)
+            return commands.serve(args.config, rerun_override(args.rerun), args.instance, args.metrics_offset)
         if args.command == "router":
             return commands.router(args.listen or ["tcp/127.0.0.1:7447"], args.zenoh_config)
         if args.command == "simulate":

@@ -133,6 +133,26 @@ class MetricsConfig(_Strict):
         return host.strip("[]"), int(port)
 
 
+class FleetConfig(_Strict):
+    """``[fleet]``: instances sharing the sites over Zenoh (docs/operations.md, "Running several
+    instances"). Every instance takes the same configuration; each site is computed by
+    ``replicas`` of them and published by one."""
+
+    enabled: bool = Field(False, description="share the sites with the other instances on the prefix")
+    instance: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]{1,64}$",
+                                 description="this instance's id, unique among the live ones (default: the host name)")
+    replicas: int = Field(2, ge=1, le=8, description="instances that hold each site: 2 keeps a warm replica")
+    heartbeat_s: float = Field(1.0, gt=0, le=10, description="seconds between heartbeats")
+    lease_s: float = Field(2.0, ge=0.5, le=60, description="Zenoh's transport lease (s): how soon a host that "
+                           "drops off the network is seen gone (a killed process is seen at once)")
+
+    def instance_id(self) -> str:
+        import socket
+
+        name = self.instance or "".join(c if c.isalnum() or c in "_.-" else "-" for c in socket.gethostname())[:64]
+        return name or "moorwatch"
+
+
 class ServiceConfig(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="MOORWATCH_", env_nested_delimiter="__", extra="forbid")
 
@@ -142,6 +162,7 @@ class ServiceConfig(BaseSettings):
     rerun: RerunConfig = RerunConfig()
     alertmanager: AlertmanagerConfig = AlertmanagerConfig()
     metrics: MetricsConfig = MetricsConfig()
+    fleet: FleetConfig = FleetConfig()
 
     @classmethod
     def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
