@@ -44,6 +44,19 @@ from moorwatch.service.pipeline.sinks import NullSink
 from moorwatch.service.pipeline.sites import build_pipelines
 
 
+def replay_metadata(cfg: ServiceConfig, models: dict[str, str], sources: list[str]) -> dict[str, dict[str, str]]:
+    """A replay's MCAP metadata: its configuration, each site's model text (the recorded one
+    where the log has it, else the file's) and the logs it replayed."""
+    from moorwatch.service.pipeline.modelfile import model_text
+
+    texts = {}
+    for sc in cfg.sites:
+        key = sc.model or ""
+        texts[key] = models[key] if key in models else model_text(sc.model)
+    return {"configuration": {"json": cfg.model_dump_json()}, "models": texts,
+            "replay": {"sources": json.dumps(sources)}}
+
+
 def recorded_config(path: str | Path) -> tuple[ServiceConfig | None, dict[str, str]]:
     """The configuration and the model texts (by model entry) a moorwatch log recorded."""
     meta = read_metadata(path)

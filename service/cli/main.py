@@ -186,6 +186,20 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--fields", help="a foreign log's field paths, e.g. u=Ux,v=Uy,w=Uz,time=header.stamp")
     rp.add_argument("--time-unit", default="auto", help="a foreign log's integer times: auto, ns, us, ms or s")
 
+    sy = sub.add_parser("study", help="many logs through a what-if configuration on a Dask cluster, compared",
+                        description="Replay each log (or each log and site) through a what-if configuration, as "
+                                    "tasks on a Dask cluster (a LocalCluster on this machine unless --scheduler), "
+                                    "then merge their summaries into one comparison against what the logs "
+                                    "recorded: study.txt and study.json, and a what-if log per task, in --out.")
+    sy.add_argument("logs", nargs="*", metavar="LOG.mcap", help="the logs of the study")
+    sy.add_argument("--config", help="the what-if configuration (TOML); default each log's recorded one")
+    sy.add_argument("--out", default="study", help="folder of the results and what-if logs (default study)")
+    sy.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://10.0.0.5:8786")
+    sy.add_argument("--workers", type=int, default=2, help="workers of the local cluster (default 2; 0: one "
+                    "after another in this process)")
+    sy.add_argument("--split", choices=["file", "site"], default="file",
+                    help="one task per log file (default) or per log file and site")
+
     cp = sub.add_parser("compare", help="two logs side by side (a run and its what-if replay)")
     cp.add_argument("a", metavar="A.mcap", help="a log (the recording, say)")
     cp.add_argument("b", metavar="B.mcap", help="another log (its what-if replay, say)")
@@ -348,10 +362,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "demo":
             commands.demo(args.out, args.speed)
             return 0
-        if args.command in ("replay", "compare", "report"):
+        if args.command in ("replay", "compare", "report", "study"):
             from moorwatch.service.cli import replay as rc
 
-            return {"replay": rc.run_replay, "compare": rc.run_compare, "report": rc.run_report}[args.command](args)
+            return {"replay": rc.run_replay, "compare": rc.run_compare, "report": rc.run_report,
+                    "study": rc.run_study}[args.command](args)
         if args.command == "layout":
             return _layout(args)
         if args.command == "recover":

@@ -10,7 +10,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from moorwatch.model.timebase import NS
-from moorwatch.replay.run import check_recorded_models, recorded_config, replay
+from moorwatch.replay.run import check_recorded_models, recorded_config, replay, replay_metadata
 from moorwatch.replay.sources import FieldMapping, WindInput
 from moorwatch.service.cli.errors import UsageError
 
@@ -53,17 +53,6 @@ def _progress_bar():
         bar.update(task, completed=done, total=max(total, 1), rate=f"{span / wall:,.0f}x real time", event=when)
 
     return bar, update
-
-
-def _metadata(cfg, models: dict[str, str], sources: list[str]) -> dict[str, dict[str, str]]:
-    from moorwatch.service.pipeline.modelfile import model_text
-
-    texts = {}
-    for sc in cfg.sites:
-        key = sc.model or ""
-        texts[key] = models[key] if key in models else model_text(sc.model)
-    return {"configuration": {"json": cfg.model_dump_json()}, "models": texts,
-            "replay": {"sources": json.dumps(sources)}}
 
 
 def split_rerun_words(words: list[str] | None, logs: list[str]) -> tuple[list[str] | None, list[str]]:
@@ -114,7 +103,7 @@ def run_replay(args) -> int:
             from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig
 
             eff = ServiceConfig(sites=[SiteConfig(id=args.site[0] if args.site else "replay")])
-        sinks.append(McapSink(args.out, metadata=_metadata(eff, models, files), log_time="event",
+        sinks.append(McapSink(args.out, metadata=replay_metadata(eff, models, files), log_time="event",
                               structures={s: st.structure for s, st in settings.items()}))
     if args.rerun:
         from moorwatch.service.pipeline.config import rerun_override
@@ -211,4 +200,35 @@ def run_report(args) -> int:
 
     out = write_report(args.log, args.out)
     print(f"wrote {out / 'report.html'} and its plots in {out}")
+    return 0
+
+
+def run_study(args) -> int:
+    """``moorwatch study``: the logs replayed through a what-if configuration on a Dask cluster
+    (a LocalCluster here by default), merged into one comparison (``study.txt``, ``study.json``)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from moorwatch.replay.study import plan, write_study
+    from moorwatch.replay.study import run_study as run
+    from moorwatch.service.pipeline.config import load_config
+
+    if not args.logs:
+        raise UsageError("study: expected at least one LOG.mcap")
+    if args.workers < 0:
+        raise UsageError(f"study --workers {args.workers}: expected 0 (one after another, here) or more")
+    cfg = load_config(args.config) if args.config else None
+    out = Path(args.out)
+    tasks = plan(args.logs, out, args.split, cfg)
+    where = args.scheduler or (f"a local Dask cluster of {args.workers} workers" if args.workers else "this process")
+    print(f"study: {len(tasks)} replays of {len(args.logs)} log(s) on {where}", flush=True)
+    bar = Progress(TextColumn("study"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[last]}"),
+                   TimeElapsedColumn(), disable=not sys.stderr.isatty())
+    tid = bar.add_task("study", total=len(tasks), last="")
+    with bar:
+        study, timing = run(tasks, cfg, workers=args.workers, scheduler=args.scheduler,
+                            progress=lambda done, total, name: bar.update(tid, completed=done, last=name))
+    files = write_study(study, timing, out)
+    print((out / "study.txt").read_text(), end="")
+    print(f"study: {len(tasks)} replays in {timing['wall_s']:.1f} s; wrote {', '.join(str(f) for f in files)} "
+          f"and the what-if logs in {out}")
     return 0
