@@ -14,10 +14,12 @@ rerun at every update, compared component by component.
 (ROS-like JSON, fields mapped by --fields), replayed with --topic; ``--case sites``: a log of
 ``--sites`` sites (default 20) at once, whose figure is the aggregate rate (site-seconds per
 wall second). ``--baseline DIR`` runs every phase a second time with the code of another
-checkout (its own .venv), printed beside.
+checkout (its own .venv), printed beside. ``--study N``: a study of N copies of the generated
+own log (``moorwatch study``) one after another in one process (the baseline), then on a Dask
+LocalCluster of 1 and of 2 workers, side by side.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_replay.py [--hours 24] [--check-minutes 20]
-        [--case own|foreign|sites] [--sites 20] [--baseline /tmp/before]
+        [--case own|foreign|sites] [--sites 20] [--baseline /tmp/before] [--study 4 --hours 2]
 """
 
 from __future__ import annotations
@@ -211,6 +213,33 @@ def check(log: Path, minutes: float) -> dict:
     return {"updates": n, "wall_s": time.perf_counter() - t0, **worst}
 
 
+def study_bench(log: Path, copies: int, hours: float, tmp: Path) -> None:
+    """``--study``: the same study one after another here, then on 1 and 2 Dask workers."""
+    import shutil
+
+    from moorwatch.replay.study import plan, run_study
+
+    logs = []
+    for i in range(copies):
+        p = tmp / f"study-{i}.mcap"
+        shutil.copy(log, p)
+        logs.append(p)
+    print(f"study: {copies} logs of {hours:g} h at 20 Hz, one site each ({copies * hours:g} event hours)")
+    print(f"{'':34s} {'wall s':>8s} {'event h per wall s':>19s} {'vs one after another':>21s}")
+    base = None
+    ref = None
+    for name, workers in (("one after another (this process)", 0), ("Dask, 1 worker", 1), ("Dask, 2 workers", 2)):
+        out = tmp / f"study-out-{workers}"
+        t0 = time.perf_counter()
+        study, _ = run_study(plan(logs, out), None, workers=workers)
+        wall = time.perf_counter() - t0
+        same = json.dumps(study).replace(str(out), "") == (ref or json.dumps(study).replace(str(out), ""))
+        ref = ref or json.dumps(study).replace(str(out), "")
+        base = base or wall
+        print(f"{name:34s} {wall:8.1f} {copies * hours / wall:19.2f} {base / wall:20.2f}x"
+              f"{'' if same else '  (study DIFFERS)'}", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hours", type=float, default=None, help="event hours (default 24, foreign 3, sites 1)")
@@ -219,6 +248,7 @@ def main() -> None:
     ap.add_argument("--check-minutes", type=float, default=20.0)
     ap.add_argument("--baseline", type=Path, help="another checkout whose code runs each phase too")
     ap.add_argument("--keep", type=Path, help="keep the generated log here (and reuse it if present)")
+    ap.add_argument("--study", type=int, metavar="N", help="a study of N copies of the own log on Dask")
     ap.add_argument("--phase", help=argparse.SUPPRESS)
     ap.add_argument("--log", help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
@@ -227,6 +257,13 @@ def main() -> None:
         print(json.dumps(phase(args.phase, args.log, args.out)))
         return
     hours = args.hours if args.hours is not None else {"own": 24.0, "foreign": 3.0, "sites": 1.0}[args.case]
+    if args.study:
+        with tempfile.TemporaryDirectory() as tmp:
+            log = args.keep or Path(tmp) / "own.mcap"
+            if not log.exists():
+                generate(log, args.hours or 2.0)
+            study_bench(log, args.study, args.hours or 2.0, Path(tmp))
+        return
     with tempfile.TemporaryDirectory() as tmp:
         log = args.keep or Path(tmp) / f"{args.case}.mcap"
         t0 = time.perf_counter()

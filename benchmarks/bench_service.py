@@ -12,6 +12,12 @@ empty, and every update's loads arrive). The baseline is raw Zenoh in the same r
 blocks from the same publishers to one plain subscriber.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_service.py [--sites 25,50,100,200] [--seconds 20]
+        [--workers 1,2 [--replicas 1]]
+
+``--workers``: run the service as a fleet, ``serve --workers N`` (N instance processes sharing the
+sites, ``--replicas`` holders per site; 1: each site computed once, the way to use N cores),
+each N beside the others and beside raw Zenoh; counts and backlog are then summed over the
+instances' status.
 """
 
 from __future__ import annotations
@@ -59,32 +65,49 @@ def records(n_sites: int, seconds: int) -> dict[str, list[bytes]]:
     return out
 
 
-def start_service(tmp: Path, sites: list[str], endpoint: str) -> subprocess.Popen:
-    """`moorwatch serve` in its own process, logging to MCAP under ``tmp``."""
+def start_service(tmp: Path, sites: list[str], endpoint: str, workers: int | None = None,
+                  replicas: int = 1) -> subprocess.Popen:
+    """`moorwatch serve` in its own process, logging to MCAP under ``tmp``; with ``workers``,
+    `serve --workers N`: a fleet of N instance processes."""
     import tomli_w
 
     cfg = {"sites": [{"id": s, "window_s": 30.0} for s in sites], "zenoh": {"endpoints": [endpoint]},
            "mcap": {"path": str(tmp / "bench.mcap")}}
+    if workers is not None:
+        cfg["fleet"] = {"enabled": True, "replicas": replicas}
     path = tmp / "bench.toml"
     path.write_text(tomli_w.dumps(cfg))
-    proc = subprocess.Popen([sys.executable, "-m", "moorwatch.service.cli", "serve", "--config", str(path)],
+    extra = [] if workers is None else ["--workers", str(workers), "--instance", "bench"]
+    proc = subprocess.Popen([sys.executable, "-m", "moorwatch.service.cli", "serve", "--config", str(path), *extra],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
     line = proc.stdout.readline()
-    if "serving" not in line:
+    if "serving" not in line and "instances" not in line:
         raise RuntimeError(f"the service did not start: {line}")
     return proc
 
 
-def wait_status(session, ok, timeout_s: float = 120.0) -> dict:
-    """The service's status (``<prefix>/status``) once ``ok(status)`` holds."""
+def service_status(session, fleet: bool) -> list[dict]:
+    key = "moorwatch/@fleet/*/status" if fleet else "moorwatch/status"
+    return [json.loads(r.ok.payload.to_bytes()) for r in session.get(key, timeout=5.0) if r.ok]
+
+
+def wait_status(session, ok, timeout_s: float = 120.0, fleet: bool = False) -> dict:
+    """The service's status (``<prefix>/status``; a fleet's counts and backlog summed over its
+    instances) once ``ok(status)`` holds."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
-        for reply in session.get("moorwatch/status", timeout=5.0):
-            if reply.ok:
-                st = json.loads(reply.ok.payload.to_bytes())
-                if ok(st):
-                    return st
+        replies = service_status(session, fleet)
+        if fleet and replies:
+            st = {"counts": {k: sum(r.get("counts", {}).get(k, 0) for r in replies)
+                             for k in ("received", "accepted", "dropped")},
+                  "publishing": sorted(x for r in replies for x in r.get("publishing", [])),
+                  "instances": len(replies)}
+            st["counts"]["backlog"] = sum(r.get("backlog", 0) for r in replies)
+            replies = [st]
+        for st in replies:
+            if ok(st):
+                return st
         time.sleep(0.5)
     raise RuntimeError("the service's status did not reach the expected state")
 
@@ -93,7 +116,8 @@ def pct(xs: list[float], p: float) -> float:
     return float(np.percentile(xs, p)) if xs else float("nan")
 
 
-def run(n_sites: int, seconds: int, baseline: bool, stagger: bool = False) -> dict:
+def run(n_sites: int, seconds: int, baseline: bool, stagger: bool = False, workers: int | None = None,
+        replicas: int = 1) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     recs = records(n_sites, seconds)
     sites = sorted(recs)
@@ -126,8 +150,11 @@ def run(n_sites: int, seconds: int, baseline: bool, stagger: bool = False) -> di
             zenoh.open(zenoh_config("client", [endpoint])) as tx, \
             zenoh.open(zenoh_config("client", [endpoint])) as rx, \
             tempfile.TemporaryDirectory() as tmp:
-        proc = None if baseline else start_service(Path(tmp), sites, endpoint)
+        proc = None if baseline else start_service(Path(tmp), sites, endpoint, workers, replicas)
+        fleet = workers is not None
         try:
+            if proc is not None and fleet:  # every site held before anything is sent
+                wait_status(rx, lambda st: st["instances"] == workers and st["publishing"] == sites, fleet=True)
             sub = rx.declare_subscriber("moorwatch/*/wind" if baseline else "moorwatch/*/loads",
                                         on_raw if baseline else on_loads)
             pubs = {s: tx.declare_publisher(f"moorwatch/{s}/wind",
@@ -139,7 +166,8 @@ def run(n_sites: int, seconds: int, baseline: bool, stagger: bool = False) -> di
                     pubs[s].put(recs[s][k])
                 if proc is not None and k % 5 == 4:
                     wait_status(rx, lambda st, k=k: st["counts"]["received"] + st["counts"]["dropped"]
-                                >= (k + 1) * n_sites and st["counts"]["backlog"] == 0)
+                                >= (k + 1) * n_sites * (replicas if fleet else 1) and st["counts"]["backlog"] == 0,
+                                fleet=fleet)
             time.sleep(1.0)
             lat.clear()
             received[0] = 0
@@ -157,7 +185,7 @@ def run(n_sites: int, seconds: int, baseline: bool, stagger: bool = False) -> di
             time.sleep(2.0)
             backlog = dropped = 0
             if proc is not None:
-                st = wait_status(rx, lambda st: True)
+                st = wait_status(rx, lambda st: True, fleet=fleet)
                 backlog, dropped = st["counts"]["backlog"], st["counts"]["dropped"]
             sub.undeclare()
             for p in pubs.values():
@@ -177,16 +205,22 @@ def main() -> None:
     ap.add_argument("--sites", default="25,50,100,200")
     ap.add_argument("--seconds", type=int, default=20)
     ap.add_argument("--arrivals", default="burst,staggered", help="burst, staggered or both (comma-separated)")
+    ap.add_argument("--workers", help="fleets of these many instances (comma-separated, e.g. 1,2) instead of one "
+                    "plain service")
+    ap.add_argument("--replicas", type=int, default=1, help="holders per site in a fleet (default 1)")
     args = ap.parse_args()
     counts = [int(x) for x in args.sites.split(",")]
-    print(f"{'':10} {'arrivals':>9} {'sites':>6} {'updates':>9} {'of':>7} {'backlog':>8} {'dropped':>8} "
+    kinds: list[int | None] = [None] if not args.workers else [int(x) for x in args.workers.split(",")]
+    print(f"{'':14} {'arrivals':>9} {'sites':>6} {'updates':>9} {'of':>7} {'backlog':>8} {'dropped':>8} "
           f"{'p50 ms':>8} {'p99 ms':>8}  sustained")
     for arrivals in args.arrivals.split(","):
         for n in counts:
-            for baseline in (True, False):
-                r = run(n, args.seconds, baseline, arrivals == "staggered")
-                name = "raw zenoh" if baseline else "moorwatch"
-                print(f"{name:10} {arrivals:>9} {r['sites']:6d} {r['received']:9d} {r['expected']:7d} "
+            for kind in ["raw", *kinds]:
+                r = run(n, args.seconds, kind == "raw", arrivals == "staggered",
+                        None if kind == "raw" else kind, args.replicas)
+                name = ("raw zenoh" if kind == "raw" else "moorwatch" if kind is None
+                        else f"{kind} worker{'s' if kind > 1 else ''}")
+                print(f"{name:14} {arrivals:>9} {r['sites']:6d} {r['received']:9d} {r['expected']:7d} "
                       f"{r['backlog']:8d} {r['dropped']:8d} {r['p50_ms']:8.1f} {r['p99_ms']:8.1f}  {r['sustained']}",
                       flush=True)
 

@@ -115,6 +115,16 @@ class AlertmanagerSink:
         if self._dirty:
             self._wake.set()
 
+    def resync(self, site: str, alerts: list[AlertMessage]) -> None:
+        """The site's alert states were replaced (a fleet's new holder took the publisher's):
+        ``alerts`` every rule's current state; the active ones are those firing or recovering."""
+        with self._lock:
+            for k in [k for k, a in self.active.items() if a.site == site]:
+                del self.active[k]
+            for a in alerts:
+                if a.to_state in ("firing", "recovering"):
+                    self.active[a.identity] = a
+
     def reroute(self) -> None:
         """The sites routed here changed (a take-over): post what is active for them now."""
         self._dirty = True

@@ -33,7 +33,15 @@ import zenoh
 
 from moorwatch.model.timebase import NS
 from moorwatch.service.pipeline.events import Events
-from moorwatch.service.pipeline.fleet import Decision, Handover, alert_snapshot, apply_alert_snapshot, decide, rank
+from moorwatch.service.pipeline.fleet import (
+    Decision,
+    Handover,
+    StateHistory,
+    alert_snapshot,
+    apply_alert_snapshot,
+    decide,
+    rank,
+)
 from moorwatch.service.pipeline.site import SitePipeline
 
 log = logging.getLogger("moorwatch.service")
@@ -95,12 +103,14 @@ class Fleet:
         self.held: frozenset[str] = frozenset()
         self.publishing: frozenset[str] = frozenset()
         self.handovers: dict[str, Handover] = {}
+        self.histories: dict[str, StateHistory] = {}
         self.acquired: dict[str, _Acquired] = {}
         self.started_ns = time.time_ns()
         self.takeovers = 0
         self.stopping = False
         self._last_beat = 0.0
         self._changed = True
+        self._warm_decided: frozenset[str] = frozenset()
         self._t0 = time.monotonic()
         self._check_unique()
         self._status = json.dumps({"v": 1, "instance": self.me, "starting": True, "publishing": [], "warm": [],
@@ -174,6 +184,8 @@ class Fleet:
         now = time.monotonic()
         if now - self._last_beat >= self.settings.heartbeat_s:
             self._last_beat = now
+            if self.warm() != self._warm_decided:
+                self._changed = True  # a window filled here: decide again (and say so)
             self._beat()
 
     def _take_live(self, inst: str, alive: bool) -> None:
@@ -225,7 +237,8 @@ class Fleet:
             if pipe is None or site not in self.held:
                 q.reply_err(json.dumps({"reason": f"site {site!r} is not held by {self.me}"}).encode())
             else:
-                q.reply(f"{self.root}/{self.me}/snapshot/{site}", json.dumps(alert_snapshot(pipe)).encode())
+                body = alert_snapshot(pipe, self.histories.get(site))
+                q.reply(f"{self.root}/{self.me}/snapshot/{site}", json.dumps(body).encode())
         finally:
             q.drop()
 
@@ -242,10 +255,10 @@ class Fleet:
         same update; ask again when it has passed it, or after 2 s without an answer."""
         now = time.monotonic()
         for site, acq in list(self.acquired.items()):
-            if acq.synced:
-                continue
             if site in self.publishing:  # nobody had it to give: this instance's states stand
                 acq.synced = True
+            if acq.synced:
+                del self.acquired[site]
                 self._changed = True
                 continue
             if not self._full(site):
@@ -259,9 +272,11 @@ class Fleet:
             if acq.snapshot is not None:
                 why = apply_alert_snapshot(self.service.pipelines[site], acq.snapshot)
                 if why is None:
-                    acq.synced = True
+                    del self.acquired[site]
                     self.handovers[site] = Handover(self.settings.keep_s)  # what it computed before: not its
                     self._changed = True
+                    log.info("fleet %s: %s has %s's alert states", self.me, site, acq.source)
+                    self.service.resynced(site)
                     continue
                 if why == "behind":
                     continue
@@ -270,8 +285,8 @@ class Fleet:
                     acq.synced = True
                     continue
                 acq.snapshot = None
-                acq.asked = 0.0
-            if now - acq.asked > (0.25 if acq.asked == 0.0 else 2.0):
+                acq.asked = now - 1.75  # ahead of what it had: ask again in a quarter of a second
+            if now - acq.asked > 2.0:
                 acq.asked = now
                 self.session.get(f"{self.root}/{acq.source}/snapshot/{site}",
                                  lambda r, site=site: self._on_snapshot_reply(r, site), timeout=2.0)
@@ -290,7 +305,7 @@ class Fleet:
     def _decide(self) -> None:
         warm = {i: p.warm for i, p in self.peers.items()}
         claims = {i: p.claims for i, p in self.peers.items()}
-        warm[self.me] = self.warm()
+        warm[self.me] = self._warm_decided = self.warm()
         claims[self.me] = self.publishing
         before = self.publishing
         d = {site: decide(site, self.me, self.live, warm, claims, self.settings.replicas) for site in self.sites}
@@ -302,9 +317,11 @@ class Fleet:
             self._reset(site)
             self.acquired[site] = _Acquired()
             self.handovers[site] = Handover(self.settings.keep_s)
+            self.histories[site] = StateHistory()
             log.info("fleet %s: now holding %s", self.me, site)
         for site in self.held - held:
             self.handovers.pop(site, None)
+            self.histories.pop(site, None)
             self.acquired.pop(site, None)
             self._reset(site)
             log.info("fleet %s: no longer holding %s", self.me, site)
@@ -337,6 +354,19 @@ class Fleet:
         h = self.handovers.get(site)
         if h is not None:
             h.keep(ev, recv_ns)
+        self._record(site, ev)
+
+    def sent(self, site: str, ev: Events) -> None:
+        """A site's outputs this instance published."""
+        h = self.handovers.get(site)
+        if h is not None:
+            h.seen.sent(ev)
+        self._record(site, ev)
+
+    def _record(self, site: str, ev: Events) -> None:
+        hist = self.histories.get(site)
+        if hist is not None and ev.estimates:
+            hist.record(self.service.pipelines[site])
 
     # ---- heartbeat, status, monitor alerts ---------------------------------------------------
     def heartbeat(self) -> dict:

@@ -149,8 +149,11 @@ class _Gate(NullSink):
 
     def events(self, site: str, ev: Events, recv_ns: int) -> None:
         fleet = self.fleet_of()
-        if fleet is None or site in fleet.publishing:
+        if fleet is None:
             self.output.events(site, ev, recv_ns)
+        elif site in fleet.publishing:
+            self.output.events(site, ev, recv_ns)
+            fleet.sent(site, ev)
         else:
             fleet.kept(site, ev, recv_ns)
 
@@ -270,6 +273,18 @@ class Service:
     def stop_publishing(self, site: str) -> None:
         for q in self._site_queryables.pop(site, []):
             q.undeclare()
+
+    def resynced(self, site: str) -> None:
+        """``site``'s alert states were replaced (taken from the publisher): the sinks that follow
+        alert states (the Alertmanager, the metrics) take them as they now are."""
+        alerts = self.pipelines[site].current_alerts()
+        self.monitor.drain()  # what they were told before comes first
+        for sink in self.monitor.sinks:
+            if hasattr(sink, "resync"):
+                try:
+                    sink.resync(site, alerts)
+                except Exception:
+                    log.exception("sink %s failed taking the alert states of %s", type(sink).__name__, site)
 
     def monitor_alert(self, msg: dict) -> None:
         """A fleet's ``monitor`` alert (an instance gone or back), to the sinks that route alerts."""

@@ -118,6 +118,11 @@ class MetricsSink:
             if a.from_state != a.to_state:
                 self.transitions.labels(*labels, a.to_state).inc()
 
+    def resync(self, site: str, alerts: list) -> None:
+        """The site's alert states were replaced (a fleet's new holder): each rule's state gauge."""
+        for a in alerts:
+            self.state.labels(site, a.component, a.kind, a.severity).set(STATE_CODES[a.to_state])
+
     def flush(self) -> None:
         pass
 

@@ -25,6 +25,7 @@ from moorwatch.service.pipeline.config import load_config
 from moorwatch.service.pipeline.protocol import batch_payload
 from moorwatch.service.pipeline.site import SitePipeline
 from moorwatch.service.pipeline.sites import site_settings
+from tests.test_alertmanager import alertmanager  # noqa: F401 (the fixture)
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -211,7 +212,8 @@ def test_an_instance_killed_and_one_joining_lose_and_double_nothing(tmp_path):
     assert sorted(rows) == survivors, shown.stdout
     for name in survivors:
         assert f"│ {len(final[name]['publishing'])} " in rows[name].replace("  ", " "), rows[name]
-        assert victim in rows[name], (victim, rows[name])  # every survivor saw it go
+        if name != "i3":  # every instance up at the time saw it go (the newcomer came after)
+            assert victim in rows[name], (victim, rows[name])
 
     # every site's loads, once each and without a gap, from the first to the last update
     for s in SITES:
@@ -285,3 +287,72 @@ def test_serve_workers_starts_instances_that_share_the_sites_and_stop_together(t
         _wait(lambda: not _fleet(s), 10, "the workers to be gone")
     # each wrote a log of its own
     assert sorted(p.name for p in (tmp_path / "logs").glob("*.mcap")) == ["moorwatch.w-0.mcap", "moorwatch.w-1.mcap"]
+
+
+def _labels(url: str) -> list[dict]:
+    from tests.test_alertmanager import _alerts
+
+    return [a["labels"] for a in _alerts(url)]
+
+
+def test_the_alertmanager_hears_the_survivor_and_the_monitor_alert(alertmanager, tmp_path):  # noqa: F811
+    """Two instances, one site, a real Alertmanager: the publisher SIGKILLed mid-storm; its
+    active alerts stay active (posted by the survivor, nothing resolved by the silence), the
+    monitor alert names it, and the storm's end resolves the site's alerts from the survivor."""
+    from tests.recent import RECENT_T0
+    from tests.test_alertmanager import STORM, _Hook
+
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    cfg = tmp_path / "am.toml"
+    cfg.write_text(f'[[sites]]\nid = "am-site"\nwindow_s = 30.0\n[zenoh]\nendpoints = ["{ep}"]\n'
+                   f'[mcap]\npath = "{tmp_path / "am.mcap"}"\n[alertmanager]\nurl = "{alertmanager}"\nresend_s = 1.0\n'
+                   '[fleet]\nenabled = true\nheartbeat_s = 0.5\n')
+    blocks = scenario_blocks(STORM, 20.0, 3, RECENT_T0)
+    procs: dict[str, subprocess.Popen] = {}
+
+    def site_alerts():
+        return sorted((x["component"], x["kind"], x["severity"]) for x in _labels(alertmanager)
+                      if x.get("site") == "am-site")
+
+    with zenoh.open(zenoh_config("router", listen=[ep])), zenoh.open(zenoh_config("client", [ep])) as s:
+        try:
+            for name in ("a0", "a1"):
+                procs[name] = _start(cfg, name, tmp_path)
+            for name, p in procs.items():
+                _started(p, name, tmp_path)
+            _wait(lambda: len(f := _fleet(s)) == 2 and sorted(x for v in f.values() for x in v["publishing"])
+                  == ["am-site"], 30, "the fleet")
+            pub = s.declare_publisher("moorwatch/am-site/wind", congestion_control=zenoh.CongestionControl.BLOCK)
+            for b in blocks[:200]:  # the calm and most of the storm, faster than real time
+                pub.put(batch_payload(b))
+                time.sleep(0.004)
+            _wait(lambda: site_alerts(), 30, "the storm's alerts at the Alertmanager")
+            _wait(lambda: all("am-site" in v["warm"] for v in _fleet(s).values()), 20, "a warm replica")
+            before = site_alerts()
+            victim = next(i for i, v in _fleet(s).items() if v["publishing"])
+            procs[victim].send_signal(signal.SIGKILL)
+            procs[victim].wait()
+            _wait(lambda: any(x.get("alertname") == "moorwatch_monitor" and x.get("instance") == victim
+                              for x in _labels(alertmanager)), 15, "the monitor alert")
+            time.sleep(2.5)  # over two resends: the survivor keeps them active
+            assert site_alerts() == before
+            for b in blocks[200:]:  # the end of the storm and the calm after it
+                pub.put(batch_payload(b))
+                time.sleep(0.004)
+            _wait(lambda: not site_alerts(), 40, "the storm's alerts to resolve")
+            resolved = {(a["labels"]["component"], a["labels"]["kind"], a["labels"]["severity"])
+                        for n in _Hook.received for a in n.get("alerts", [])
+                        if a["status"] == "resolved" and a["labels"].get("site") == "am-site"}
+            # the route inhibits a warning under its critical: those it notified, it notified resolved
+            assert {x for x in before if x[2] == "critical"} <= resolved
+            pub.undeclare()
+        finally:
+            for p in procs.values():
+                if p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+            for p in procs.values():
+                try:
+                    p.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()

@@ -3,6 +3,7 @@ what a new publisher sends, and the alert states handed to a new holder."""
 
 from __future__ import annotations
 
+import json
 from collections import Counter
 
 from hypothesis import given, settings
@@ -11,7 +12,15 @@ from hypothesis import strategies as st
 from moorwatch.model.synthesis import Scenario, Segment, scenario_blocks
 from moorwatch.service.pipeline.config import load_config
 from moorwatch.service.pipeline.events import Events
-from moorwatch.service.pipeline.fleet import Handover, alert_snapshot, apply_alert_snapshot, decide, rank, weight
+from moorwatch.service.pipeline.fleet import (
+    Handover,
+    StateHistory,
+    alert_snapshot,
+    apply_alert_snapshot,
+    decide,
+    rank,
+    weight,
+)
 from moorwatch.service.pipeline.protocol import AlertMessage, EstimateMessage
 from moorwatch.service.pipeline.site import SitePipeline
 from moorwatch.service.pipeline.sites import site_settings
@@ -145,27 +154,39 @@ STORM = Scenario("t", (Segment(60.0, 14.0, 24.0, 0.16, 0.18), Segment(60.0, 24.0
                        Segment(60.0, 12.0, 24.0, 0.12, 0.18)))
 
 
-def test_a_new_holder_takes_the_publishers_alert_states_at_the_same_update():
+def test_a_new_holder_takes_the_publishers_alert_states_at_its_own_last_update():
     cfg = load_config(None, sites=[{"id": "s", "window_s": 20.0, "alerts": {"for_s": 0.0, "clear_s": 0.0}}])
     st_ = site_settings(cfg.sites[0])
     blocks = scenario_blocks(STORM, 20.0, seed=5, start_ns=10**18)
     ref, new = SitePipeline(st_), SitePipeline(st_)
+    hist = StateHistory(size=10)
+    states_at = {}
     ref_alerts = []
     for b in blocks[:90]:
         ref_alerts += ref.feed(b).alerts
+        hist.record(ref)
+        if ref.last_estimate is not None:
+            states_at[ref.last_estimate.time_ns] = list(ref.bank.states)
     assert any(a.to_state == "firing" for a in ref_alerts), "the scenario should fire something"
-    # the newcomer saw only the last 30 s: its states are its own until it takes the snapshot
-    for b in blocks[60:89]:
+    snap = json.loads(json.dumps(alert_snapshot(ref, hist)))  # as it crosses the wire
+    assert [t for t, _ in snap["history"]] == sorted(states_at)[-10:]
+    # a newcomer that saw only a little: its own states until it reaches the snapshot's updates
+    early = SitePipeline(st_)
+    early.feed(blocks[60])
+    assert apply_alert_snapshot(early, snap) == "behind"
+    # the newcomer, behind the publisher but within its history, takes the states of its own update
+    for b in blocks[60:85]:
         new.feed(b)
-    snap = alert_snapshot(ref)
-    assert apply_alert_snapshot(new, snap) == "behind"
-    new.feed(blocks[89])
+    assert new.bank.states != states_at[new.last_estimate.time_ns]  # its own, from a cold start
     assert apply_alert_snapshot(new, snap) is None
+    assert new.bank.states == states_at[new.last_estimate.time_ns]
+    for b in blocks[85:90]:
+        new.feed(b)
     assert new.bank.states == ref.bank.states
     # from here on both give the same transitions
     a = [x for b in blocks[90:] for x in ref.feed(b).alerts]
     c = [x for b in blocks[90:] for x in new.feed(b).alerts]
     assert [(x.identity, x.time_ns, x.to_state) for x in a] == [(x.identity, x.time_ns, x.to_state) for x in c]
     assert a, "the rest of the scenario should change some alert"
-    # a pipeline that has passed the snapshot's update asks again
+    # a pipeline that has passed the snapshot's updates asks again
     assert apply_alert_snapshot(new, snap) == "ahead"

@@ -114,6 +114,22 @@ class Seen:
         elif kind == "silences":
             self.silence_ids.append((msg.get("id"), msg.get("action"), t))
 
+    def sent(self, ev: Events) -> None:
+        """What this instance itself published (so that, should it publish again after a
+        hand-over, it never sends its own messages twice)."""
+        if ev.estimates:
+            self.estimate_ns = max(self.estimate_ns, ev.estimates[-1].time_ns)
+        if ev.loads:
+            self.loads_ns = max(self.loads_ns, ev.loads[-1].time_ns)
+        for a in ev.alerts:
+            if not a.current:
+                if a.time_ns > self.alert_ns:
+                    self.alert_ns, self.alert_keys = a.time_ns, set()
+                if a.time_ns == self.alert_ns:
+                    self.alert_keys.add((a.identity, a.to_state))
+        for m in ev.silences:
+            self.silence_ids.append((m.id, m.action, m.time_ns))
+
     @property
     def latest_ns(self) -> int:
         return max(self.estimate_ns, self.loads_ns, self.alert_ns)
@@ -162,39 +178,58 @@ def _latest(ev: Events) -> int | None:
     return max(times) if times else None
 
 
-def alert_snapshot(pipe) -> dict:
-    """A site pipeline's alert state and silences, to hand to an instance that starts holding the
-    site: ``time_ns`` the event time of its last update (its estimator's last estimate), each
-    rule's state by identity, the silences in force."""
-    from dataclasses import asdict
+class StateHistory:
+    """A held site's alert states after each of its recent updates (at most ``size``), so that a
+    new holder can take the states of the update it has itself just made, whichever of the two
+    is ahead when it asks."""
 
+    def __init__(self, size: int = 120):
+        self.entries: deque[tuple[int, tuple]] = deque(maxlen=size)
+
+    def record(self, pipe) -> None:
+        """After a call of ``pipe`` that made updates: its states now, at its last update."""
+        last = pipe.last_estimate
+        if last is not None and (not self.entries or self.entries[-1][0] != last.time_ns):
+            self.entries.append((last.time_ns, tuple(pipe.bank.states)))
+
+
+def alert_snapshot(pipe, history: StateHistory | None = None) -> dict:
+    """A site pipeline's alert states, to hand to an instance that starts holding the site:
+    ``history`` each recent update's event time (ns) and every rule's state (fields in
+    :class:`moorwatch.model.alerts.AlertState`'s order), ``identities`` the rules' order, and the
+    silences in force. Without a ``history``, the states after the last update only."""
+    from dataclasses import astuple
+
+    entries = list(history.entries) if history is not None else []
     last = pipe.last_estimate
-    return {"site": pipe.settings.site, "time_ns": None if last is None else last.time_ns,
-            "states": {r.identity: asdict(s) for r, s in zip(pipe.bank.rules, pipe.bank.states, strict=True)},
+    if not entries and last is not None:
+        entries = [(last.time_ns, tuple(pipe.bank.states))]
+    return {"site": pipe.settings.site, "identities": [r.identity for r in pipe.bank.rules],
+            "history": [[t, [list(astuple(x)) for x in states]] for t, states in entries],
             "silences": [m.model_dump() for m in pipe.silences.values()]}
 
 
 def apply_alert_snapshot(pipe, snap: dict) -> str | None:
-    """Take ``snap`` (:func:`alert_snapshot` of the publisher) into ``pipe`` when both are at the
-    same update: returns None when taken, else why not (``'behind'``: this pipeline has not
-    reached the snapshot's time yet, wait; ``'ahead'``: it has passed it, ask again; or a
-    mismatch of rules, which is final)."""
+    """Take the states of ``snap`` (:func:`alert_snapshot` of the publisher) at this pipeline's
+    last update: returns None when taken, else why not (``'behind'``: this pipeline has not
+    reached the snapshot's updates yet, wait; ``'ahead'``: it has passed them, ask again;
+    ``'empty'``; or a mismatch of rules, which is final)."""
     from moorwatch.model.alerts import AlertState
     from moorwatch.service.pipeline.protocol import SilenceMessage
 
-    last = pipe.last_estimate
-    t = snap.get("time_ns")
-    if t is None:
+    hist = snap.get("history") or []
+    if not hist:
         return "empty"
-    if last is None or last.time_ns < t:
+    last = pipe.last_estimate
+    if last is None or last.time_ns < hist[0][0]:
         return "behind"
-    if last.time_ns > t:
-        return "ahead"
-    states = snap.get("states") or {}
+    at = {t: states for t, states in hist}
+    if last.time_ns not in at:
+        return "ahead" if last.time_ns > hist[-1][0] else "behind"
     ids = [r.identity for r in pipe.bank.rules]
-    if sorted(states) != sorted(ids):
-        return f"the publisher's rules {sorted(states)} are not this instance's {sorted(ids)}"
-    pipe.bank.states = [AlertState(**states[i]) for i in ids]
+    if snap.get("identities") != ids:
+        return f"the publisher's rules {snap.get('identities')} are not this instance's {ids}"
+    pipe.bank.states = [AlertState(*x) for x in at[last.time_ns]]
     pipe.silences = {m["id"]: SilenceMessage(**m) for m in snap.get("silences") or []}
     pipe.alerts_version += 1
     return None
