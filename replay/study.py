@@ -198,9 +198,14 @@ def _on_cluster(tasks, cfg_json, workers, scheduler, results, where, progress) -
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError as exc:  # a dependency of moorwatch: only a broken install lacks it
         raise StudyError(f"study: dask.distributed is not importable ({exc})") from exc
+    import dask
+
     cluster = None
     try:
         if scheduler is None:
+            # the workers' statistical profiler samples the running task's stack every 10 ms: a
+            # third of a pure-Python replay's time on this machine (bench_replay.py --study)
+            dask.config.set({"distributed.worker.profile.enabled": False})
             # processes, one thread each: the replays are numpy and Python, held by the GIL otherwise
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
             client = Client(cluster)
