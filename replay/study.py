@@ -273,10 +273,84 @@ def study_text(study: dict) -> str:
     return console.export_text()
 
 
+def study_plot(study: dict, site: str, path: Path) -> Path:
+    """One site's highest probability per component and kind over all its logs, recorded against
+    what-if, as bars on a log scale (a bar at the floor: never above 1e-8)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from moorwatch.replay.plots import P_FLOOR
+
+    s = study["sites"][site]
+    keys = sorted(set(s["recorded"]["highest"]) | set(s["whatif"]["highest"]))
+    y = np.arange(len(keys))
+    fig, ax = plt.subplots(figsize=(8.5, 0.32 * len(keys) + 1.6), layout="constrained")
+    for dy, side, colour in ((-0.2, "recorded", "#878787"), (0.2, "whatif", "#b2182b")):
+        p = [max((s[side]["highest"].get(k) or {}).get("p") or 0.0, P_FLOOR) for k in keys]
+        ax.barh(y + dy, p, height=0.38, color=colour,
+                label="recorded" if side == "recorded" else "what-if")
+    ax.set_xscale("log")
+    ax.set_xlim(P_FLOOR, 1.5)
+    ax.set_yticks(y, keys)
+    ax.invert_yaxis()
+    ax.set_xlabel("highest probability over the logs (the rule's basis)")
+    ax.set_title(f"{site}: {s['logs']} log(s), {s['recorded']['duration_s'] / 3600:.2f} h; alerts fired "
+                 f"{s['recorded']['alerts_fired']} recorded, {s['whatif']['alerts_fired']} what-if", fontsize=10)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    ax.grid(axis="x", alpha=0.3)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def study_html(study: dict, plots: dict[str, Path]) -> str:
+    """The study as one self-contained page: per site its plot and table, then the tasks."""
+    import base64
+    import html
+
+    esc = html.escape
+    parts = ["<!doctype html><html><head><meta charset='utf-8'><title>moorwatch study</title><style>"
+             "body{font-family:sans-serif;margin:2em;max-width:1150px}table{border-collapse:collapse}"
+             "td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}th{background:#eee}img{max-width:100%}"
+             "</style></head><body><h1>moorwatch study</h1>",
+             f"<p>{len(study['tasks'])} replays, each through the what-if configuration, against what each log "
+             "recorded. Probabilities are the highest the site's rules read over all its logs.</p>"]
+    for site, s in sorted(study["sites"].items()):
+        a, b = s["recorded"], s["whatif"]
+        parts.append(f"<h2>{esc(site)}</h2>")
+        if site in plots:
+            data = base64.b64encode(plots[site].read_bytes()).decode()
+            parts.append(f"<img alt='{esc(site)}' src='data:image/png;base64,{data}'>")
+        parts.append("<table><tr><th>component / kind</th><th>highest P recorded</th><th>highest P what-if</th>"
+                     "<th>above warning recorded</th><th>above warning what-if</th></tr>")
+        for k in sorted(set(a["highest"]) | set(b["highest"])):
+            pa, pb = a["highest"].get(k, {}).get("p"), b["highest"].get(k, {}).get("p")
+            wa, wb = a["time_above_s"].get(f"{k}/warning", 0.0), b["time_above_s"].get(f"{k}/warning", 0.0)
+            parts.append(f"<tr><td>{esc(k)}</td><td>{'-' if pa is None else f'{pa:.3g}'}</td>"
+                         f"<td>{'-' if pb is None else f'{pb:.3g}'}</td><td>{wa:.0f} s</td><td>{wb:.0f} s</td></tr>")
+        parts.append(f"<tr><td>alerts fired</td><td>{a['alerts_fired']}</td><td>{b['alerts_fired']}</td>"
+                     "<td></td><td></td></tr></table>")
+    parts.append("<h2>Tasks</h2><table><tr><th>task</th><th>samples</th><th>accepted</th><th>loads</th>"
+                 "<th>alert transitions</th><th>what-if log</th></tr>")
+    for r in study["tasks"]:
+        x = r["replay"]
+        parts.append(f"<tr><td>{esc(r['name'])}</td><td>{x['samples']}</td><td>{x['accepted']}</td>"
+                     f"<td>{x['loads']}</td><td>{x['alerts']}</td><td>{esc(Path(r['task']['out']).name)}</td></tr>")
+    parts.append("</table></body></html>")
+    return "\n".join(parts)
+
+
 def write_study(study: dict, timing: dict, out_dir: str | Path) -> list[Path]:
-    """``study.json`` (the merged study and the timing apart), ``study.txt`` (:func:`study_text`)."""
+    """``study.json`` (the merged study and the timing apart), ``study.txt`` (:func:`study_text`),
+    ``study.html`` (:func:`study_html`, with a plot per site, ``study-<site>.png``)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "study.json").write_text(json.dumps({"study": study, "timing": timing}, indent=1) + "\n")
     (out / "study.txt").write_text(study_text(study))
-    return [out / "study.json", out / "study.txt"]
+    plots = {site: study_plot(study, site, out / f"study-{site}.png") for site, s in study["sites"].items()
+             if s["recorded"]["highest"] or s["whatif"]["highest"]}  # a site of rejections alone has none
+    (out / "study.html").write_text(study_html(study, plots))
+    return [out / "study.json", out / "study.txt", out / "study.html", *plots.values()]

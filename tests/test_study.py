@@ -87,6 +87,10 @@ def test_the_study_command_writes_its_comparison(logs, tmp_path):
     assert g["whatif"]["alerts_fired"] == g["recorded"]["alerts_fired"] > 0
     assert g["whatif"]["highest"] == g["recorded"]["highest"]
     assert sorted(p.name for p in out.glob("*.whatif.mcap")) == ["day1.whatif.mcap", "day2.whatif.mcap"]
+    # and its page, with the site's plot embedded
+    page = (out / "study.html").read_text()
+    assert "<h2>golden</h2>" in page and "data:image/png;base64," in page and "day2.whatif.mcap" in page
+    assert (out / "study-golden.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_a_failing_replay_is_named_with_its_worker(logs, tmp_path):
