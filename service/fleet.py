@@ -49,6 +49,16 @@ log = logging.getLogger("moorwatch.service")
 OUTPUT_KINDS = ("estimate", "loads", "alerts", "silences")
 
 
+def undeclare(*entities) -> None:
+    """Undeclare Zenoh entities, each on its own: one whose session is already gone (a closed
+    session undeclares everything it had) raises nothing here, and the others still go."""
+    for e in entities:
+        try:
+            e.undeclare()
+        except zenoh.ZError:
+            pass
+
+
 @dataclass(frozen=True)
 class FleetSettings:
     """``instance``: this instance's id (unique among the live ones); ``replicas``: instances
@@ -427,13 +437,9 @@ class Fleet:
         """A last heartbeat saying it stops in order (no monitor alert then), the token (the
         others take over at once), then the rest."""
         self.stopping = True
-        self._beat()
-        self.token.undeclare()
-        self.live_sub.undeclare()
-        for s in self.subs:
-            s.undeclare()
-        for q in self.queryables:
-            q.undeclare()
-        self.heartbeat_pub.undeclare()
-        for p in self.monitor_pubs.values():
-            p.undeclare()
+        try:
+            self._beat()
+        except zenoh.ZError:  # the session is gone already: nobody to tell
+            pass
+        undeclare(self.token, self.live_sub, *self.subs, *self.queryables, self.heartbeat_pub,
+                  *self.monitor_pubs.values())

@@ -27,7 +27,7 @@ from pathlib import Path
 import zenoh
 import zenoh.ext
 
-from moorwatch.service.fleet import Fleet, FleetSettings
+from moorwatch.service.fleet import Fleet, FleetSettings, undeclare
 from moorwatch.service.pipeline.config import ServiceConfig
 from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.events import Events
@@ -181,8 +181,7 @@ class ZenohOutput(NullSink):
             self.pubs[(site, "silences")].put(ev.encoded(m))
 
     def close(self) -> None:
-        for p in self.pubs.values():
-            p.undeclare()
+        undeclare(*self.pubs.values())
 
 
 MAX_BATCH = 256  # messages the worker takes at once
@@ -271,8 +270,7 @@ class Service:
                 sink.reroute()
 
     def stop_publishing(self, site: str) -> None:
-        for q in self._site_queryables.pop(site, []):
-            q.undeclare()
+        undeclare(*self._site_queryables.pop(site, []))
 
     def resynced(self, site: str) -> None:
         """``site``'s alert states were replaced (taken from the publisher): the sinks that follow
@@ -516,8 +514,7 @@ class Service:
         """Stop taking input, let the worker drain its queue for at most ``stop_s`` (the rest is
         dropped and counted), wait for it to write what it took, then undeclare and close the
         sinks (the session is the caller's): every accepted sample is in a finished log."""
-        self.sub.undeclare()
-        self.silence_sub.undeclare()
+        undeclare(self.sub, self.silence_sub)
         self._stop_by = time.monotonic() + self.stop_s
         self._stop.set()
         self._worker.join()
@@ -526,8 +523,7 @@ class Service:
             self.fleet.close()
         for s in self.monitor.sinks:
             s.close()
-        for qb in self.queryables + [q for qs in self._site_queryables.values() for q in qs]:
-            qb.undeclare()
+        undeclare(*self.queryables, *[q for qs in self._site_queryables.values() for q in qs])
 
 
 def fleet_settings(cfg: ServiceConfig) -> FleetSettings | None:

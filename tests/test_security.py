@@ -199,3 +199,64 @@ def test_behind_the_access_control_router_a_sensor_cache_still_fills_a_restart(t
     finally:
         router.close()
     assert sorted(got) == list(range(n)) and not missed
+
+
+def test_a_fleet_behind_the_access_control_router_takes_over_and_nobody_else_can_pose_as_it(tmp_path):
+    """Two instances logged in as the service, behind docs/zenoh/router-acl.json5: they see each
+    other, one takes over when the other's session goes, the viewer reads the fleet's status and
+    the monitor alert; a viewer's fake heartbeat and token reach no instance."""
+    from moorwatch.model.synthesis import Scenario, Segment, scenario_blocks
+    from moorwatch.service.pipeline.protocol import batch_payload
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+
+    def login(user, password):
+        f = client_file(tmp_path, f"{user}-{free_port()}", endpoint,
+                        {"auth": {"usrpwd": {"user": user, "password": password}}})
+        return zenoh.open(zenoh_config("client", config_file=f))
+
+    blocks = scenario_blocks(Scenario("acl", (Segment(120.0, 15.0, None, 0.12),)), 20.0, 2, RECENT_T0)
+    loads, monitor = [], []
+    with zenoh.open(_acl_router(tmp_path, endpoint)), login("service", "s2") as s1, login("service", "s2") as s2, \
+            login("sensor", "s1") as sensor, login("viewer", "s3") as viewer:
+        services = {}
+        for name, sess in (("acl-0", s1), ("acl-1", s2)):
+            cfg = load_config(None, sites=[{"id": "site-a", "window_s": 20.0}], zenoh={"endpoints": [endpoint]},
+                              fleet={"enabled": True, "instance": name, "heartbeat_s": 0.5})
+            services[name] = build_service(cfg, sess, [MemorySink()])
+        # a viewer posing as a third instance that publishes the site: refused by the router
+        fake_token = viewer.liveliness().declare_token("moorwatch/@fleet/intruder")
+        viewer.put("moorwatch/@fleet/intruder/heartbeat",
+                   json.dumps({"instance": "intruder", "publishing": ["site-a"], "warm": ["site-a"]}))
+        subs = [viewer.declare_subscriber("moorwatch/site-a/loads", lambda s: loads.append(s)),
+                viewer.declare_subscriber("moorwatch/@fleet/*/monitor", lambda s: monitor.append(s))]
+        time.sleep(2.0)
+        for b in blocks[:60]:
+            sensor.put("moorwatch/site-a/wind", batch_payload(b))
+            time.sleep(0.01)
+        time.sleep(1.5)
+        status = {json.loads(r.ok.payload.to_bytes())["instance"]: json.loads(r.ok.payload.to_bytes())
+                  for r in viewer.get("moorwatch/@fleet/*/status", timeout=3.0) if r.ok}
+        assert sorted(status) == ["acl-0", "acl-1"]
+        assert all(v["live"] == ["acl-0", "acl-1"] for v in status.values())  # no intruder
+        publisher = next(n for n, v in status.items() if v["publishing"] == ["site-a"])
+        other = next(n for n in services if n != publisher)
+        assert "site-a" in status[other]["warm"]
+        n_before = len(loads)
+        assert n_before > 20
+        (s1 if publisher == "acl-0" else s2).close()  # its session gone, as in a crash
+        for b in blocks[60:90]:
+            sensor.put("moorwatch/site-a/wind", batch_payload(b))
+            time.sleep(0.01)
+        time.sleep(1.5)
+        services[other].wait_idle()
+        assert services[other].fleet.publishing == frozenset({"site-a"})
+        for s in subs:
+            s.undeclare()
+        fake_token.undeclare()
+        services[other].close()
+        services[publisher].close()  # its worker, whose session is gone, stops too
+    times = [json.loads(s.payload.to_bytes())["time_ns"] for s in loads]
+    assert len(times) == len(set(times)) and all(b - a == 10**9 for a, b in zip(times, times[1:], strict=False))
+    assert len(times) > n_before + 25  # the loads went on, from the other instance
+    assert [json.loads(m.payload.to_bytes())["instance"] for m in monitor] == [publisher]
