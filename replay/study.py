@@ -152,12 +152,13 @@ def _add(acc: dict, s: dict | None) -> None:
 
 
 def run_study(tasks: list[StudyTask], config: ServiceConfig | None = None, *, workers: int = 2,
-              scheduler: str | None = None,
+              scheduler: str | None = None, connect_timeout_s: float = 10.0,
               progress: Callable[[int, int, str], None] | None = None) -> tuple[dict, dict]:
     """Run ``tasks`` (see the module docstring) and merge them: returns (the merged study, the
     timing: per task its wall time and worker, and the whole run's). ``workers`` 0 runs them one
     after another here; else on a ``LocalCluster`` of that many single-threaded processes, or on
-    the cluster at ``scheduler`` (``tcp://host:8786``). ``progress(done, total, name)`` after
+    the cluster at ``scheduler`` (``tcp://host:8786``; given up after ``connect_timeout_s``
+    seconds). ``progress(done, total, name)`` after
     each task. A task that fails raises :class:`StudyError` naming the log, the worker and the
     reason; the other tasks are cancelled."""
     cfg_json = config.model_dump_json() if config is not None else None
@@ -173,7 +174,7 @@ def run_study(tasks: list[StudyTask], config: ServiceConfig | None = None, *, wo
             if progress:
                 progress(i + 1, len(tasks), t.name)
     else:
-        _on_cluster(tasks, cfg_json, workers, scheduler, results, where, progress)
+        _on_cluster(tasks, cfg_json, workers, scheduler, connect_timeout_s, results, where, progress)
     done = [r for r in results if r is not None]
     timing = {"wall_s": time.perf_counter() - t0, "workers": workers if scheduler is None else scheduler,
               "tasks": [{"name": r["name"], "wall_s": r["timing"]["wall_s"], "worker": w}
@@ -193,7 +194,7 @@ def _on_worker(task: StudyTask, config_json: str | None) -> dict:
         return {"error": f"{type(exc).__name__}: {exc}", "worker": addr}
 
 
-def _on_cluster(tasks, cfg_json, workers, scheduler, results, where, progress) -> None:
+def _on_cluster(tasks, cfg_json, workers, scheduler, connect_timeout_s, results, where, progress) -> None:
     try:
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError as exc:  # a dependency of moorwatch: only a broken install lacks it
@@ -211,7 +212,7 @@ def _on_cluster(tasks, cfg_json, workers, scheduler, results, where, progress) -
             client = Client(cluster)
         else:
             try:
-                client = Client(scheduler, timeout="10s")
+                client = Client(scheduler, timeout=f"{connect_timeout_s}s")
             except (OSError, TimeoutError) as exc:
                 raise StudyError(f"study: no Dask scheduler answered at {scheduler!r}: {exc}") from exc
         with client:

@@ -31,7 +31,7 @@ pytestmark = pytest.mark.timeout(400)
 
 ROOT = Path(__file__).resolve().parents[1]
 N_SITES = 50
-WINDOW_S = 12.0
+WINDOW_S = 8.0
 SITES = [f"site-{i:02d}" for i in range(N_SITES)]
 # gusty enough to fire and clear alerts all along (hold times 0 in the configuration)
 GUSTS = Scenario("gusts", (Segment(60.0, 14.0, 24.0, 0.16, 0.18), Segment(60.0, 24.0, 12.0, 0.18, 0.12),

@@ -106,4 +106,4 @@ def test_bad_study_inputs_are_clear_errors(tmp_path):
     with pytest.raises(StudyError, match=r"log '.*nowhere\.mcap' does not exist"):
         plan([tmp_path / "nowhere.mcap"], tmp_path)
     with pytest.raises(StudyError, match=r"no Dask scheduler answered at 'tcp://127\.0\.0\.1:9'"):
-        run_study(plan([GOLDEN], tmp_path / "out"), None, scheduler="tcp://127.0.0.1:9")
+        run_study(plan([GOLDEN], tmp_path / "out"), None, scheduler="tcp://127.0.0.1:9", connect_timeout_s=1.0)
