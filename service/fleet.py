@@ -106,6 +106,9 @@ class Fleet:
         self.root = f"{prefix}/@fleet"
         self._lock = threading.Lock()
         self._inbox: deque = deque()  # (kind, ...) from callbacks, for step()
+        # the others' outputs, apart and bounded: a stalled worker must not hoard them (the
+        # newest count; a hand-over then at worst repeats what it could not see)
+        self._outputs: deque = deque(maxlen=50_000)
         self.live: set[str] = {self.me}
         self.peers: dict[str, _Peer] = {}
         self.down: dict[str, int] = {}  # instance -> when its token went (wall ns), while its alert fires
@@ -159,7 +162,7 @@ class Fleet:
     def _on_output(self, sample: zenoh.Sample, kind: str) -> None:
         site = str(sample.key_expr).split("/")[-2]
         if site in self.held and site not in self.publishing:
-            self._inbox.append(("out", site, kind, sample.payload.to_bytes()))
+            self._outputs.append((site, kind, sample.payload.to_bytes()))
 
     def _on_status_query(self, q: zenoh.Query) -> None:
         with self._lock:
@@ -182,6 +185,8 @@ class Fleet:
         """Take what the callbacks queued, decide every site again when something changed, act
         on the changes, answer snapshot queries and send the heartbeat when it is due. Runs on
         the service's worker thread, between rounds."""
+        while self._outputs:
+            self._take_out(*self._outputs.popleft())
         while self._inbox:
             item = self._inbox.popleft()
             getattr(self, f"_take_{item[0]}")(*item[1:])

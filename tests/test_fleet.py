@@ -340,11 +340,16 @@ def test_the_alertmanager_hears_the_survivor_and_the_monitor_alert(alertmanager,
                 pub.put(batch_payload(b))
                 time.sleep(0.004)
             _wait(lambda: not site_alerts(), 40, "the storm's alerts to resolve")
-            resolved = {(a["labels"]["component"], a["labels"]["kind"], a["labels"]["severity"])
-                        for n in _Hook.received for a in n.get("alerts", [])
+
+            def resolved():
+                return {(a["labels"]["component"], a["labels"]["kind"], a["labels"]["severity"])
+                        for n in list(_Hook.received) for a in n.get("alerts", [])
                         if a["status"] == "resolved" and a["labels"].get("site") == "am-site"}
-            # the route inhibits a warning under its critical: those it notified, it notified resolved
-            assert {x for x in before if x[2] == "critical"} <= resolved
+
+            # the route inhibits a warning under its critical: those it notified, it notifies resolved
+            # (at its next group interval, a moment after they leave its list of active alerts)
+            critical = {x for x in before if x[2] == "critical"}
+            _wait(lambda: critical <= resolved(), 15, f"resolves of {sorted(critical - resolved())} at the webhook")
             pub.undeclare()
         finally:
             for p in procs.values():
