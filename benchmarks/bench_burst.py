@@ -6,7 +6,13 @@ and every message encoded once, as the Zenoh output and the MCAP log need), afte
 have filled; beside it, in the same run, the floor: parsing and validating the same messages
 alone (``parse_wind``). CPU time (``time.process_time``), the median over ``--bursts`` bursts.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_burst.py [--sites 200] [--bursts 35]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_burst.py [--sites 200] [--bursts 35] [--stages]
+
+``--stages``: then the same bursts again with each stage of the worker timed (wrappers around the
+pipeline's own functions, wall clock on this one thread), writing a real MCAP log as well, and a
+Zenoh put of every output measured apart (a router, a publisher and a subscriber in this
+process): where the time of a site update goes (parse, estimator, loads, loads messages, alerts,
+the rest of the messages, encode, MCAP, put, and the monitor's bookkeeping).
 """
 
 from __future__ import annotations
@@ -40,19 +46,109 @@ class Encoded(NullSink):
             ev.encoded(m)
 
 
+class _Clock:
+    """Inclusive wall time per stage, from wrappers around the functions that do the stages."""
+
+    def __init__(self):
+        self.t: dict[str, float] = {}
+
+    def wrap(self, owner, name: str, stage: str) -> None:
+        fn = getattr(owner, name)
+
+        def timed(*a, **kw):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                self.t[stage] = self.t.get(stage, 0.0) + time.perf_counter() - t0
+
+        setattr(owner, name, timed)
+
+
+def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path) -> None:
+    """The per-stage profile of ``--stages`` (see the module docstring)."""
+    import zenoh
+
+    from moorwatch.model.alerts import AlertBank
+    from moorwatch.service.live import zenoh_config
+    from moorwatch.service.pipeline import monitor as monitor_mod
+    from moorwatch.service.pipeline import site as site_mod
+    from moorwatch.service.pipeline.sinks import McapSink
+
+    clock = _Clock()
+    clock.wrap(monitor_mod, "parse_wind", "parse")
+    clock.wrap(monitor_mod, "to_batch", "to_batch")
+    clock.wrap(site_mod.SitePipeline, "estimate", "estimator")
+    clock.wrap(monitor_mod, "compute_loads", "loads")
+    clock.wrap(site_mod.SitePipeline, "loads_message", "loads messages")
+    clock.wrap(site_mod.SitePipeline, "complete", "complete")
+    clock.wrap(AlertBank, "update", "alerts")
+    mcap = McapSink(tmp / "stages.mcap")
+    clock.wrap(mcap, "samples", "MCAP")
+    clock.wrap(mcap, "events", "MCAP ")
+    enc = mon.sinks[0]
+    clock.wrap(enc, "events", "encode")
+    mon.sinks.append(mcap)
+    mon._logs.append(mcap)
+    whole = 0.0
+    outputs: list[bytes] = []
+    for k in range(first, first + bursts):
+        items = burst(k)
+        t0 = time.perf_counter()
+        res = mon.handle_many(items)
+        whole += time.perf_counter() - t0
+        for r in res:
+            outputs += [r.events.encoded(m) for m in (*r.events.estimates, *r.events.loads, *r.events.alerts)]
+    mcap.close()
+    # the Zenoh puts of the same outputs (one publisher per site and kind in the service; one here)
+    port = 17000 + os.getpid() % 20000
+    ep = f"tcp/127.0.0.1:{port}"
+    got = [0]
+    with zenoh.open(zenoh_config("router", listen=[ep])), zenoh.open(zenoh_config("client", [ep])) as tx, \
+            zenoh.open(zenoh_config("client", [ep])) as rx:
+        sub = rx.declare_subscriber("bench/*/loads", lambda s: got.__setitem__(0, got[0] + 1))
+        pub = tx.declare_publisher("bench/s0/loads", congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(0.5)
+        t0 = time.perf_counter()
+        for body in outputs:
+            pub.put(body)
+        put = time.perf_counter() - t0
+        time.sleep(0.5)
+        sub.undeclare()
+        pub.undeclare()
+    t = clock.t
+    rows = [("parse and validate", t["parse"]), ("samples to arrays (to_batch)", t["to_batch"]),
+            ("estimator", t["estimator"]),
+            ("loads (response, exceedance)", t["loads"] - t["loads messages"]),
+            ("loads messages (pydantic)", t["loads messages"]), ("alert state machines", t["alerts"]),
+            ("estimate and alert messages", t["complete"] - t["alerts"]), ("encode (JSON)", t["encode"]),
+            ("MCAP log", t["MCAP"] + t["MCAP "])]
+    inside = sum(t[k] for k in ("parse", "to_batch", "estimator", "loads", "complete", "encode", "MCAP", "MCAP "))
+    rows.append(("the monitor's bookkeeping", whole - inside))
+    updates = n * bursts
+    print(f"stages of {bursts} bursts of {n} sites (wall, this thread), per site update:")
+    for name, v in rows:
+        print(f"  {name:32s} {1e6 * v / updates:7.1f} us  {100 * v / whole:5.1f} %")
+    print(f"  {'handle_many in all':32s} {1e6 * whole / updates:7.1f} us")
+    print(f"  {'Zenoh put of its outputs':32s} {1e6 * put / updates:7.1f} us  ({len(outputs) / updates:.1f} messages "
+          f"per update, {got[0]} received; not in handle_many: the Zenoh output does it, before the logs)")
+
+
 def main() -> None:
     from moorwatch.service.pipeline.sites import build_pipelines
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sites", type=int, default=200)
     ap.add_argument("--bursts", type=int, default=35)
+    ap.add_argument("--stages", action="store_true", help="then time each stage of the worker")
     args = ap.parse_args()
     n, fill = args.sites, 35
     cfg = load_config(None, sites=[{"id": f"s{i}", "window_s": 30.0, "max_future_s": float("inf")}
                                    for i in range(n)])
     mon = Monitor(build_pipelines(cfg), [Encoded()])
     rng = np.random.default_rng(1)
-    blocks = {f"s{i}": split(sonic_record(WindState(14.0 + 0.02 * i, 1.5), 270.0, 20.0, fill + args.bursts, rng,
+    total = fill + args.bursts * (2 if args.stages else 1)
+    blocks = {f"s{i}": split(sonic_record(WindState(14.0 + 0.02 * i, 1.5), 270.0, 20.0, total, rng,
                                           SensorPose(0.0), T0)[0]) for i in range(n)}
 
     def burst(k):
@@ -76,6 +172,11 @@ def main() -> None:
     print(f"  Monitor.handle_many   {1e3 * med:7.1f} ms   {1e6 * med / n:5.0f} us per site update")
     print(f"  parse_wind alone      {1e3 * fl:7.1f} ms   {1e6 * fl / n:5.0f} us per site update   "
           f"(whole / parse: {med / fl:.1f})")
+    if args.stages:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            stages(mon, burst, fill + args.bursts, args.bursts, n, Path(tmp))
 
 
 if __name__ == "__main__":
