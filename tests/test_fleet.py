@@ -23,8 +23,7 @@ from moorwatch.model.timebase import NS
 from moorwatch.service.live import get_replies, zenoh_config
 from moorwatch.service.pipeline.config import load_config
 from moorwatch.service.pipeline.protocol import batch_payload
-from moorwatch.service.pipeline.site import SitePipeline
-from moorwatch.service.pipeline.sites import site_settings
+from moorwatch.service.pipeline.sites import build_pipelines
 from tests.test_alertmanager import alertmanager  # noqa: F401 (the fixture)
 
 pytestmark = pytest.mark.timeout(400)
@@ -228,8 +227,9 @@ def test_an_instance_killed_and_one_joining_lose_and_double_nothing(tmp_path):
 
     # the same as the pure pipeline fed the same samples: loads to round-off, alerts exactly
     cfg = load_config(_config(tmp_path, "ref", ep1))
+    refs = build_pipelines(cfg)  # one structure and response table for all, as each instance has
     for k, sc in enumerate(cfg.sites):
-        ref = SitePipeline(site_settings(sc))
+        ref = refs[sc.id]
         loads, alerts = {}, []
         for b in blocks[sc.id][:n_sent]:
             ev = ref.feed(b)
