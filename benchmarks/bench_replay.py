@@ -226,18 +226,16 @@ def study_bench(log: Path, copies: int, hours: float, tmp: Path) -> None:
         logs.append(p)
     print(f"study: {copies} logs of {hours:g} h at 20 Hz, one site each ({copies * hours:g} event hours)")
     print(f"{'':34s} {'wall s':>8s} {'event h per wall s':>19s} {'vs one after another':>21s}")
-    base = None
-    ref = None
+    base = ref = None
     for name, workers in (("one after another (this process)", 0), ("Dask, 1 worker", 1), ("Dask, 2 workers", 2)):
         out = tmp / f"study-out-{workers}"
         t0 = time.perf_counter()
         study, _ = run_study(plan(logs, out), None, workers=workers)
         wall = time.perf_counter() - t0
-        same = json.dumps(study).replace(str(out), "") == (ref or json.dumps(study).replace(str(out), ""))
-        ref = ref or json.dumps(study).replace(str(out), "")
-        base = base or wall
+        got = json.dumps(study).replace(str(out), "")  # the same study, whatever folder it wrote to
+        ref, base = ref or got, base or wall
         print(f"{name:34s} {wall:8.1f} {copies * hours / wall:19.2f} {base / wall:20.2f}x"
-              f"{'' if same else '  (study DIFFERS)'}", flush=True)
+              f"{'' if got == ref else '  (study DIFFERS)'}", flush=True)
 
 
 def main() -> None:

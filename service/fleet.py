@@ -83,11 +83,10 @@ class _Acquired:
     """A site this instance started holding: its window fills from the samples it receives; its
     alert states come from the instance publishing it (``source``, found from the heartbeats;
     while nobody publishes it, from whoever starts to), or are its own if it publishes the site
-    itself first (a cold start)."""
+    itself first (a cold start). Forgotten (:attr:`Fleet.acquired`) once its states are settled."""
 
     def __init__(self) -> None:
         self.source: str | None = None
-        self.synced = False
         self.snapshot: dict | None = None
         self.asked = 0.0  # time.monotonic() of the last request
 
@@ -252,14 +251,14 @@ class Fleet:
             if pipe is None or site not in self.held:
                 q.reply_err(json.dumps({"reason": f"site {site!r} is not held by {self.me}"}).encode())
             else:
-                body = alert_snapshot(pipe, self.histories.get(site))
+                body = alert_snapshot(pipe, self.histories[site])
                 q.reply(f"{self.root}/{self.me}/snapshot/{site}", json.dumps(body).encode())
         finally:
             q.drop()
 
     def _take_snap(self, site: str, payload: bytes) -> None:
         acq = self.acquired.get(site)
-        if acq is not None and not acq.synced:
+        if acq is not None:
             try:
                 acq.snapshot = json.loads(payload)
             except ValueError:
@@ -271,8 +270,6 @@ class Fleet:
         now = time.monotonic()
         for site, acq in list(self.acquired.items()):
             if site in self.publishing:  # nobody had it to give: this instance's states stand
-                acq.synced = True
-            if acq.synced:
                 del self.acquired[site]
                 self._changed = True
                 continue
@@ -297,7 +294,8 @@ class Fleet:
                     continue
                 if why not in ("ahead", "empty"):
                     log.error("fleet %s: site %s: cannot take %s's alert states: %s", self.me, site, acq.source, why)
-                    acq.synced = True
+                    del self.acquired[site]  # its own states stand
+                    self._changed = True
                     continue
                 acq.snapshot = None
                 acq.asked = now - 1.75  # ahead of what it had: ask again in a quarter of a second
@@ -309,7 +307,7 @@ class Fleet:
     def warm(self) -> frozenset[str]:
         """The sites this instance holds warm: its window spans the site's window of event time
         received by itself, and its alert states are the publisher's."""
-        return frozenset(s for s in self.held if self._full(s) and (s not in self.acquired or self.acquired[s].synced))
+        return frozenset(s for s in self.held if s not in self.acquired and self._full(s))
 
     def _full(self, site: str) -> bool:
         """Whether the site's window spans its whole length of event time received here."""
@@ -324,8 +322,9 @@ class Fleet:
         claims[self.me] = self.publishing
         before = self.publishing
         d = {site: decide(site, self.me, self.live, warm, claims, self.settings.replicas) for site in self.sites}
-        log.debug("fleet %s: deciding: live %s, claims %s, warm %s", self.me, sorted(self.live),
-                  {i: sorted(c) for i, c in claims.items()}, {i: sorted(w) for i, w in warm.items()})
+        if log.isEnabledFor(logging.DEBUG):  # its arguments cost a sort per instance
+            log.debug("fleet %s: deciding: live %s, claims %s, warm %s", self.me, sorted(self.live),
+                      {i: sorted(c) for i, c in claims.items()}, {i: sorted(w) for i, w in warm.items()})
         held = frozenset(s for s, x in d.items() if x.role is not None)
         pub = frozenset(s for s, x in d.items() if x.publish)
         for site in held - self.held:  # newly held: a fresh pipeline, alert states from the publisher

@@ -107,12 +107,15 @@ class Seen:
         elif kind == "loads":
             self.loads_ns = max(self.loads_ns, t)
         elif kind == "alerts" and not msg.get("current"):
-            if t > self.alert_ns:
-                self.alert_ns, self.alert_keys = t, set()
-            if t == self.alert_ns:
-                self.alert_keys.add((str(msg.get("identity")), str(msg.get("to_state"))))
+            self._alert(t, str(msg.get("identity")), str(msg.get("to_state")))
         elif kind == "silences":
             self.silence_ids.append((msg.get("id"), msg.get("action"), t))
+
+    def _alert(self, t: int, identity: str, to_state: str) -> None:
+        if t > self.alert_ns:
+            self.alert_ns, self.alert_keys = t, set()
+        if t == self.alert_ns:
+            self.alert_keys.add((identity, to_state))
 
     def sent(self, ev: Events) -> None:
         """What this instance itself published (so that, should it publish again after a
@@ -123,10 +126,7 @@ class Seen:
             self.loads_ns = max(self.loads_ns, ev.loads[-1].time_ns)
         for a in ev.alerts:
             if not a.current:
-                if a.time_ns > self.alert_ns:
-                    self.alert_ns, self.alert_keys = a.time_ns, set()
-                if a.time_ns == self.alert_ns:
-                    self.alert_keys.add((a.identity, a.to_state))
+                self._alert(a.time_ns, a.identity, a.to_state)
         for m in ev.silences:
             self.silence_ids.append((m.id, m.action, m.time_ns))
 
@@ -193,17 +193,14 @@ class StateHistory:
             self.entries.append((last.time_ns, tuple(pipe.bank.states)))
 
 
-def alert_snapshot(pipe, history: StateHistory | None = None) -> dict:
+def alert_snapshot(pipe, history: StateHistory) -> dict:
     """A site pipeline's alert states, to hand to an instance that starts holding the site:
     ``history`` each recent update's event time (ns) and every rule's state (fields in
-    :class:`moorwatch.model.alerts.AlertState`'s order), ``identities`` the rules' order, and the
-    silences in force. Without a ``history``, the states after the last update only."""
+    :class:`moorwatch.model.alerts.AlertState`'s order, from ``history``), ``identities`` the
+    rules' order, and the silences in force."""
     from dataclasses import astuple
 
-    entries = list(history.entries) if history is not None else []
-    last = pipe.last_estimate
-    if not entries and last is not None:
-        entries = [(last.time_ns, tuple(pipe.bank.states))]
+    entries = list(history.entries)
     return {"site": pipe.settings.site, "identities": [r.identity for r in pipe.bank.rules],
             "history": [[t, [list(astuple(x)) for x in states]] for t, states in entries],
             "silences": [m.model_dump() for m in pipe.silences.values()]}
