@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from moorwatch.model import response as rsp
 from moorwatch.model.assembly import Structure, assemble
 from moorwatch.model.errors import AnalysisInputError, ModelError
-from moorwatch.model.modes import Modes, check_constrained, modes_of, solve_modes, with_added_damper
+from moorwatch.model.modes import Modes, check_constrained, low_modes_of, modes_of, solve_modes, with_added_damper
 from moorwatch.model.moments import SpectralMoments, quadrature_weights, spectral_moments
 from moorwatch.model.spec import ModelSpec
 from moorwatch.model.turbulence import WindState, force_spectra, gust_force_gains
@@ -319,10 +319,13 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
     u0 = wind.mean_speed_m_s
     static, k = static_solution(structure, u0)
     c0 = damping_at(structure, u0)
-    # every mode summed ('all'): QR eigenvectors, whose high modes are more accurate
-    modes0 = modes_of(structure, k, c0, describe_modes, refine_below_rad_s=omega_max_rad_s,
-                      driver="gv" if n_modes == "all" else "gvd")
-    n_all = modes0.omega_rad_s.size
+    k_chol = None
+    if n_modes is None:  # the modes below omega_max only: subspace iteration (Eq. 3)
+        modes0, k_chol = low_modes_of(structure, k, c0, omega_max_rad_s, describe_modes)
+    else:  # every mode summed ('all'): QR eigenvectors, whose high modes are more accurate
+        modes0 = modes_of(structure, k, c0, describe_modes, refine_below_rad_s=omega_max_rad_s,
+                          driver="gv" if n_modes == "all" else "gvd")
+    n_all = structure.n
     if n_modes == "all":
         keep = np.arange(n_all)
     elif n_modes is None:
@@ -330,7 +333,7 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
     else:
         if not (isinstance(n_modes, int) and 1 <= n_modes):
             raise AnalysisInputError(f"n_modes = {n_modes!r}: expected a positive integer, 'all' or None")
-        keep = np.arange(min(n_modes, n_all))
+        keep = np.arange(min(n_modes, modes0.omega_rad_s.size))
     w = rsp.frequency_grid(modes0.omega_rad_s[keep], modes0.damping_ratio[keep], omega_min_rad_s,
                            omega_max_rad_s, grid_points, peak_points)
     ae = spec.aero
@@ -349,7 +352,7 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
     truncated = keep.size < n_all
     if (residual_correction and truncated and method in ("complex", "coupled")
             and not modes0.rigid.any()):
-        residual = rsp.static_residual(k, modes0.shapes[:, keep], modes0.omega_rad_s[keep], p, q)
+        residual = rsp.static_residual(k, modes0.shapes[:, keep], modes0.omega_rad_s[keep], p, q, k_chol)
 
     torque = spec.bearing.coulomb_torque_n_m if (spec.bearing is not None and coulomb) else 0.0
     if method == "uncoupled":
@@ -362,14 +365,22 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
         def response(c_eq: float) -> Array:
             return rsp.with_bearing_friction(h0, w, c_eq, out_b, in_b)
 
+    if method != "uncoupled":
+        # the bearing row of with_bearing_friction is H0[b, i] / (1 + i w c H0[b, b]): one
+        # denominator for every input, so the rate's variance (Eq. 5, 6 with w^2) is
+        # sum_w (w^2 dw sum_i |H0[b, i]|^2 S_i) / |1 + i w c H0[b, b]|^2, its numerator fixed
+        hb0 = h0[:, out_b, :3]
+        rate_num = np.einsum("wi,iw->w", hb0.real**2 + hb0.imag**2, phi_in) * rate_weights
+        iw_hbb = 1j * w * h0[:, out_b, in_b]
+
     def rate_rms(c_eq: float) -> float:
         """RMS of the bearing's angular velocity (rad/s) with friction damper c_eq."""
         if method == "uncoupled":
             hb = response(c_eq)[:, out_b, :3]
-        else:  # the bearing row of with_bearing_friction: H0[b, i] / (1 + i w c H0[b, b])
-            hb = h0[:, out_b, :3] / (1.0 + 1j * w * c_eq * h0[:, out_b, in_b])[:, None]
-        s = np.einsum("wi,iw->w", hb.real**2 + hb.imag**2, phi_in)
-        return float(math.sqrt(max(float(s @ rate_weights), 0.0)))
+            s = np.einsum("wi,iw->w", hb.real**2 + hb.imag**2, phi_in)
+            return float(math.sqrt(max(float(s @ rate_weights), 0.0)))
+        z = 1.0 + c_eq * iw_hbb
+        return float(math.sqrt(max(float(rate_num @ (1.0 / (z.real**2 + z.imag**2))), 0.0)))
 
     c_eq = 0.0
     if torque > 0.0 and has_bearing:

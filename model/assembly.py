@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import NDArray
 
 from moorwatch.model import elements as el
@@ -25,6 +26,12 @@ from moorwatch.model.errors import ModelError
 from moorwatch.model.spec import DOF_NAMES, ModelSpec
 
 Array = NDArray[np.float64]
+
+# the state of Structure.mode_basis: a typical operating wind speed (m/s; any state works, the
+# basis only sets how many iterations a far one takes: 1 or 2 from 0.3 to 60 m/s on the default
+# model) and the analysis's default cut-off (rad/s)
+BASIS_SPEED_M_S = 15.0
+BASIS_OMEGA_RAD_S = 200.0
 
 SECTION_INDEX = {"axial": 0, "shear_y": 1, "shear_z": 2, "torsion": 3, "moment_y": 4, "moment_z": 5}
 COMPONENT_INDEX = {"fx": 0, "fy": 1, "fz": 2, "mx": 3, "my": 4, "mz": 5}
@@ -81,6 +88,24 @@ class Structure:
     @property
     def n(self) -> int:
         return self.m.shape[0]
+
+    @cached_property
+    def mode_basis(self) -> Array:
+        """(n, q): the start of the analysis's subspace iteration for its low modes
+        (:func:`moorwatch.model.modes.subspace_modes`), computed once per structure: the lowest q
+        modes of K_s + sum_i T0_i G_i + U_ref^2 W at U_ref = ``BASIS_SPEED_M_S`` (no static
+        solution: only the subspace matters), q = min(2 p, p + 8) (Bathe's choice) for the p modes
+        below ``BASIS_OMEGA_RAD_S``, at least p + 1 and at most n. Mass-normalised."""
+        k = self.k_struct + BASIS_SPEED_M_S**2 * self.weathercock
+        if self.pretension_n.size:
+            k = k + np.tensordot(self.pretension_n, self.geometric, axes=1)
+        dm = np.diag(self.m)  # the congruence scaling of modes.solve_modes
+        sc = 1.0 / np.sqrt(np.where(dm > 0, dm, 1.0))
+        lam, psi = scipy.linalg.eigh(sc[:, None] * k * sc[None, :], sc[:, None] * self.m * sc[None, :],
+                                     check_finite=False)
+        p = int(np.count_nonzero(lam < BASIS_OMEGA_RAD_S**2))
+        q = min(self.n, max(min(2 * p, p + 8), p + 1))
+        return np.ascontiguousarray(sc[:, None] * psi[:, :q])
 
     @cached_property
     def beam_energy_blocks(self) -> tuple[tuple[str, Array, tuple[tuple[str, NDArray[np.intp], Array], ...]], ...]:

@@ -31,6 +31,14 @@ ZERO_TOL = 2e-10
 #: LAPACK's generalized symmetric eigensolvers: divide and conquer (fast) or QR
 EigenDriver = Literal["gvd", "gv"]
 
+# Subspace iteration (:func:`low_modes_of`) stops when every wanted pair's inverse-iteration
+# residual ||x - (lam + s) (K + s M)^-1 M x||_M / ||x||_M is below this (relative to each mode,
+# low ones included). The dense solver plus one refinement step gave 2e-10 to 6e-8 on the default
+# model from 0.3 to 60 m/s; from the start basis one iteration gives 2e-10 to 5e-9 from 5 to 60
+# m/s (2e-7 at 0.3 m/s, where a second one gives 5e-10, the floor that K's conditioning leaves).
+SUBSPACE_TOL = 1e-8
+SUBSPACE_MAX_ITER = 12
+
 
 @dataclass(frozen=True)
 class Modes:
@@ -74,8 +82,15 @@ def check_constrained(structure: Structure, lam: Array, phi: Array, k: Array | N
 
     A mode is of zero stiffness when its strain energy phi^T K phi is rounding noise against
     the size of the terms that make it up, sum |K_ij phi_i phi_j| (relative ``ZERO_TOL``): a
-    test independent of the stiffest DOF of the model."""
-    scale = max(float(np.max(np.abs(lam))), 1e-30)
+    test independent of the stiffest DOF of the model. The candidates for that test, and the
+    bound below which an eigenvalue is negative rather than rounding, are set against the
+    largest eigenvalue of the system (max K_ii / M_ii estimates it when ``k`` is given), so that
+    they do not depend on how many of its modes ``lam`` holds."""
+    scale = float(np.max(np.abs(lam), initial=0.0))
+    if k is not None:
+        dm = np.diag(structure.m)
+        scale = max(scale, float(np.max(np.diag(k)[dm > 0] / dm[dm > 0], initial=0.0)))
+    scale = max(scale, 1e-30)
     rigid = np.zeros(lam.size, bool)
     cand = np.flatnonzero(lam < 1e-6 * scale)
     if k is None:
@@ -136,6 +151,110 @@ def refine_low_modes(k: Array, m: Array, lam: Array, phi: Array, count: int) -> 
     return lam_out, out
 
 
+def _count_below(k: Array, m: Array, shift: float) -> int | None:
+    """Sylvester's inertia: the number of eigenvalues of (K, M) below ``shift`` (rad^2/s^2) is
+    the number of negative eigenvalues of D in K - shift M = L D L^T (LAPACK's Bunch-Kaufman
+    ``dsytrf``; D has 1x1 and 2x2 blocks, a 2x2 block where ``ipiv`` is negative). None when the
+    factorisation fails."""
+    lu, ipiv, info = scipy.linalg.lapack.dsytrf(k - shift * m, lower=1)
+    if info < 0:
+        return None
+    n = lu.shape[0]
+    neg = 0
+    i = 0
+    while i < n:
+        if ipiv[i] < 0 and i + 1 < n:  # the 2x2 block (i, i+1): one negative eigenvalue when det < 0
+            a, b, c = lu[i, i], lu[i + 1, i], lu[i + 1, i + 1]
+            det = a * c - b * b
+            neg += 1 if det < 0 else (2 if a + c < 0 else 0)
+            i += 2
+        else:
+            neg += int(lu[i, i] < 0)
+            i += 1
+    return neg
+
+
+def subspace_modes(k: Array, m: Array, start: Array, omega_max_rad_s: float, tol: float = SUBSPACE_TOL,
+                   max_iter: int = SUBSPACE_MAX_ITER) -> tuple[Array, Array, tuple | None] | None:
+    """The modes of (K, M) below ``omega_max_rad_s`` (and any further ones of the subspace as
+    well converged) by subspace iteration with Rayleigh-Ritz (Bathe, 'Finite Element
+    Procedures', 11.6): from X = ``start`` (n, q), Y = (K + s M)^-1 M X, then the Ritz pairs
+    eigh(Y^T K Y, Y^T M Y) (Y^T K Y = Y^T M X - s Y^T M Y) and X = Y Q, until every pair
+    below the cut-off has an inverse-iteration residual under ``tol`` (see ``SUBSPACE_TOL``:
+    the check costs nothing, it is the next iteration's solve). s = 0 when K is positive
+    definite, else s = 1 rad^2/s^2 (a free weathervane rotation). The count below the cut-off
+    is checked by Sylvester's inertia (:func:`_count_below`), so that no mode the start basis
+    misses is lost.
+
+    Returns (lam (r,) ascending in rad^2/s^2, phi (n, r) mass-normalised, the Cholesky factor of
+    K or None), or None when the subspace cannot hold every mode below the cut-off or does not
+    converge (use :func:`solve_modes` then)."""
+    q = start.shape[1]
+    shift = 0.0
+    try:
+        chol = scipy.linalg.cho_factor(k, check_finite=False)
+    except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+        chol = None
+    fac = chol
+    if fac is None:
+        shift = 1.0
+        try:
+            fac = scipy.linalg.cho_factor(k + shift * m, check_finite=False)
+        except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+            return None
+    wanted = _count_below(k, m, omega_max_rad_s**2)
+    if wanted is None or wanted >= q:
+        return None
+    x = start
+    lam = None
+    for it in range(max_iter + 1):
+        mx = m @ x
+        y = scipy.linalg.cho_solve(fac, mx, check_finite=False)
+        if lam is not None and int(np.count_nonzero(lam < omega_max_rad_s**2)) >= wanted:
+            # the last Ritz pairs' residuals, with the solve the next step needs anyway
+            r = x - y * (lam + shift)
+            res = np.sqrt(np.einsum("ij,ij->j", r, m @ r) / np.einsum("ij,ij->j", x, mx))
+            ok = res <= tol
+            if ok[:wanted].all():
+                n_ok = q if ok.all() else int(np.argmin(ok))
+                return lam[:n_ok], x[:, :n_ok], chol
+        if it == max_iter:
+            break
+        my = m @ y
+        mr = y.T @ my
+        kr = y.T @ mx - shift * mr if shift else y.T @ mx
+        try:
+            lam, qv = scipy.linalg.eigh(kr, mr, check_finite=False)
+        except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+            return None
+        x = y @ qv
+    return None
+
+
+def low_modes_of(structure: Structure, k: Array, c: Array, omega_max_rad_s: float = 200.0,
+                 n_describe: int = 16) -> tuple[Modes, tuple | None]:
+    """The modes below ``omega_max_rad_s`` (and further converged ones of the subspace) by
+    :func:`subspace_modes` from the structure's start basis (``Structure.mode_basis``), as :func:`modes_of` gives them
+    (the same pairs to the backward error of a dense solver), without the full eigensolution;
+    falls back to :func:`modes_of` (every mode) where the subspace does not hold them.
+    Returns the modes and the Cholesky factor of ``k`` (None when K is singular or when it fell
+    back), for a static solve with the same K."""
+    got = subspace_modes(k, structure.m, structure.mode_basis, omega_max_rad_s)
+    if got is None:
+        return modes_of(structure, k, c, n_describe, refine_below_rad_s=omega_max_rad_s), None
+    lam, phi, chol = got
+    return _modes(structure, k, c, lam, phi, n_describe), chol
+
+
+def _modes(structure: Structure, k: Array, c: Array, lam: Array, phi: Array, n_describe: int) -> Modes:
+    rigid = check_constrained(structure, lam, phi, k)
+    omega = np.sqrt(np.clip(lam, 0.0, None))
+    omega[rigid] = 0.0
+    desc = tuple(describe_mode(structure, phi[:, i], bool(rigid[i])) if i < n_describe else ""
+                 for i in range(phi.shape[1]))
+    return with_damping(Modes(omega, phi, np.zeros_like(omega), np.zeros((0, 0)), desc, rigid), c)
+
+
 def modes_of(structure: Structure, k: Array, c: Array, n_describe: int = 16,
              refine_below_rad_s: float | None = 200.0, driver: EigenDriver = "gvd") -> Modes:
     """Modes of the system with stiffness ``k`` and damping ``c`` (both (n, n), free coords).
@@ -148,12 +267,7 @@ def modes_of(structure: Structure, k: Array, c: Array, n_describe: int = 16,
     if refine_below_rad_s is not None:
         count = int(np.count_nonzero(lam < refine_below_rad_s**2))
         lam, phi = refine_low_modes(k, structure.m, lam, phi, count)
-    rigid = check_constrained(structure, lam, phi, k)
-    omega = np.sqrt(np.clip(lam, 0.0, None))
-    omega[rigid] = 0.0
-    desc = tuple(describe_mode(structure, phi[:, i], bool(rigid[i])) if i < n_describe else ""
-                 for i in range(phi.shape[1]))
-    return with_damping(Modes(omega, phi, np.zeros_like(omega), np.zeros((0, 0)), desc, rigid), c)
+    return _modes(structure, k, c, lam, phi, n_describe)
 
 
 def with_damping(modes: Modes, c: Array) -> Modes:

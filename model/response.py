@@ -150,10 +150,14 @@ def complex_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array
     return out
 
 
-def static_residual(k: Array, phi: Array, omega_n: Array, p: Array, q: Array) -> Array:
+def static_residual(k: Array, phi: Array, omega_n: Array, p: Array, q: Array, k_chol: tuple | None = None) -> Array:
     """Static contribution of the modes left out of ``phi``: Q (K^-1 - sum_j phi_j phi_j^T /
-    w_j^2) P, shape (n_out, n_in). ``k`` must be non-singular."""
-    full = q @ scipy.linalg.solve(k, p, assume_a="sym", check_finite=False)
+    w_j^2) P, shape (n_out, n_in). ``k`` must be non-singular; ``k_chol`` its Cholesky factor
+    (``scipy.linalg.cho_factor``) when one is at hand."""
+    if k_chol is not None:
+        full = q @ scipy.linalg.cho_solve(k_chol, p, check_finite=False)
+    else:
+        full = q @ scipy.linalg.solve(k, p, assume_a="sym", check_finite=False)
     kept = (q @ phi) @ ((phi.T @ p) / (omega_n**2)[:, None])
     return full - kept
 

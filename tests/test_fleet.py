@@ -328,7 +328,17 @@ def test_the_alertmanager_hears_the_survivor_and_the_monitor_alert(alertmanager,
                 time.sleep(0.004)
             _wait(lambda: site_alerts(), 30, "the storm's alerts at the Alertmanager")
             _wait(lambda: all("am-site" in v["warm"] for v in _fleet(s).values()), 20, "a warm replica")
-            before = site_alerts()
+            # every block taken by both, and the Alertmanager's list settled (over a resend), so
+            # that what the kill must keep is what the publisher had posted, not a moment of it
+            _wait(lambda: all(v["backlog"] == 0 for v in _fleet(s).values()), 20, "both instances' backlogs")
+            settled = []
+
+            def steady() -> bool:
+                settled.append(site_alerts())
+                return len(settled) >= 2 and settled[-1] == settled[-2]
+
+            _wait(lambda: steady() or time.sleep(1.0), 20, "the Alertmanager's alerts to settle")
+            before = settled[-1]
             victim = next(i for i, v in _fleet(s).items() if v["publishing"])
             procs[victim].send_signal(signal.SIGKILL)
             procs[victim].wait()

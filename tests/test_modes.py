@@ -1,0 +1,96 @@
+"""The analysis's low modes by subspace iteration against the dense solver (independent method)."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from moorwatch.model.analysis import damping_at, prepare, static_solution
+from moorwatch.model.modes import _count_below, low_modes_of, modes_of, subspace_modes
+from moorwatch.model.spec import parse_model_dict
+
+
+def _compare(structure, k, c, omega_max=200.0, rtol=3e-8):
+    low, chol = low_modes_of(structure, k, c, omega_max, n_describe=12)
+    full = modes_of(structure, k, c, n_describe=12, refine_below_rad_s=omega_max)
+    r = low.omega_rad_s.size
+    assert r >= int(np.count_nonzero(full.omega_rad_s < omega_max)) and r < structure.n
+    # the same frequencies to rounding: in light wind the weathervane mode's omega^2 (5e-4
+    # rad^2/s^2 at 0.3 m/s) is 1e-15 of K's norm, and any double-precision solver gets it to
+    # about 1e-8 (see the long-double check below)
+    # (3e-7 for the free weathervane: see there)
+    np.testing.assert_allclose(low.omega_rad_s, full.omega_rad_s[:r], rtol=rtol, atol=1e-12)
+    # the same mass-normalised shapes up to sign, the same damping and descriptions
+    for i in range(r):
+        a, b = low.shapes[:, i], full.shapes[:, i]
+        sign = np.sign(a @ structure.m @ b)
+        assert np.max(np.abs(a - sign * b)) <= 1e-6 * np.max(np.abs(b))
+    np.testing.assert_allclose(low.damping_ratio[:r], full.damping_ratio[:r], rtol=1e-7)
+    assert low.descriptions[:12] == full.descriptions[:12]
+    np.testing.assert_allclose(low.shapes.T @ structure.m @ low.shapes, np.eye(r), atol=1e-10)
+    return low, chol
+
+
+@pytest.mark.parametrize("speed", [0.3, 3.0, 20.0, 45.0])
+def test_subspace_modes_equal_the_dense_solvers(default_structure, speed):
+    s = default_structure
+    _, k = static_solution(s, speed)
+    low, chol = _compare(s, k, damping_at(s, speed))
+    assert chol is not None  # K is positive definite with the weathercock spring on
+    _lowest_to_long_double(s, k, low, 0.0)
+
+
+def _lowest_to_long_double(s, k, low, shift, iterations=8, rel=3e-8):
+    """The lowest mode against inverse iteration in extended precision from its own shape (each
+    solve refined with long-double residuals): its Rayleigh quotient agrees to 1e-9 (the shape
+    is the eigenvector) and its frequency to ``rel`` (the double-precision floor above)."""
+    kl, ml = k.astype(np.longdouble) + shift * s.m.astype(np.longdouble), s.m.astype(np.longdouble)
+    fac = scipy.linalg.cho_factor(k + shift * s.m)
+    x = low.shapes[:, 0].astype(np.longdouble)
+    for _ in range(iterations):
+        b = ml @ x
+        y = scipy.linalg.cho_solve(fac, b.astype(float)).astype(np.longdouble)
+        for _ in range(3):
+            y = y + scipy.linalg.cho_solve(fac, (b - kl @ y).astype(float)).astype(np.longdouble)
+        x = y / np.sqrt(y @ ml @ y)
+    ref = float(np.sqrt(x @ kl @ x - shift))
+    v = low.shapes[:, 0].astype(np.longdouble)
+    assert float(np.sqrt((v @ kl @ v) / (v @ ml @ v) - shift)) == pytest.approx(ref, rel=1e-9)
+    assert low.omega_rad_s[0] == pytest.approx(ref, rel=rel)
+
+
+def test_a_free_weathervane_is_found_with_a_shift(default_dict):
+    """Without the weathercock spring K is singular (the rotation about the bearing is held only by
+    the lines' spurious geometric stiffness or not at all): the iteration shifts and still finds
+    every mode the dense solver does."""
+    d = copy.deepcopy(default_dict)
+    d["aero"]["weathercock_spring"] = False
+    s = prepare(parse_model_dict(d))
+    _, k = static_solution(s, 20.0)
+    low, _ = _compare(s, k, damping_at(s, 20.0), rtol=3e-7)
+    assert low.descriptions[0] == "Weathervane"
+    # omega^2 = 7e-4 rad^2/s^2 against K's norm of 1e12: evaluating x^T K x in two orders in
+    # double differs by 1e-7, so that is the floor here (for a mode that is the lines' spurious
+    # stiffness, not physics)
+    _lowest_to_long_double(s, k, low, 1.0, iterations=60, rel=3e-7)
+
+
+def test_sylvester_count_equals_the_eigenvalue_count(default_structure):
+    s = default_structure
+    _, k = static_solution(s, 20.0)
+    lam = np.linalg.eigvalsh(np.linalg.solve(np.linalg.cholesky(s.m), np.linalg.solve(np.linalg.cholesky(s.m), k).T))
+    for w in (0.5, 1.0, 3.0, 50.0, 200.0, 1000.0, 5000.0):
+        assert _count_below(k, s.m, w**2) == int(np.count_nonzero(lam < w**2))
+
+
+def test_a_cut_off_beyond_the_basis_falls_back_to_every_mode(default_structure):
+    """More modes below the cut-off than the start basis holds: no subspace answer, and the
+    analysis's modes come from the dense solver (all n)."""
+    s = default_structure
+    _, k = static_solution(s, 20.0)
+    assert subspace_modes(k, s.m, s.mode_basis, 5000.0) is None
+    modes, chol = low_modes_of(s, k, damping_at(s, 20.0), 5000.0, 0)
+    assert modes.omega_rad_s.size == s.n and chol is None
