@@ -48,6 +48,12 @@ class WindState:
     length_w_m: float = PAPER_SCALES_M[2]
 
     def __post_init__(self) -> None:
+        inf = math.inf  # the usual case in one chained test (NaN fails every comparison)
+        sv, sw = self.sigma_v_m_s, self.sigma_w_m_s
+        if (0.0 < self.mean_speed_m_s < inf and 0.0 <= self.sigma_u_m_s < inf and 0.0 < self.length_u_m < inf
+                and 0.0 < self.length_v_m < inf and 0.0 < self.length_w_m < inf
+                and (sv is None or 0.0 <= sv < inf) and (sw is None or 0.0 <= sw < inf)):
+            return
         checks = {
             "mean_speed_m_s": (self.mean_speed_m_s, "> 0"),
             "sigma_u_m_s": (self.sigma_u_m_s, ">= 0"),

@@ -200,20 +200,29 @@ class WindEstimator:
         return mahalanobis_outliers(x, ref[0], ref[1], self.quality.spike_sigmas)
 
     def _remember(self, times: NDArray[np.int64]) -> None:
-        times = times[-self._seen.size:]
-        pos = (self._seen_head + np.arange(len(times))) % self._seen.size
-        self._seen[pos] = times
-        self._seen_head = (self._seen_head + len(times)) % self._seen.size
+        size = self._seen.size
+        times = times[-size:]
+        m, h = len(times), self._seen_head
+        if h + m <= size:  # no wrap: a slice (the usual case)
+            self._seen[h:h + m] = times
+        else:
+            self._seen[(h + np.arange(m)) % size] = times
+        self._seen_head = (h + m) % size
 
     def _store_raw(self, times: NDArray[np.int64], xs: Array) -> None:
         cap = self._raw_t.size
         m = len(times)
         if m >= cap:
             times, xs, m = times[-cap:], xs[-cap:], cap
-        pos = (self._raw_head + np.arange(m)) % cap
-        self._raw_t[pos] = times
-        self._raw_x[pos] = xs
-        self._raw_head = (self._raw_head + m) % cap
+        h = self._raw_head
+        if h + m <= cap:  # no wrap: slices (the usual case)
+            self._raw_t[h:h + m] = times
+            self._raw_x[h:h + m] = xs
+        else:
+            pos = (h + np.arange(m)) % cap
+            self._raw_t[pos] = times
+            self._raw_x[pos] = xs
+        self._raw_head = (h + m) % cap
         self._raw_len = min(cap, self._raw_len + m)
 
     def _after_accept(self, times: NDArray[np.int64]) -> None:
@@ -298,7 +307,7 @@ class WindEstimator:
         if in_order:
             order = slice(None)
             t = batch.time_ns.astype(np.int64, copy=False)
-            x = np.column_stack([batch.u_m_s, batch.v_m_s, batch.w_m_s])
+            x = batch.uvw if batch.uvw is not None else np.column_stack([batch.u_m_s, batch.v_m_s, batch.w_m_s])
         else:
             order = np.argsort(batch.time_ns, kind="stable")
             t = batch.time_ns[order].astype(np.int64, copy=False)
@@ -306,7 +315,9 @@ class WindEstimator:
         cut = n
         if received_ns is not None and math.isfinite(self.quality.max_future_s):
             # sorted by time: the samples from the future are the tail
-            cut = int(np.searchsorted(t, received_ns + round(self.quality.max_future_s * NS), side="right"))
+            limit = received_ns + round(self.quality.max_future_s * NS)
+            if t[-1] > limit:
+                cut = int(np.searchsorted(t, limit, side="right"))
         out: list[WindEstimate] = []
         if cut:
             head = order if cut == n else (slice(0, cut) if in_order else order[:cut])
@@ -359,11 +370,14 @@ class WindEstimator:
                 dup |= np.concatenate([[False], rep]) & (bad == 0)
         if dup.any():
             mark(bad, dup, Reason.DUPLICATE)
-        good = np.flatnonzero(bad == 0)
+        good = np.flatnonzero(bad == 0) if bad.any() else np.arange(n)
         if good.size:
             xs = x[good]
-            prev = np.array(self._last_value if self._last_value is not None else (np.nan,) * 3)
-            same = np.all(xs == np.vstack([prev, xs[:-1]]), axis=1)
+            # each sample equal to the one before it (the first to the last one taken)
+            same = np.empty(len(xs), bool)
+            same[0] = self._last_value is not None and tuple(xs[0].tolist()) == self._last_value
+            if len(xs) > 1:
+                np.all(xs[1:] == xs[:-1], axis=1, out=same[1:])
             if same.any() or self._same_run:
                 run = run_lengths(same, self._same_run)
                 self._same_run = int(run[-1])

@@ -80,16 +80,17 @@ def instrument_checks(batch: SampleBatch, order, x: Array, q: QualityConfig, bad
     velocities ``x`` (n, 3) m/s in that order: non_finite, out_of_range (any |component| beyond
     ``max_component_m_s``), sensor_invalid, diagnostic and temperature (K, outside
     [min_temperature_k, max_temperature_k]). Marks ``bad`` (n,) in place."""
-    # one cheap test for the usual clean block: |x| <= limit is False for NaN too
+    # one cheap test for the usual clean block: max |x| <= limit is False for NaN too (the max of
+    # an array with a NaN is NaN), and so are the temperature bounds
     with np.errstate(invalid="ignore"):
-        clean = bool((np.abs(x).max(axis=1) <= q.max_component_m_s).all())
+        clean = bool(np.abs(x).max() <= q.max_component_m_s)
     if clean and batch.valid is not None:
         clean = bool(batch.valid[order].all())
     if clean and batch.diagnostic is not None:
         clean = not batch.diagnostic[order].any()
     if clean and batch.temperature_k is not None:
         tk = batch.temperature_k[order]
-        clean = bool(((tk >= q.min_temperature_k) & (tk <= q.max_temperature_k)).all())
+        clean = bool(tk.min() >= q.min_temperature_k) and bool(tk.max() <= q.max_temperature_k)
     if clean:
         return
     finite = np.isfinite(x).all(axis=1)

@@ -7,18 +7,22 @@ import numpy as np
 
 from moorwatch.model.wind.samples import Array
 
+#: one interval's sums side by side: the count, sum of (x - ref) (3) and sum of
+#: (x - ref)(x - ref)^T (9, row-major), so that adding or removing an interval is one vector op
+#: (each element is added on its own: the same arithmetic as separate arrays)
+WIDTH = 13
+
 
 class IntervalBins:
-    """Per-cadence-interval sums in a ring of arrays: count, sum of (x - ref) (3,) and sum of
-    (x - ref)(x - ref)^T (3, 3), with ``ref`` a fixed reference velocity (the first sample)
-    so that the window's covariance S2/n - d d^T loses no digits to a large mean wind."""
+    """Per-cadence-interval sums in a ring: count, sum of (x - ref) (3,) and sum of
+    (x - ref)(x - ref)^T (3, 3) (see ``WIDTH``), with ``ref`` a fixed reference velocity (the
+    first sample) so that the window's covariance S2/n - d d^T loses no digits to a large mean
+    wind."""
 
     def __init__(self, size: int):
         self.size = size
         self.index = np.full(size, -(2**62), dtype=np.int64)  # which interval each slot holds
-        self.n = np.zeros(size)
-        self.s1 = np.zeros((size, 3))
-        self.s2 = np.zeros((size, 3, 3))
+        self.sums = np.zeros((size, WIDTH))
         self.ref: Array | None = None
         self.max_index = -(2**62)
         self.windows: list[RunningWindow] = []
@@ -27,9 +31,7 @@ class IntervalBins:
         k = b % self.size
         if self.index[k] != b:
             self.index[k] = b
-            self.n[k] = 0.0
-            self.s1[k] = 0.0
-            self.s2[k] = 0.0
+            self.sums[k] = 0.0
         return k
 
     def add(self, b: int, xs: Array) -> None:
@@ -38,16 +40,16 @@ class IntervalBins:
             self.ref = xs[0].copy()
         k = self._slot(b)
         d = xs - self.ref
-        m, s1, s2 = float(xs.shape[0]), d.sum(axis=0), d.T @ d
-        self.n[k] += m
-        self.s1[k] += s1
-        self.s2[k] += s2
-        self.max_index = max(self.max_index, b)
+        row = np.empty(WIDTH)
+        row[0] = xs.shape[0]
+        row[1:4] = d.sum(axis=0)
+        row[4:] = (d.T @ d).ravel()
+        self.sums[k] += row
+        if b > self.max_index:
+            self.max_index = b
         for win in self.windows:
             if win.first is not None and b >= win.first:
-                win.n += m
-                win.s1 += s1
-                win.s2 += s2
+                win.acc += row
 
 
 class RunningWindow:
@@ -58,9 +60,7 @@ class RunningWindow:
     def __init__(self, bins: IntervalBins, exact_every: int = 600):
         self.bins = bins
         self.first: int | None = None
-        self.n = 0.0
-        self.s1 = np.zeros(3)
-        self.s2 = np.zeros((3, 3))
+        self.acc = np.zeros(WIDTH)
         self.exact_every = exact_every
         self._queries = 0
         bins.windows.append(self)
@@ -69,9 +69,7 @@ class RunningWindow:
         b = self.bins
         sel = (b.index >= first).astype(float)
         self.first = first
-        self.n = float(sel @ b.n)
-        self.s1 = sel @ b.s1
-        self.s2 = (sel @ b.s2.reshape(b.size, 9)).reshape(3, 3)
+        self.acc = sel @ b.sums
 
     def query(self, first: int, last: int) -> tuple[int, Array, Array]:
         """(count, mean (3,), scatter about the mean (3, 3)) of intervals first..last."""
@@ -82,16 +80,15 @@ class RunningWindow:
         while self.first < first:
             k = self.first % b.size
             if b.index[k] == self.first:
-                self.n -= b.n[k]
-                self.s1 = self.s1 - b.s1[k]
-                self.s2 = self.s2 - b.s2[k]
+                self.acc = self.acc - b.sums[k]
             self.first += 1
-        n, s1, s2 = self.n, self.s1, self.s2
+        acc = self.acc
         for extra in range(last + 1, b.max_index + 1):  # intervals newer than the window
             k = extra % b.size
             if b.index[k] == extra:
-                n, s1, s2 = n - b.n[k], s1 - b.s1[k], s2 - b.s2[k]
+                acc = acc - b.sums[k]
+        n = float(acc[0])
         if n <= 0 or b.ref is None:
             return 0, np.zeros(3), np.zeros((3, 3))
-        dm = s1 / n
-        return int(round(n)), b.ref + dm, s2 - n * np.outer(dm, dm)
+        dm = acc[1:4] / n
+        return int(round(n)), b.ref + dm, acc[4:].reshape(3, 3) - n * (dm[:, None] * dm[None, :])

@@ -54,7 +54,7 @@ def to_batch(samples: list[SonicSample]) -> SampleBatch:
             diag = np.array([0 if v is None else v for v in diag_l], dtype=np.int64)
         if any(v is not None for v in valid_l):
             valid = np.array([True if v is None else v for v in valid_l], dtype=bool)
-    return SampleBatch(t, uvw[:, 0], uvw[:, 1], uvw[:, 2], temp, diag, valid)
+    return SampleBatch(t, uvw[:, 0], uvw[:, 1], uvw[:, 2], temp, diag, valid, uvw=uvw)
 
 
 class ErrorPolicy(Enum):
@@ -251,12 +251,15 @@ class Monitor:
     def _finish(self, inp: SiteInput, result: FeedResult, loads: list[SiteLoads]) -> Events:
         site = inp.site
         ev = self.pipelines[site].complete(result.estimates, loads)
-        accepted = [s for s, v in zip(inp.samples, result.verdicts, strict=True) if not v]
-        for i, (s, v) in enumerate(zip(inp.samples, result.verdicts, strict=True)):
-            if v:
-                # json.dumps keeps NaN and infinities (as NaN, Infinity) where pydantic would write null
-                self.reject(site, v, f"sample at {s.time_ns} rejected by the estimator: {v}", s.time_ns,
-                            json.dumps(s.model_dump(exclude_none=True)).encode(), inp.recv_ns, position=i)
+        if any(result.verdicts):
+            accepted = [s for s, v in zip(inp.samples, result.verdicts, strict=True) if not v]
+            for i, (s, v) in enumerate(zip(inp.samples, result.verdicts, strict=True)):
+                if v:
+                    # json.dumps keeps NaN and infinities (as NaN, Infinity) where pydantic would write null
+                    self.reject(site, v, f"sample at {s.time_ns} rejected by the estimator: {v}", s.time_ns,
+                                json.dumps(s.model_dump(exclude_none=True)).encode(), inp.recv_ns, position=i)
+        else:  # every sample accepted (the usual message)
+            accepted = inp.samples
         self.counts.accepted += len(accepted)
         self.site_counts[site]["accepted"] += len(accepted)
         outages = self.pipelines[site].estimator.outages
