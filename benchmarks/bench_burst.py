@@ -5,6 +5,9 @@ live service's worker takes them (parse, estimators, the loads of all updates to
 and every message encoded once, as the Zenoh output and the MCAP log need), after the windows
 have filled; beside it, in the same run, the floor: parsing and validating the same messages
 alone (``parse_wind``). CPU time (``time.process_time``), the median over ``--bursts`` bursts.
+The garbage collector runs as in ``moorwatch serve``: what exists once the windows have filled is
+frozen out of its passes (serve freezes at start-up), and it waits while a burst is handled
+(serve's worker turns it off for a burst and on when idle); ``--gc default`` leaves it alone.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_burst.py [--sites 200] [--bursts 35] [--stages]
 
@@ -18,6 +21,7 @@ the rest of the messages, encode, MCAP, put, and the monitor's bookkeeping).
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import sys
 import time
@@ -94,9 +98,14 @@ def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path) -> None:
     outputs: list[bytes] = []
     for k in range(first, first + bursts):
         items = burst(k)
+        off = gc.isenabled() and gc.get_freeze_count() > 0  # serve's regime (see the docstring)
+        if off:
+            gc.disable()
         t0 = time.perf_counter()
         res = mon.handle_many(items)
         whole += time.perf_counter() - t0
+        if off:
+            gc.enable()
         for r in res:
             outputs += [r.events.encoded(m) for m in (*r.events.estimates, *r.events.loads, *r.events.alerts)]
     mcap.close()
@@ -141,6 +150,8 @@ def main() -> None:
     ap.add_argument("--sites", type=int, default=200)
     ap.add_argument("--bursts", type=int, default=35)
     ap.add_argument("--stages", action="store_true", help="then time each stage of the worker")
+    ap.add_argument("--gc", choices=("serve", "default"), default="serve",
+                    help="the garbage collector as moorwatch serve runs it (default), or left alone")
     args = ap.parse_args()
     n, fill = args.sites, 35
     cfg = load_config(None, sites=[{"id": f"s{i}", "window_s": 30.0, "max_future_s": float("inf")}
@@ -156,9 +167,15 @@ def main() -> None:
 
     for k in range(fill):  # the windows fill
         mon.handle_many(burst(k))
+    serve_gc = args.gc == "serve"
+    if serve_gc:
+        gc.collect()
+        gc.freeze()
     whole, floor = [], []
     for k in range(fill, fill + args.bursts):
         items = burst(k)
+        if serve_gc:
+            gc.disable()
         t = time.process_time()
         for _, payload, _ in items:
             parse_wind(payload)
@@ -166,6 +183,8 @@ def main() -> None:
         t = time.process_time()
         mon.handle_many(items)
         whole.append(time.process_time() - t)
+        if serve_gc:
+            gc.enable()
     med = float(np.median(whole))
     fl = float(np.median(floor))
     print(f"burst of {n} sites, median of {args.bursts} (CPU):")

@@ -292,7 +292,7 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
             n_modes: int | Literal["all"] | None = None, omega_max_rad_s: float = 200.0,
             omega_min_rad_s: float = 1e-3, grid_points: int = 160, peak_points: int = 25,
             k_design: float = 3.0, spectrum: str | None = None, coulomb: bool = True,
-            residual_correction: bool = True, describe_modes: int = 16,
+            residual_correction: bool = True, describe_modes: int = 16, report_modes: int = 10,
             input_moments: bool = False) -> AnalysisResult:
     """Analyse ``structure`` at ``wind``.
 
@@ -306,6 +306,9 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
     contribution of modes left out (not for 'uncoupled', which follows the paper).
     ``input_moments``: also return each gust input's share of the moments and its derivative
     with respect to a bearing damper (:class:`InputMoments`; not for 'uncoupled').
+    The result's ``modes`` hold at least max(``report_modes``, ``describe_modes``) modes (every
+    mode of a smaller model), the lowest ``describe_modes`` described; with ``n_modes`` None they
+    come from subspace iteration and hold those below ``omega_max_rad_s`` and a few more.
     """
     if method not in METHODS:
         raise AnalysisInputError(f"method {method!r}: expected one of {', '.join(METHODS)}")
@@ -322,6 +325,9 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
     k_chol = None
     if n_modes is None:  # the modes below omega_max only: subspace iteration (Eq. 3)
         modes0, k_chol = low_modes_of(structure, k, c0, omega_max_rad_s, describe_modes)
+        if modes0.omega_rad_s.size < min(structure.n, max(report_modes, describe_modes)):
+            modes0 = modes_of(structure, k, c0, describe_modes, refine_below_rad_s=omega_max_rad_s)
+            k_chol = None
     else:  # every mode summed ('all'): QR eigenvectors, whose high modes are more accurate
         modes0 = modes_of(structure, k, c0, describe_modes, refine_below_rad_s=omega_max_rad_s,
                           driver="gv" if n_modes == "all" else "gvd")

@@ -392,7 +392,8 @@ class Problem:
         self.evaluations += 1
         structure: Structure = prepare(self.spec(values))
         t = self.targets
-        results = [analyze(structure, w, t.method, describe_modes=0) for w in self._winds]
+        need = max((m.number for m in t.modes), default=0)
+        results = [analyze(structure, w, t.method, describe_modes=0, report_modes=need) for w in self._winds]
         first = results[0]
         idx = [m.number - 1 for m in t.modes]
         shares = tuple(description_shares(structure, first.modes.shapes[:, i]) if m.description else {}
@@ -452,14 +453,19 @@ class Problem:
     def residuals(self, x: Array, plain: bool = False) -> Array:
         """All residuals at solver coordinates ``x`` (``plain``: without the hinge); a model
         that cannot be analysed scores 1e3 on every residual (the solver steps back from it)."""
+        r = self.try_residuals(x, plain)
+        return np.full(self._n_residuals, 1e3) if r is None else r
+
+    def try_residuals(self, x: Array, plain: bool = False) -> Array | None:
+        """:meth:`residuals`, or None where the model cannot be built or analysed (outside what
+        its builder allows: the values break one of its constraints)."""
         values = self.decode(x)
-        n = self._n_residuals
         try:
             ev = self.evaluate(values)
             r = np.concatenate([self.target_residuals(ev, None if plain else self.hinge),
                                 self.prior_residuals(values)])
         except (ModelError, np.linalg.LinAlgError, ValueError, FloatingPointError):
-            return np.full(n, 1e3)
+            return None
         return np.where(np.isfinite(r), r, 1e3)
 
     def cost(self, x: Array) -> float:
@@ -560,27 +566,49 @@ class Identifiability:
     data_share: Array
     identified: NDArray[np.bool_]
     sensitivity: Array
+    #: per parameter: '' (a central difference), 'lower' or 'upper' (the model cannot be built a
+    #: step below or above the fit: a constraint of its builder is active there, and the
+    #: derivative is one-sided, from the side that can), or 'both' (neither: no derivative)
+    edge: tuple[str, ...] = ()
 
 
-def jacobian(problem: Problem, x: Array, step: float = 1e-4) -> Array:
-    """Central-difference Jacobian (residuals, parameters) of the plain residuals (no hinge) at
-    solver coordinates ``x``, steps ``step`` times each parameter's bounded range (one-sided at a
-    bound)."""
+def jacobian(problem: Problem, x: Array, step: float = 1e-4) -> tuple[Array, tuple[str, ...]]:
+    """Jacobian (residuals, parameters) of the plain residuals (no hinge) at solver coordinates
+    ``x`` by central differences, steps ``step`` times each parameter's bounded range; one-sided
+    at a bound, and where the model cannot be built on one side (never a difference with a failed
+    evaluation's fill, which would read as a huge sensitivity). Returns the Jacobian and, per
+    parameter, the side that could not be evaluated ('', 'lower', 'upper' or 'both', whose column
+    is NaN; see :attr:`Identifiability.edge`)."""
     lo, hi = problem.bounds()
-    cols = []
+    centre = problem.try_residuals(x, plain=True)
+    if centre is None:
+        raise CalibrationError("the model cannot be built at the fitted values: no Jacobian there")
+    cols, edges = [], []
     for i in range(x.size):
         h = step * (hi[i] - lo[i])
         a, b = x.copy(), x.copy()
         a[i] = max(lo[i], x[i] - h)
         b[i] = min(hi[i], x[i] + h)
-        cols.append((problem.residuals(b, plain=True) - problem.residuals(a, plain=True)) / (b[i] - a[i]))
-    return np.column_stack(cols)
+        ra = problem.try_residuals(a, plain=True) if a[i] < x[i] else centre
+        rb = problem.try_residuals(b, plain=True) if b[i] > x[i] else centre
+        edge = "both" if ra is None and rb is None else "lower" if ra is None else "upper" if rb is None else ""
+        if edge == "both":
+            cols.append(np.full(centre.size, np.nan))
+        elif edge == "lower":
+            cols.append((rb - centre) / (b[i] - x[i]))
+        elif edge == "upper":
+            cols.append((centre - ra) / (x[i] - a[i]))
+        else:
+            cols.append((rb - ra) / (b[i] - a[i]))
+        edges.append(edge)
+    return np.column_stack(cols), tuple(edges)
 
 
 def identifiability(problem: Problem, result: FitResult) -> Identifiability:
     """Uncertainty and identifiability at ``result`` (see :class:`Identifiability`), from the
     Jacobian of the plain residuals at the solution (:func:`jacobian`)."""
-    j = jacobian(problem, result.x)
+    j, edges = jacobian(problem, result.x)
+    j = np.nan_to_num(j, nan=0.0)  # no derivative on either side: no information from it
     labels = problem.residual_labels()
     n_targets = len(labels) - sum(p.prior_centre is not None for p in problem.parameters)
     jt = j[:n_targets]
@@ -601,7 +629,7 @@ def identifiability(problem: Problem, result: FitResult) -> Identifiability:
         sens = np.where(log[None, :], jt * (0.01 / ln10), jt * (0.01 * (hi - lo))[None, :])
     identified = (share >= 0.5) & (sd < 0.25 * (hi - lo))
     return Identifiability(tuple(labels[:n_targets]), tuple(p.name for p in problem.parameters), sd, rel, prior_sd,
-                           share, identified, sens)
+                           share, identified, sens, edges)
 
 
 __all__ = [

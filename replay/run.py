@@ -11,6 +11,7 @@ ones the log recorded (:class:`Comparison`).
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import time
@@ -265,6 +266,28 @@ class Pacer:
             sleep(ahead)
 
 
+#: the youngest generation's threshold during a replay (Python's default is 700): a replay
+#: allocates and frees millions of small objects, nearly none of them in cycles, and a collection
+#: every 700 net allocations cost about a tenth of a 2-hour replay's time
+GC_YOUNG_THRESHOLD = 50_000
+
+
+def _quiet_collector() -> tuple[int, int, int]:
+    """What exists before a replay (modules, models, pipelines) out of the garbage collector's
+    passes, and its youngest generation collected less often (``GC_YOUNG_THRESHOLD``), as the
+    live service does for its bursts. Returns the thresholds for :func:`_restore_collector`."""
+    old = gc.get_threshold()
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(max(old[0], GC_YOUNG_THRESHOLD), *old[1:])
+    return old
+
+
+def _restore_collector(old: tuple[int, int, int]) -> None:
+    gc.set_threshold(*old)
+    gc.unfreeze()
+
+
 def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = None, *,
            sites: list[str] | None = None, start_ns: int | None = None, end_ns: int | None = None,
            speed: float | None = None, compare: bool = False, topic: str | None = None,
@@ -331,13 +354,18 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
             if inp.site not in pipelines:
                 continue
             n_samples += len(inp.samples)
-            taken = [s.time_ns for s, v in zip(inp.samples, result.verdicts, strict=True) if not v] \
-                if result.verdicts else []  # no verdicts: an internal error, counted by the monitor
+            if not result.verdicts:  # no verdicts: an internal error, counted by the monitor
+                taken = []
+            elif any(result.verdicts):
+                taken = [s.time_ns for s, v in zip(inp.samples, result.verdicts, strict=True) if not v]
+            else:  # all accepted
+                taken = [s.time_ns for s in inp.samples]
             if taken:  # the event span of the accepted samples (a wrong clock's samples do not stretch it)
                 first = min(taken) if first is None else min(first, min(taken))
                 last = max(taken) if last is None else max(last, max(taken))
         batch.clear()
 
+    collector = _quiet_collector()
     try:
         for item in iter_inputs(files, scans, topic, (sites or [None])[0], mapping):
             if isinstance(item, RecordedOutput):
@@ -361,7 +389,8 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
                 monitor.record_rejected(item.site, item.reason, item.detail, item.time_ns, item.payload, item.recv_ns,
                                         item.count)
                 continue
-            samples = [s for s in item.samples if in_range(s.time_ns, start_ns, end_ns)]
+            samples = item.samples if start_ns is None and end_ns is None else \
+                [s for s in item.samples if in_range(s.time_ns, start_ns, end_ns)]
             if not samples:
                 continue
             pacer.due(item.recv_ns, time.sleep)
@@ -377,6 +406,7 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
         feed_batch()
     finally:
         monitor.close()
+        _restore_collector(collector)
     if comparison is not None:
         comparison.finish()
     if progress is not None:

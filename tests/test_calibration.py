@@ -6,11 +6,13 @@ import json
 import math
 import tomllib
 
+import numpy as np
 import pytest
 
 from moorwatch.model.analysis import analyze, prepare
 from moorwatch.model.calibration import (
     CalibrationError,
+    FitResult,
     Problem,
     fit,
     identifiability,
@@ -20,6 +22,7 @@ from moorwatch.model.calibration import (
 )
 from moorwatch.model.spec import parse_model_dict, parse_model_toml
 from moorwatch.model.turbulence import WindState
+from moorwatch.service.cli.calibrate import identifiability_table
 from moorwatch.service.cli.main import main
 from moorwatch.service.pipeline.modelfile import default_model_text
 
@@ -219,3 +222,32 @@ def test_the_shipped_example_files_calibrate_the_default_model(base, tmp_path):
     assert result.cost <= problem.cost(x0)
     for p in problem.parameters:
         assert p.lower <= result.values[p.name] <= p.upper
+
+
+def test_identifiability_does_not_difference_across_a_model_that_cannot_be_built(base):
+    """A builder that refuses values above the fit (an active constraint, as the default model's
+    least boom mass): the derivative there is one-sided from below, not a difference with the
+    failed side's fill (which read as sensitivities of 5e4 on every target), and says so."""
+    truth = _true_values(base)
+    params = parse_parameters(_parameters_text(truth, 1.0, ""))
+    targets = parse_targets(_targets_text(base))
+    inner = path_builder(base, params)
+    edge_name = next(iter(truth))
+
+    def build(values):
+        if values[edge_name] > truth[edge_name] * (1 + 1e-9):
+            raise ValueError(f"{edge_name} above its builder's limit")
+        return inner(values)
+
+    problem = Problem(build, params, targets)
+    x = problem.encode(dict(truth))
+    result = FitResult(dict(truth), x, problem.cost(x), problem.residuals(x), np.zeros(0), 0, "")
+    ident = identifiability(problem, result)
+    free = Problem(inner, params, targets)
+    ref = identifiability(free, FitResult(dict(truth), x, free.cost(x), free.residuals(x), np.zeros(0), 0, ""))
+    i = list(ident.names).index(edge_name)
+    assert ident.edge[i] == "upper" and all(e == "" for k, e in enumerate(ident.edge) if k != i)
+    # the one-sided derivative agrees with the central one of the unconstrained problem
+    np.testing.assert_allclose(ident.sensitivity[:, i], ref.sensitivity[:, i], rtol=0.05, atol=1e-3)
+    assert np.max(np.abs(ident.sensitivity[:, i])) < 100
+    assert "one-sided: the model cannot be built a step above the fit" in identifiability_table(problem, ident)

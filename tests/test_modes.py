@@ -94,3 +94,17 @@ def test_a_cut_off_beyond_the_basis_falls_back_to_every_mode(default_structure):
     assert subspace_modes(k, s.m, s.mode_basis, 5000.0) is None
     modes, chol = low_modes_of(s, k, damping_at(s, 20.0), 5000.0, 0)
     assert modes.omega_rad_s.size == s.n and chol is None
+
+
+def test_the_analysis_reports_the_modes_asked_for(default_structure):
+    """The result holds at least report_modes modes even where the subspace's are fewer: the
+    dense solver's then, with the same response (the modes below the cut-off are the same)."""
+    from moorwatch.model.analysis import analyze
+    from moorwatch.model.turbulence import WindState
+
+    low = analyze(default_structure, WindState(20.0, 1.5), describe_modes=0)
+    many = analyze(default_structure, WindState(20.0, 1.5), describe_modes=0, report_modes=40)
+    assert low.modes.omega_rad_s.size < 40 <= many.modes.omega_rad_s.size
+    assert low.n_modes_used == many.n_modes_used
+    for a, b in zip(low.loads, many.loads, strict=True):
+        assert b.rms == pytest.approx(a.rms, rel=1e-9) and b.static == a.static

@@ -100,7 +100,8 @@ def parameter_rows(problem: Problem, result: FitResult, ident: Identifiability) 
         at_bound = math.isclose(v, p.lower, rel_tol=1e-6) or math.isclose(v, p.upper, rel_tol=1e-6)
         rows.append({"name": p.name, "fitted": v, "unit": p.unit, "sd": spread, "initial": p.initial,
                      "prior": p.prior_centre, "data_share": float(ident.data_share[i]), "at_bound": at_bound,
-                     "identified": bool(ident.identified[i])})
+                     "identified": bool(ident.identified[i]),
+                     "edge": ident.edge[i] if ident.edge else ""})
     return rows
 
 
@@ -108,13 +109,21 @@ def identifiability_table(problem: Problem, ident: Identifiability, values: dict
                           top: int = 3) -> str:
     """A markdown table: per parameter, its fitted value (with ``values``), its 1-sigma spread,
     the share of its information from the targets, whether the targets pin it, and the targets
-    that constrain it most (largest |sensitivity|, tolerances per 1 %)."""
+    that constrain it most (largest |sensitivity|, tolerances per 1 %). Where the model cannot
+    be built a step to one side of the fit (a constraint of its builder is active), the
+    derivative is one-sided and the row says so."""
     lines = ["| parameter | fitted | 1-sigma spread | from the targets | constrained most by (tolerances per 1 %) |",
              "|---|---|---|---|---|"]
     for i, p in enumerate(problem.parameters):
         col = np.abs(ident.sensitivity[:, i])
         order = [j for j in np.argsort(-col)[:top] if col[j] > 1e-3]
         names = ", ".join(f"{ident.labels[j]} {ident.sensitivity[j, i]:+.2g}" for j in order) or "nothing"
+        edge = ident.edge[i] if ident.edge else ""
+        if edge == "both":
+            names = "no derivative: the model cannot be built a step to either side"
+        elif edge:
+            side = "above" if edge == "upper" else "below"
+            names = f"(one-sided: the model cannot be built a step {side} the fit) {names}"
         spread = _spread(p, ident, i)
         share = f"{100 * ident.data_share[i]:.0f} %" + ("" if ident.identified[i] else ", free")
         fitted = f"{values[p.name]:.4g}" if values else ""
