@@ -206,8 +206,9 @@ class FieldMapping:
         return cls(**vals, time_unit=time_unit)
 
 
-def _get(obj: Any, path: str) -> Any:
-    for part in path.split("."):
+def _get(obj: Any, path: str, parts: tuple[str, ...] | None = None) -> Any:
+    """The value at dotted ``path`` (its ``parts`` when split already); KeyError naming the path."""
+    for part in parts or path.split("."):
         if isinstance(obj, dict) and part in obj:
             obj = obj[part]
         elif isinstance(obj, list) and part.isdigit() and int(part) < len(obj):
@@ -256,6 +257,8 @@ def foreign_inputs(records: Iterable[Record], topic: str, site: str, mapping: Fi
     held: list[SonicSample] = []
     held_recv = 0
     held_sec: int | None = None
+    keys = ("u", "v", "w", "time") + (("temperature",) if mapping.temperature else ())
+    paths = [(k, getattr(mapping, k), tuple(getattr(mapping, k).split("."))) for k in keys]  # split once
 
     def release() -> Iterator[Input]:
         nonlocal held, held_sec
@@ -274,23 +277,25 @@ def foreign_inputs(records: Iterable[Record], topic: str, site: str, mapping: Fi
                               rec.log_time)
             continue
         try:
-            vals = {k: _get(data, getattr(mapping, k)) for k in ("u", "v", "w", "time")}
-            if mapping.temperature:
-                vals["temperature"] = _get(data, mapping.temperature)
+            vals = {k: _get(data, path, parts) for k, path, parts in paths}
         except KeyError as exc:
             yield from release()
             yield RejectInput(site, "invalid_sample", f"{topic}: field {exc.args[0]!r} missing (mapping "
                               f"u={mapping.u},v={mapping.v},w={mapping.w},time={mapping.time})", None,
                               rec.data[:2048], rec.log_time)
             continue
-        n = len(vals["u"]) if isinstance(vals["u"], list) else None
-        rows = ([{k: v[i] for k, v in vals.items()} for i in range(n)]
-                if n is not None and all(isinstance(v, list) and len(v) == n for v in vals.values()) else [vals])
+        if isinstance(vals["u"], list):
+            n = len(vals["u"])
+            rows = ([{k: v[i] for k, v in vals.items()} for i in range(n)]
+                    if all(isinstance(v, list) and len(v) == n for v in vals.values()) else [vals])
+        else:  # one sample (the usual message of such a recorder)
+            rows = [vals]
         good = []
         for row in rows:
             try:
-                good.append(SonicSample(time_ns=time_ns_of(row["time"], mapping.time_unit), u_m_s=row["u"],
-                                        v_m_s=row["v"], w_m_s=row["w"], temperature_k=row.get("temperature")))
+                good.append(SonicSample.model_validate({
+                    "time_ns": time_ns_of(row["time"], mapping.time_unit), "u_m_s": row["u"], "v_m_s": row["v"],
+                    "w_m_s": row["w"], "temperature_k": row.get("temperature")}))
             except (ValueError, TypeError, ValidationError) as exc:
                 yield from release()
                 yield RejectInput(site, "invalid_sample", f"{topic}: {exc}".replace("\n", " ")[:500], None,
