@@ -95,11 +95,9 @@ def check_constrained(structure: Structure, lam: Array, phi: Array, k: Array | N
     cand = np.flatnonzero(lam < 1e-6 * scale)
     if k is None:
         rigid[cand] = lam[cand] < 1e-12 * scale
-    else:
-        ak = np.abs(k)
-        for i in cand:
-            a = np.abs(phi[:, i])
-            rigid[i] = lam[i] <= ZERO_TOL * float(a @ ak @ a)
+    elif cand.size:
+        a = np.abs(phi[:, cand])  # every candidate's sum |K_ij phi_i phi_j| in one product
+        rigid[cand] = lam[cand] <= ZERO_TOL * np.einsum("ij,ij->j", a, np.abs(k) @ a)
     m = structure.m
     r = structure.rigid_yaw
     r_norm = float(r @ m @ r)
@@ -160,18 +158,20 @@ def _count_below(k: Array, m: Array, shift: float) -> int | None:
     if info < 0:
         return None
     n = lu.shape[0]
+    d = np.diag(lu)
+    in_block = np.zeros(n, bool)
     neg = 0
-    i = 0
-    while i < n:
-        if ipiv[i] < 0 and i + 1 < n:  # the 2x2 block (i, i+1): one negative eigenvalue when det < 0
-            a, b, c = lu[i, i], lu[i + 1, i], lu[i + 1, i + 1]
+    i_list = np.flatnonzero(ipiv < 0).tolist()  # 2x2 blocks (rare): a pair of negative pivots
+    j = 0
+    while j < len(i_list):
+        i = i_list[j]
+        if i + 1 < n:  # the 2x2 block (i, i+1): one negative eigenvalue when det < 0, two when trace < 0 too
+            a, b, c = d[i], lu[i + 1, i], d[i + 1]
             det = a * c - b * b
             neg += 1 if det < 0 else (2 if a + c < 0 else 0)
-            i += 2
-        else:
-            neg += int(lu[i, i] < 0)
-            i += 1
-    return neg
+            in_block[i:i + 2] = True
+        j += 2 if j + 1 < len(i_list) and i_list[j + 1] == i + 1 else 1
+    return neg + int(np.count_nonzero((d < 0) & ~in_block))
 
 
 def subspace_modes(k: Array, m: Array, start: Array, omega_max_rad_s: float, tol: float = SUBSPACE_TOL,

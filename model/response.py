@@ -146,7 +146,7 @@ def complex_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array
     g = (vout[:, :, None] * vin[None, :, :]).transpose(1, 0, 2).reshape(2 * nm, -1)
     out = (poles @ g).reshape(w.size, qo.shape[0], pi.shape[1])
     if residual is not None:
-        out = out + residual[None]
+        out += residual  # in place: the product is a new array
     return out
 
 

@@ -82,8 +82,14 @@ def test_sylvester_count_equals_the_eigenvalue_count(default_structure):
     s = default_structure
     _, k = static_solution(s, 20.0)
     lam = np.linalg.eigvalsh(np.linalg.solve(np.linalg.cholesky(s.m), np.linalg.solve(np.linalg.cholesky(s.m), k).T))
-    for w in (0.5, 1.0, 3.0, 50.0, 200.0, 1000.0, 5000.0):
+    for w in (0.5, 1.0, 3.0, 50.0, 200.0, 1000.0, 5000.0):  # 1000 and 5000: 2x2 pivots too
         assert _count_below(k, s.m, w**2) == int(np.count_nonzero(lam < w**2))
+    rng = np.random.default_rng(0)  # and random symmetric indefinite matrices (many 2x2 pivots)
+    for _ in range(200):
+        n = int(rng.integers(2, 30))
+        a = rng.normal(size=(n, n))
+        a = a + a.T
+        assert _count_below(a, np.eye(n), 0.0) == int(np.count_nonzero(np.linalg.eigvalsh(a) < 0))
 
 
 def test_a_cut_off_beyond_the_basis_falls_back_to_every_mode(default_structure):
