@@ -33,9 +33,11 @@ EigenDriver = Literal["gvd", "gv"]
 
 # Subspace iteration (:func:`low_modes_of`) stops when every wanted pair's inverse-iteration
 # residual ||x - (lam + s) (K + s M)^-1 M x||_M / ||x||_M is below this (relative to each mode,
-# low ones included). The dense solver plus one refinement step gave 2e-10 to 6e-8 on the default
-# model from 0.3 to 60 m/s; from the start basis one iteration gives 2e-10 to 5e-9 from 5 to 60
-# m/s (2e-7 at 0.3 m/s, where a second one gives 5e-10, the floor that K's conditioning leaves).
+# low ones included). On the default model from 0.3 to 60 m/s the dense solver plus one
+# refinement step gives 2e-10 to 6e-8; from the start basis (27 vectors) one iteration gives 6e-9
+# at 20 m/s and 3e-8 to 2e-7 elsewhere, two give 4e-10 to 9e-9, three 2e-11 to 5e-10 (the floor
+# that K's conditioning leaves is near 1e-10). The RMS of every output stays 0.0045 % from the
+# direct solve, as with the dense solver (benchmarks/bench_model.py).
 SUBSPACE_TOL = 1e-8
 SUBSPACE_MAX_ITER = 12
 
@@ -234,9 +236,10 @@ def subspace_modes(k: Array, m: Array, start: Array, omega_max_rad_s: float, tol
 def low_modes_of(structure: Structure, k: Array, c: Array, omega_max_rad_s: float = 200.0,
                  n_describe: int = 16) -> tuple[Modes, tuple | None]:
     """The modes below ``omega_max_rad_s`` (and further converged ones of the subspace) by
-    :func:`subspace_modes` from the structure's start basis (``Structure.mode_basis``), as :func:`modes_of` gives them
-    (the same pairs to the backward error of a dense solver), without the full eigensolution;
-    falls back to :func:`modes_of` (every mode) where the subspace does not hold them.
+    :func:`subspace_modes` from the structure's start basis (``Structure.mode_basis``), as
+    :func:`modes_of` gives them (the same frequencies to 3e-8, tests/test_modes.py), without the
+    full eigensolution; falls back to :func:`modes_of` (every mode) where the subspace does not
+    hold them.
     Returns the modes and the Cholesky factor of ``k`` (None when K is singular or when it fell
     back), for a static solve with the same K."""
     got = subspace_modes(k, structure.m, structure.mode_basis, omega_max_rad_s)
@@ -247,6 +250,8 @@ def low_modes_of(structure: Structure, k: Array, c: Array, omega_max_rad_s: floa
 
 
 def _modes(structure: Structure, k: Array, c: Array, lam: Array, phi: Array, n_describe: int) -> Modes:
+    """:class:`Modes` from eigenpairs (``lam`` (r,) rad^2/s^2, ``phi`` (n, r) mass-normalised):
+    the rigid ones found, the lowest ``n_describe`` described, the damping ``c`` projected."""
     rigid = check_constrained(structure, lam, phi, k)
     omega = np.sqrt(np.clip(lam, 0.0, None))
     omega[rigid] = 0.0
