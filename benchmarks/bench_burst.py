@@ -69,7 +69,7 @@ class _Clock:
         setattr(owner, name, timed)
 
 
-def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path) -> None:
+def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: bool) -> None:
     """The per-stage profile of ``--stages`` (see the module docstring)."""
     import zenoh
 
@@ -98,13 +98,12 @@ def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path) -> None:
     outputs: list[bytes] = []
     for k in range(first, first + bursts):
         items = burst(k)
-        off = gc.isenabled() and gc.get_freeze_count() > 0  # serve's regime (see the docstring)
-        if off:
+        if serve_gc:  # serve's regime (see the docstring)
             gc.disable()
         t0 = time.perf_counter()
         res = mon.handle_many(items)
         whole += time.perf_counter() - t0
-        if off:
+        if serve_gc:
             gc.enable()
         for r in res:
             outputs += [r.events.encoded(m) for m in (*r.events.estimates, *r.events.loads, *r.events.alerts)]
@@ -195,7 +194,7 @@ def main() -> None:
         import tempfile
 
         with tempfile.TemporaryDirectory() as tmp:
-            stages(mon, burst, fill + args.bursts, args.bursts, n, Path(tmp))
+            stages(mon, burst, fill + args.bursts, args.bursts, n, Path(tmp), serve_gc)
 
 
 if __name__ == "__main__":

@@ -99,13 +99,12 @@ class Structure:
         k = self.k_struct + BASIS_SPEED_M_S**2 * self.weathercock
         if self.pretension_n.size:
             k = k + np.tensordot(self.pretension_n, self.geometric, axes=1)
-        dm = np.diag(self.m)  # the congruence scaling of modes.solve_modes
-        sc = 1.0 / np.sqrt(np.where(dm > 0, dm, 1.0))
-        lam, psi = scipy.linalg.eigh(sc[:, None] * k * sc[None, :], sc[:, None] * self.m * sc[None, :],
-                                     check_finite=False)
+        # the dense solver as it comes: the iteration makes the shapes accurate itself (the
+        # scaling and refinement of modes.modes_of are for shapes used as they are)
+        lam, phi = scipy.linalg.eigh(k, self.m, check_finite=False)
         p = int(np.count_nonzero(lam < BASIS_OMEGA_RAD_S**2))
         q = min(self.n, max(min(2 * p, p + 8), p + 1))
-        return np.ascontiguousarray(sc[:, None] * psi[:, :q])
+        return np.ascontiguousarray(phi[:, :q])
 
     @cached_property
     def beam_energy_blocks(self) -> tuple[tuple[str, Array, tuple[tuple[str, NDArray[np.intp], Array], ...]], ...]:

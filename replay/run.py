@@ -272,20 +272,25 @@ class Pacer:
 GC_YOUNG_THRESHOLD = 50_000
 
 
-def _quiet_collector() -> tuple[int, int, int]:
+def _quiet_collector() -> tuple[tuple[int, int, int], bool]:
     """What exists before a replay (modules, models, pipelines) out of the garbage collector's
     passes, and its youngest generation collected less often (``GC_YOUNG_THRESHOLD``), as the
-    live service does for its bursts. Returns the thresholds for :func:`_restore_collector`."""
+    live service does for its bursts. A caller that froze objects itself keeps them frozen and
+    its own freeze stands. Returns what :func:`_restore_collector` restores."""
     old = gc.get_threshold()
-    gc.collect()
-    gc.freeze()
+    froze = gc.get_freeze_count() == 0
+    if froze:
+        gc.collect()
+        gc.freeze()
     gc.set_threshold(max(old[0], GC_YOUNG_THRESHOLD), *old[1:])
-    return old
+    return old, froze
 
 
-def _restore_collector(old: tuple[int, int, int]) -> None:
+def _restore_collector(state: tuple[tuple[int, int, int], bool]) -> None:
+    old, froze = state
     gc.set_threshold(*old)
-    gc.unfreeze()
+    if froze:
+        gc.unfreeze()
 
 
 def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = None, *,
@@ -354,12 +359,8 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
             if inp.site not in pipelines:
                 continue
             n_samples += len(inp.samples)
-            if not result.verdicts:  # no verdicts: an internal error, counted by the monitor
-                taken = []
-            elif any(result.verdicts):
-                taken = [s.time_ns for s, v in zip(inp.samples, result.verdicts, strict=True) if not v]
-            else:  # all accepted
-                taken = [s.time_ns for s in inp.samples]
+            taken = [s.time_ns for s, v in zip(inp.samples, result.verdicts, strict=True) if not v] \
+                if result.verdicts else []  # no verdicts: an internal error, counted by the monitor
             if taken:  # the event span of the accepted samples (a wrong clock's samples do not stretch it)
                 first = min(taken) if first is None else min(first, min(taken))
                 last = max(taken) if last is None else max(last, max(taken))

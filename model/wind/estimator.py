@@ -307,7 +307,7 @@ class WindEstimator:
         if in_order:
             order = slice(None)
             t = batch.time_ns.astype(np.int64, copy=False)
-            x = batch.uvw if batch.uvw is not None else np.column_stack([batch.u_m_s, batch.v_m_s, batch.w_m_s])
+            x = np.column_stack([batch.u_m_s, batch.v_m_s, batch.w_m_s])
         else:
             order = np.argsort(batch.time_ns, kind="stable")
             t = batch.time_ns[order].astype(np.int64, copy=False)

@@ -16,7 +16,7 @@ Time: integer nanoseconds since the Unix epoch, the sensor's own sample time (ev
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,9 +33,7 @@ class SampleBatch:
     ``time_ns`` (n,) int64; ``u_m_s``, ``v_m_s``, ``w_m_s`` (n,) float64 in the sensor frame;
     optional ``temperature_k`` (n,) sonic temperature; ``diagnostic`` (n,) the vendor's raw
     diagnostic word (0 = good); ``valid`` (n,) bool, the sensor's own validity flag.
-    ``horizontal_only``: w was not measured (cup and vane), sigma_w is not estimated.
-    ``uvw``: optionally the same u, v, w as one (n, 3) array (what a parser has at hand), so
-    that the estimator need not stack them again; it must hold the same values."""
+    ``horizontal_only``: w was not measured (cup and vane), sigma_w is not estimated."""
 
     time_ns: NDArray[np.int64]
     u_m_s: Array
@@ -45,12 +43,9 @@ class SampleBatch:
     diagnostic: NDArray[np.int64] | None = None
     valid: NDArray[np.bool_] | None = None
     horizontal_only: bool = False
-    uvw: Array | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         n = len(self.time_ns)
-        if self.uvw is not None and self.uvw.shape != (n, 3):
-            raise AnalysisInputError(f"sample batch field uvw has shape {self.uvw.shape}, expected ({n}, 3)")
         for name in ("u_m_s", "v_m_s", "w_m_s", "temperature_k", "diagnostic", "valid"):
             arr = getattr(self, name)
             if arr is not None and len(arr) != n:

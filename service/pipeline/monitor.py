@@ -54,7 +54,7 @@ def to_batch(samples: list[SonicSample]) -> SampleBatch:
             diag = np.array([0 if v is None else v for v in diag_l], dtype=np.int64)
         if any(v is not None for v in valid_l):
             valid = np.array([True if v is None else v for v in valid_l], dtype=bool)
-    return SampleBatch(t, uvw[:, 0], uvw[:, 1], uvw[:, 2], temp, diag, valid, uvw=uvw)
+    return SampleBatch(t, uvw[:, 0], uvw[:, 1], uvw[:, 2], temp, diag, valid)
 
 
 class ErrorPolicy(Enum):
