@@ -21,6 +21,7 @@ import scipy.linalg
 import scipy.optimize
 from numpy.typing import NDArray
 
+from moorwatch.model import dense
 from moorwatch.model import response as rsp
 from moorwatch.model.assembly import Structure, assemble
 from moorwatch.model.errors import AnalysisInputError, ModelError
@@ -143,14 +144,29 @@ class LoadColumns:
     linear_valid: NDArray[np.bool_]
 
 
+#: a static output within this share of its RMS (plus 1 N or N m) is the rounding noise of a
+#: zero by symmetry (the lateral rows of a symmetric model, 1e-9 N against a kN RMS)
+STATIC_NOISE = 1e-9
+
+
+def zero_by_symmetry(static_outputs: Array, rms: Array) -> Array:
+    """The static outputs (any shape) with the rounding noise of a zero by symmetry set to 0:
+    values with |static| <= ``STATIC_NOISE`` (|rms| + 1) (output units; ``rms`` broadcast
+    against them). Without it such a value (1e-9 N on the nose's lateral force) changes its
+    every digit with the order of a sum, and a replay of the same wind would not reproduce it."""
+    st = np.asarray(static_outputs, float)
+    return np.where(np.abs(st) <= STATIC_NOISE * (np.abs(rms) + 1.0), 0.0, st)
+
+
 def load_columns(structure: Structure, static_outputs: Array, mom: SpectralMoments, k_design: float) -> LoadColumns:
     """Static (o,), RMS = sqrt(m0) (Eq. 6), design = static + k RMS away from zero, Rice's
     up-crossing rate, static/RMS and the linear-validity flag of every output (see
-    :class:`LoadResult`), vectorised: what :func:`load_results` reports, number for number."""
-    st = np.asarray(static_outputs, float)
+    :class:`LoadResult`), vectorised: what :func:`load_results` reports, number for number.
+    A static value that is zero by symmetry (rounding noise, :func:`zero_by_symmetry`) is
+    reported as 0 and its design value is +k RMS."""
     rms = mom.rms
-    # a static value that is zero by symmetry (rounding noise) counts as zero: design = +k RMS
-    sign = np.where(st < -1e-9 * (np.abs(rms) + 1.0), -1.0, 1.0)
+    st = zero_by_symmetry(static_outputs, rms)
+    sign = np.where(st < 0.0, -1.0, 1.0)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(rms > 0, st / rms, math.inf)
     valid = ~structure.output_tension_only | (st - k_design * rms > 0.0)
@@ -174,9 +190,13 @@ def load_results(structure: Structure, static_outputs: Array, mom: SpectralMomen
 
 def stiffness_at(structure: Structure, speed_m_s: float, tensions_n: Array) -> Array:
     """K(U) = K_s + sum_i T_i G_i + U^2 W (N/m ...), shape (n, n)."""
-    k = structure.k_struct + speed_m_s**2 * structure.weathercock
-    if tensions_n.size:
-        k = k + np.tensordot(tensions_n, structure.geometric, axes=1)
+    if tensions_n.size:  # sum_i T_i G_i as one product over the flattened G_i
+        n = structure.k_struct.shape[0]
+        k = (tensions_n @ structure.geometric.reshape(tensions_n.size, n * n)).reshape(n, n)
+        k += structure.k_struct
+    else:
+        k = structure.k_struct.copy()
+    k += speed_m_s**2 * structure.weathercock
     return k
 
 
@@ -196,7 +216,7 @@ def _refine_static(chol, k0: Array, d_tension: Array, geometric: Array, f: Array
     update it contracts like the tension update alone (T/L against EA/L). None when the step
     is not finite."""
     ku = k0 @ u + d_tension @ (geometric @ u) if d_tension.size else k0 @ u
-    du = scipy.linalg.cho_solve(chol, f - ku, check_finite=False)
+    du = dense.cho_solve(chol, f - ku)
     return u + du if np.all(np.isfinite(du)) else None
 
 
@@ -238,14 +258,15 @@ def static_solution(structure: Structure, speed_m_s: float, max_iter: int = 50) 
     tensions = structure.pretension_n.copy()
     k0 = stiffness_at(structure, speed_m_s, tensions)
     try:  # one factorisation (K is positive definite for a constrained, tensioned model)
-        chol = None if _free_weathervane(k0, structure) else scipy.linalg.cho_factor(k0, check_finite=False)
+        chol = None if _free_weathervane(k0, structure) else dense.cholesky(k0)
     except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
         chol = None
-    u = scipy.linalg.cho_solve(chol, f, check_finite=False) if chol is not None else _solve_static(k0, f, structure)
+    u = dense.cho_solve(chol, f) if chol is not None else _solve_static(k0, f, structure)
     it = 0
     for it in range(1, max_iter + 1):
         new = structure.pretension_n + structure.truss_rows @ u
-        done = np.max(np.abs(new - tensions), initial=0.0) <= 1e-10 * (1.0 + np.max(np.abs(new), initial=0.0))
+        # (the arrays' own max: np.max's wrapper costs more than these few tensions' reduction)
+        done = not new.size or np.abs(new - tensions).max() <= 1e-10 * (1.0 + np.abs(new).max())
         tensions = new
         if done:
             break

@@ -15,6 +15,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
+from moorwatch.model import dense
 from moorwatch.model.assembly import Structure
 from moorwatch.model.elements import rigid_link
 from moorwatch.model.errors import ModelError, UnconstrainedError
@@ -132,10 +133,10 @@ def refine_low_modes(k: Array, m: Array, lam: Array, phi: Array, count: int) -> 
         return lam, phi
     low = phi[:, :count]
     try:
-        chol = scipy.linalg.cho_factor(k + m, check_finite=False)
+        chol = dense.cholesky(k + m)
     except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
         return lam, phi
-    y = scipy.linalg.cho_solve(chol, m @ low, check_finite=False)
+    y = dense.cho_solve(chol, m @ low)
     lr, vr = scipy.linalg.eigh(y.T @ k @ y, y.T @ m @ y, driver="gv", check_finite=False)
     new_low = y @ vr
     # keep the signs of the original shapes
@@ -194,14 +195,14 @@ def subspace_modes(k: Array, m: Array, start: Array, omega_max_rad_s: float, tol
     q = start.shape[1]
     shift = 0.0
     try:
-        chol = scipy.linalg.cho_factor(k, check_finite=False)
+        chol = dense.cholesky(k)
     except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
         chol = None
     fac = chol
     if fac is None:
         shift = 1.0
         try:
-            fac = scipy.linalg.cho_factor(k + shift * m, check_finite=False)
+            fac = dense.cholesky(k + shift * m)
         except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
             return None
     wanted = _count_below(k, m, omega_max_rad_s**2)
@@ -211,7 +212,7 @@ def subspace_modes(k: Array, m: Array, start: Array, omega_max_rad_s: float, tol
     lam = None
     for it in range(max_iter + 1):
         mx = m @ x
-        y = scipy.linalg.cho_solve(fac, mx, check_finite=False)
+        y = dense.cho_solve(fac, mx)
         if lam is not None and int(np.count_nonzero(lam < omega_max_rad_s**2)) >= wanted:
             # the last Ritz pairs' residuals, with the solve the next step needs anyway
             r = x - y * (lam + shift)
@@ -226,7 +227,7 @@ def subspace_modes(k: Array, m: Array, start: Array, omega_max_rad_s: float, tol
         mr = y.T @ my
         kr = y.T @ mx - shift * mr if shift else y.T @ mx
         try:
-            lam, qv = scipy.linalg.eigh(kr, mr, check_finite=False)
+            lam, qv = dense.eigh_generalized(kr, mr)
         except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
             return None
         x = y @ qv

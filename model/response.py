@@ -21,6 +21,8 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
+from moorwatch.model import dense
+
 Array = NDArray[np.float64]
 CArray = NDArray[np.complex128]
 
@@ -33,7 +35,8 @@ def frequency_grid(omega_modes_rad_s: Array, zeta_modes: Array, omega_min_rad_s:
     sinh-wise over +-max(``span`` half-power half-widths, 5 % of w_i), b_i = max(zeta_i, 1e-7) w_i:
     densest at the peak, and reaching out to where the base grid is fine enough for the tails
     of even a lightly damped mode. Zero-frequency modes add no points."""
-    base = np.geomspace(omega_min_rad_s, omega_max_rad_s, n_base)
+    base = np.exp(np.linspace(np.log(omega_min_rad_s), np.log(omega_max_rad_s), n_base))
+    base[[0, -1]] = omega_min_rad_s, omega_max_rad_s  # the ends exact, as np.geomspace sets them
     w = np.asarray(omega_modes_rad_s, float)
     z = np.asarray(zeta_modes, float)
     sel = (w > 0) & (w < omega_max_rad_s)
@@ -43,8 +46,8 @@ def frequency_grid(omega_modes_rad_s: Array, zeta_modes: Array, omega_min_rad_s:
     a = np.arcsinh(np.maximum(span, 0.05 * w / b))
     pts = w[:, None] + b[:, None] * np.sinh(np.linspace(-a, a, n_peak, axis=1))  # (modes, n_peak)
     parts = [base, pts[(pts > omega_min_rad_s) & (pts < omega_max_rad_s)]]
-    grid = np.unique(np.concatenate(parts))
-    # merge points closer than a relative 1e-9 (duplicates from overlapping peaks)
+    grid = np.sort(np.concatenate(parts))
+    # merge points closer than a relative 1e-9 (duplicates, from overlapping peaks, included)
     keep = np.concatenate([[True], np.diff(grid) > 1e-9 * grid[1:]])
     return grid[keep]
 
@@ -138,11 +141,12 @@ def complex_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array
     a[:nm, nm:] = np.eye(nm)
     a[nm:, :nm] = -np.diag(omega_n**2)
     a[nm:, nm:] = -modal_damping
-    mu, v = scipy.linalg.eig(a, check_finite=False)
+    mu, v = np.linalg.eig(a)  # LAPACK's dgeev, as scipy.linalg.eig, with less wrapping
     vin = np.linalg.solve(v, np.vstack([np.zeros_like(pi), pi]).astype(complex))  # (2m, n_in)
     vout = qo @ v[:nm]  # (n_out, 2m): displacement part of each complex mode
     w = np.asarray(omega_rad_s, float)
-    poles = 1.0 / (1j * w[:, None] - mu[None, :])  # (n_w, 2m)
+    poles = np.subtract(1j * w[:, None], mu[None, :])  # (n_w, 2m): 1 / (i w - mu_k), in place
+    np.reciprocal(poles, out=poles)
     g = (vout[:, :, None] * vin[None, :, :]).transpose(1, 0, 2).reshape(2 * nm, -1)
     out = (poles @ g).reshape(w.size, qo.shape[0], pi.shape[1])
     if residual is not None:
@@ -155,7 +159,7 @@ def static_residual(k: Array, phi: Array, omega_n: Array, p: Array, q: Array, k_
     w_j^2) P, shape (n_out, n_in). ``k`` must be non-singular; ``k_chol`` its Cholesky factor
     (``scipy.linalg.cho_factor``) when one is at hand."""
     if k_chol is not None:
-        full = q @ scipy.linalg.cho_solve(k_chol, p, check_finite=False)
+        full = q @ dense.cho_solve(k_chol, p)
     else:
         full = q @ scipy.linalg.solve(k, p, assume_a="sym", check_finite=False)
     kept = (q @ phi) @ ((phi.T @ p) / (omega_n**2)[:, None])
@@ -170,11 +174,13 @@ def with_bearing_friction(h0: CArray, omega_rad_s: Array, c_eq: float, out_b: in
     if c_eq == 0.0:
         return h0
     iwc = 1j * np.asarray(omega_rad_s, float) * c_eq
-    denom = 1.0 + iwc * h0[:, out_b, in_b]
-    return h0 - (iwc / denom)[:, None, None] * h0[:, :, in_b][:, :, None] * h0[:, out_b, :][:, None, :]
+    col = h0[:, :, in_b] * (iwc / (1.0 + iwc * h0[:, out_b, in_b]))[:, None]  # (n_w, n_out): one product
+    out = np.multiply(col[:, :, None], h0[:, out_b, None, :])
+    return np.subtract(h0, out, out=out)  # into the product's array: one large temporary, not two
 
 
 def output_spectra(h: CArray, input_spectra: Array) -> Array:
     """Output spectra (n_out, n_w) for uncorrelated inputs: S_y = sum_i |H_yi|^2 S_i (Eq. 5).
     ``h`` (n_w, n_out, n_in), ``input_spectra`` (n_in, n_w)."""
-    return np.einsum("woi,iw->ow", np.abs(h) ** 2, input_spectra)
+    mag2 = np.abs(h)
+    return np.einsum("woi,iw->ow", np.square(mag2, out=mag2), input_spectra)

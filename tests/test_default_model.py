@@ -150,3 +150,19 @@ def test_weathercock_mode_stays_elastic_in_light_wind(default_structure, speed):
     assert not modes.rigid[0]
     # well above the spurious 0.0015 rad^2/s^2 the lines' geometric stiffness adds, and below 20 m/s's
     assert 4 * 0.0015 < modes.omega_rad_s[0] ** 2 < w20**2
+
+
+def test_statics_that_vanish_by_symmetry_are_reported_as_zero_not_as_rounding_noise(result, default_structure):
+    """The symmetric model's lateral statics are rounding noise (about 1e-9 N) whose digits follow
+    the order of a sum; the analysis reports them as 0, so that replays reproduce them exactly."""
+    from moorwatch.model.analysis import zero_by_symmetry
+
+    raw = result.static.outputs
+    names = default_structure.output_names
+    for name in ("nose_lateral", "boom_torque"):
+        i = names.index(name)
+        assert abs(raw[i]) < 1e-6 and result.load(name).static == 0.0
+        assert result.load(name).design == pytest.approx(3.0 * result.load(name).rms, rel=1e-15)
+    # genuine statics are kept, whatever their sign; noise is judged against each output's RMS
+    got = zero_by_symmetry(np.array([-5e-10, 5e-10, -2e-6, 3.0]), np.array([1.0, 0.0, 1e3, 0.0]))
+    np.testing.assert_array_equal(got, [0.0, 0.0, -2e-6, 3.0])

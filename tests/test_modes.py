@@ -114,3 +114,27 @@ def test_the_analysis_reports_the_modes_asked_for(default_structure):
     assert low.n_modes_used == many.n_modes_used
     for a, b in zip(low.loads, many.loads, strict=True):
         assert b.rms == pytest.approx(a.rms, rel=1e-9) and b.static == a.static
+
+
+def test_the_direct_lapack_calls_give_scipys_results_bit_for_bit_and_name_a_matrix_that_is_not_positive():
+    """model.dense calls the LAPACK routines scipy's wrappers call, with the same arguments."""
+    from moorwatch.model import dense
+
+    rng = np.random.default_rng(7)
+    for n in (1, 5, 109):
+        a = rng.normal(size=(n, n))
+        k = a @ a.T + n * np.eye(n)
+        c = rng.normal(size=(n, n))
+        b = c @ c.T + np.eye(n)
+        rhs = rng.normal(size=(n, 3))
+        ours, theirs = dense.cholesky(k), scipy.linalg.cho_factor(k, check_finite=False)
+        assert ours[1] == theirs[1] and np.array_equal(np.triu(ours[0]), np.triu(theirs[0]))
+        assert np.array_equal(dense.cho_solve(ours, rhs), scipy.linalg.cho_solve(theirs, rhs))
+        assert np.array_equal(dense.cho_solve(ours, rhs[:, 0]), scipy.linalg.cho_solve(theirs, rhs[:, 0]))
+        lam, vec = dense.eigh_generalized(k, b)
+        lam_s, vec_s = scipy.linalg.eigh(k, b, check_finite=False)
+        assert np.array_equal(lam, lam_s) and np.array_equal(vec, vec_s)
+    with pytest.raises(np.linalg.LinAlgError, match="2-th leading minor not positive definite"):
+        dense.cholesky(np.diag([1.0, -1.0, 1.0]))
+    with pytest.raises(np.linalg.LinAlgError, match="dsygvd"):
+        dense.eigh_generalized(np.eye(2), np.diag([1.0, -1.0]))

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from scipy.special import ndtr, ndtri
 
 from moorwatch.model.alerts import AlertBank, AlertRule, Transition
-from moorwatch.model.analysis import Method, analyze, load_columns, static_solution
+from moorwatch.model.analysis import Method, analyze, load_columns, static_solution, zero_by_symmetry
 from moorwatch.model.assembly import Structure
 from moorwatch.model.errors import AnalysisInputError
 from moorwatch.model.exceedance import (
@@ -408,7 +408,7 @@ def _responses(pipes: list[SitePipeline], winds: list[WindState],
         if moved:
             shares[j] = res.input_moments.m[:, :, :o]
     if not moved:
-        return static, mom
+        return zero_by_symmetry(static, np.sqrt(np.maximum(mom[:, :, 0], 0.0))), mom
     u0 = np.array([w.mean_speed_m_s for w in winds])[:, None]
     f2 = (np.array([w.mean_speed_m_s for w in moved[0]])[:, None] / u0) ** 2
     calm = np.stack([p.calm_static() for p in pipes])
@@ -429,7 +429,7 @@ def _responses(pipes: list[SitePipeline], winds: list[WindState],
             r = analyze(s.structure, moved[4][j], s.method, k_design=s.k_design, describe_modes=0,
                         grid_points=s.grid_points, peak_points=s.peak_points)
             static[5, j], mom[5, j] = r.static.outputs, (r.moments.m0, r.moments.m1, r.moments.m2, r.moments.m4)
-    return static, mom
+    return zero_by_symmetry(static, np.sqrt(np.maximum(mom[:, :, 0], 0.0))), mom
 
 
 def component_probabilities(static, moments: SpectralMoments, has, limits, line, exposure):
