@@ -22,12 +22,16 @@ from moorwatch.model.errors import ModelError, UnconstrainedError
 
 Array = NDArray[np.float64]
 
-# A mode is of zero stiffness below this fraction of sum |K_ij phi_i phi_j|. The default model's
-# weathervane mode sits at 5e-11 with the weathercock spring off (the lines' linear geometric
-# stiffness leaves a spurious omega^2 of 0.0015 rad^2/s^2), and at 2.8e-10 at 3 m/s, 1e-9 at 6.2 m/s
-# with it on: 1e-9 took that real 0.18 rad/s mode for a free weathervane up to 6.2 m/s (found by
-# the response table's comparison with the exact rerun); 2e-10 does so only below 2.7 m/s.
-ZERO_TOL = 2e-10
+# A mode is of zero stiffness below this fraction of sum |K_ij phi_i phi_j|: zero to rounding. The
+# quotient phi^T K phi is evaluated with an error of at most n eps times that sum (1.2e-14 for
+# n = 109); 1e-12 leaves a factor of about 80 for the shape's own error. A looser bound took real
+# modes for rigid ones: 1e-9 the default model's 0.18 rad/s weathervane mode up to 6.2 m/s (an
+# early calibration; found by the response table's comparison with the exact rerun), 2e-10 the
+# session-10 calibration's at 0.3 to 0.9 m/s (1.2e-10 to 2e-10 there, and 1.1e-10 with the
+# weathercock spring off: the lines' linear geometric stiffness, omega^2 = 9.7e-4 rad^2/s^2),
+# where the subspace and the dense solver's shapes then disagreed, their sums of terms differing
+# by their rounding noise. The weathervane is rigid only where nothing holds it.
+ZERO_TOL = 1e-12
 
 #: LAPACK's generalized symmetric eigensolvers: divide and conquer (fast) or QR
 EigenDriver = Literal["gvd", "gv"]
@@ -220,7 +224,12 @@ def subspace_modes(k: Array, m: Array, start: Array, omega_max_rad_s: float, tol
             ok = res <= tol
             if ok[:wanted].all():
                 n_ok = q if ok.all() else int(np.argmin(ok))
-                return lam[:n_ok], x[:, :n_ok], chol
+                # the frequencies from the Rayleigh quotients x^T K x (x M-normalised): the Ritz
+                # values of Y^T M X carry the solve's rounding, 6e-8 on the weathervane mode in
+                # light wind (1e-9 from the quotients, as the dense solver and long double give)
+                xs = x[:, :n_ok]
+                rq = np.einsum("ij,ij->j", xs, k @ xs) / np.einsum("ij,ij->j", xs, mx[:, :n_ok])
+                return rq, xs, chol
         if it == max_iter:
             break
         my = m @ y

@@ -147,14 +147,16 @@ def scenario_record(scenario: Scenario, rate_hz: float, rng: np.random.Generator
 
 STORM = Scenario(
     name="storm",
-    description="calm to a storm past the slack and overload thresholds and back: 8 m/s, a ramp to "
-                "30 m/s with 20 % turbulence, a gust front, then easing back to 8 m/s",
+    description="calm to a storm past the slack and overload thresholds and back: 6 m/s, a ramp to "
+                "30 m/s with 20 % turbulence, a gust front, then easing back to 6 m/s",
+    # (6 m/s, not 8: at 8 m/s and 10 % the default model's forward lines are 2.7 RMS from slack,
+    # under the slack warning's 3, docs/model.md; at 6 m/s every line is beyond 4.5)
     segments=(
-        Segment(300.0, 8.0, None, 0.10),
-        Segment(600.0, 8.0, 24.0, 0.10, 0.16),
+        Segment(300.0, 6.0, None, 0.10),
+        Segment(600.0, 6.0, 24.0, 0.10, 0.16),
         Segment(120.0, 30.0, None, 0.20),  # gust front: a step up
         Segment(600.0, 30.0, 12.0, 0.20, 0.12),
-        Segment(600.0, 8.0, None, 0.10),
+        Segment(600.0, 6.0, None, 0.10),
     ),
 )
 STEADY = Scenario(name="steady", description="20 m/s, 7.5 % turbulence (the paper's 1.5 m/s)",

@@ -114,16 +114,18 @@ UNKNOWNS = [
     ("line_aft_splay_m", 0.5, -3.0, 4.0, False),  # the aft pair's own splay (line_splay_m: the forward pair's)
     ("line_fwd_pretension_n", 0.0, 0.0, 3000.0, False),  # the lines' installed tension (winched taut)
     ("line_aft_pretension_n", 0.0, 0.0, 3000.0, False),
+    # where the hull's structural mass sits along the axis (fins aft, payload and ballonets): assumed 23.5 m
+    ("x_cg_m", 23.5, 20.0, 28.0, False),
 ]
 _GAS = ADDED_AXIAL - K1 * RHO * VOLUME  # enclosed gas = axial added mass less Lamb's apparent axial
 _I_VOL = VOLUME * ((L_HULL / 2) ** 2 + (D_HULL / 2) ** 2) / 5.0  # spheroid's volume inertia, m^5
 ADDED_TURN_ESTIMATE = _GAS / VOLUME * _I_VOL + KR * RHO * _I_VOL  # gas + Lamb's apparent rotary
 ESTIMATES = {"added_turn_inertia_kg_m2": ADDED_TURN_ESTIMATE, "y_beta": AERO.side_slope,
              "z_alpha": AERO.side_slope, "yaw_damping": AERO.turn_damping, "pitch_damping": AERO.turn_damping,
-             "roll_damping": AERO.roll_damping, "cx0": AERO.cx0, "x_cp_m": AERO.x_center_of_pressure_m}
+             "roll_damping": AERO.roll_damping, "cx0": AERO.cx0, "x_cp_m": AERO.x_center_of_pressure_m, "x_cg_m": X_CG}
 #: the priors on the estimated values: relative (natural-log) widths, or metres for x_cp
 PRIOR_SIGMA = {"added_turn_inertia_kg_m2": 1.0, "y_beta": 1.0, "z_alpha": 0.5, "yaw_damping": 1.0,
-               "pitch_damping": 1.0, "roll_damping": 1.0, "cx0": 0.5, "x_cp_m": 6.0}
+               "pitch_damping": 1.0, "roll_damping": 1.0, "cx0": 0.5, "x_cp_m": 6.0, "x_cg_m": 2.0}
 
 
 def parameters(start: dict[str, float]) -> tuple[Parameter, ...]:
@@ -177,7 +179,7 @@ def build(p: dict[str, float]) -> dict:
 
     # hull (rigid): master at the centre of buoyancy
     node("hull_cb", X_CB, 0.0, 0.0)
-    node("hull_cg", X_CG, 0.0, Z_CG)
+    node("hull_cg", p["x_cg_m"], 0.0, Z_CG)
     node("hull_cp", p["x_cp_m"], 0.0, 0.0)
     x_fwd, x_aft = p["x_line_fwd_m"], p["x_line_aft_m"]
     node("nose_ring", p["nose_length_m"], 0.0, 0.0)

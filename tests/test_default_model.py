@@ -46,12 +46,20 @@ def test_mode_frequency_and_damping_match_table_2(result, i):
     assert abs(z - zeta) <= max(0.3 * zeta, 0.02)
 
 
-@pytest.mark.parametrize("i", _gaps(range(10), {2, 3, 7, 9}))  # modes 3 and 4 mix axial and pitch; 8 and 10
+# Modes 3 and 4 as the paper describes them: Table 2 names them "Axial" and "Pitch", and its text
+# says both are "axial in which the nose is compressed or stretched, and the aerostat pitches"
+# (Figure 3, of mode 3, is captioned "Pitch"): Table 2's name for the larger share of each, the
+# text's other motion for the second (model/data/aerostat_50m.targets.toml says the same).
+DESCRIPTIONS = [d for d, _, _ in TABLE2]
+DESCRIPTIONS[2], DESCRIPTIONS[3] = "Axial & pitch", "Pitch & axial"
+
+
+@pytest.mark.parametrize("i", _gaps(range(10), {7, 9}))  # modes 8 and 10
 def test_mode_descriptions_follow_the_papers_order(result, i):
-    assert result.modes.descriptions[i] == TABLE2[i][0]
+    assert result.modes.descriptions[i] == DESCRIPTIONS[i]
 
 
-@pytest.mark.parametrize("name", _gaps(list(STATIC), {"nose_vertical"}))  # 3660 N, 19 % under the paper's 4494
+@pytest.mark.parametrize("name", list(STATIC))
 def test_static_column_of_table_3(result, name):
     got = result.load(name).static
     want = STATIC[name]
@@ -81,7 +89,8 @@ def test_without_weathercock_spring_the_weathervane_mode_is_the_lines_spurious_s
     which a finite rotation would not stretch (the linear theory does not see that the lines'
     ends turn together): omega^2 is at most that spurious energy's Rayleigh quotient
     r^T K_G r / r^T M r (the lowest eigenvalue is the minimum of the quotient), and above zero."""
-    from moorwatch.model.analysis import static_solution
+    from moorwatch.model.analysis import static_solution, stiffness_at
+    from moorwatch.model.modes import ZERO_TOL, refine_low_modes, solve_modes
 
     d = copy.deepcopy(default_dict)
     d["aero"]["weathercock_spring"] = False
@@ -91,11 +100,20 @@ def test_without_weathercock_spring_the_weathervane_mode_is_the_lines_spurious_s
     r = s.rigid_yaw
     kg = np.tensordot(static.tensions_n, s.geometric, axes=1)
     spurious = float(r @ kg @ r) / float(r @ s.m @ r)
+    # the eigenvalue itself (the dense solver's, refined as modes_of does, before the rigid-mode
+    # test) obeys the Rayleigh bound
+    static_k = stiffness_at(s, 20.0, static.tensions_n)
+    lam, phi = solve_modes(static_k, s.m)
+    lam, phi = refine_low_modes(static_k, s.m, lam, phi, 5)
+    assert 0.0 < lam[0] <= spurious * (1 + 1e-9)
     if res.modes.rigid[0]:
-        assert res.modes.omega_rad_s[0] == 0.0 and spurious < 1e-6
+        # a free weathervane, the paper's alternative ("a zero frequency rigid body mode"): the
+        # spurious energy is within ZERO_TOL of the terms that make it up (modes.ZERO_TOL)
+        a = np.abs(phi[:, 0])
+        assert res.modes.omega_rad_s[0] == 0.0 and lam[0] <= ZERO_TOL * float(a @ np.abs(static_k) @ a)
     else:
-        assert 0.0 < res.modes.omega_rad_s[0] ** 2 <= spurious * (1 + 1e-9)
-        assert res.modes.omega_rad_s[0] < 0.1 * TABLE2[0][1]
+        assert res.modes.omega_rad_s[0] ** 2 == pytest.approx(lam[0], rel=1e-6)
+    assert np.sqrt(lam[0]) < 0.1 * TABLE2[0][1]
     assert res.modes.descriptions[0] == "Weathervane"
     for ld in res.loads:
         assert math.isfinite(ld.rms) and math.isfinite(ld.static)
@@ -148,8 +166,13 @@ def test_weathercock_mode_stays_elastic_in_light_wind(default_structure, speed):
     _, k20 = static_solution(default_structure, 20.0)
     w20 = modes_of(default_structure, k20, default_structure.c_struct, 0).omega_rad_s[0]
     assert not modes.rigid[0]
-    # well above the spurious 0.0015 rad^2/s^2 the lines' geometric stiffness adds, and below 20 m/s's
-    assert 4 * 0.0015 < modes.omega_rad_s[0] ** 2 < w20**2
+    # well above the spurious omega^2 the lines' geometric stiffness adds (the rigid rotation's
+    # Rayleigh quotient r^T K_G r / r^T M r, 1e-3 rad^2/s^2), and below 20 m/s's
+    st, _ = static_solution(default_structure, speed)
+    r = default_structure.rigid_yaw
+    spurious = float(r @ np.tensordot(st.tensions_n, default_structure.geometric, axes=1) @ r) / float(
+        r @ default_structure.m @ r)
+    assert 4 * spurious < modes.omega_rad_s[0] ** 2 < w20**2
 
 
 def test_statics_that_vanish_by_symmetry_are_reported_as_zero_not_as_rounding_noise(result, default_structure):

@@ -81,12 +81,13 @@ def test_one_sided_first_passage_matches_monte_carlo(simulated, name, k):
 
 
 def test_which_loads_are_broad_band(simulated):
-    """The split the checks above rely on, stated: the spring line and the nose's axial force
-    are moderately narrow (q < 0.75), line_2 and the nose's lateral force broad (their m2 comes
-    from the boom and tower modes above 12 rad/s)."""
+    """The split the checks above rely on, stated: the nose's axial force is moderately narrow
+    (q < 0.75, so it is held to 10 %); line_2, the nose's lateral force and the spring line are
+    broad (their m2 comes from the boom and tower modes above 12 rad/s; the spring line's q is
+    0.78 on the session-10 calibration, 0.7 on the one before, where it was held to 10 %)."""
     q = {name: v[5] for name, v in simulated.items()}
-    assert q["spring_line"] < 0.75 and q["nose_axial"] < 0.75
-    assert q["line_2"] > 0.75 and q["nose_lateral"] > 0.75
+    assert q["nose_axial"] < 0.75
+    assert q["line_2"] > 0.75 and q["nose_lateral"] > 0.75 and q["spring_line"] > 0.75
 
 
 def test_the_union_bound_overstates_a_symmetric_band(simulated):

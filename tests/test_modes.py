@@ -38,9 +38,14 @@ def _compare(structure, k, c, omega_max=200.0, rtol=3e-8):
 def test_subspace_modes_equal_the_dense_solvers(default_structure, speed):
     s = default_structure
     _, k = static_solution(s, speed)
-    low, chol = _compare(s, k, damping_at(s, speed))
+    # at 0.3 m/s the weathervane mode's omega^2 (9e-4 rad^2/s^2) is 1.2e-10 of the sum of the
+    # terms of its quotient phi^T K phi (the rigid-mode test's measure), and the subspace gives its
+    # frequency to 5e-8 of long double's (the dense solver after its refinement to 9e-9); the
+    # calibration before session 10 had 2.5e-10 there and the subspace within 3e-8
+    rtol = 1e-7 if speed < 1.0 else 3e-8
+    low, chol = _compare(s, k, damping_at(s, speed), rtol=rtol)
     assert chol is not None  # K is positive definite with the weathercock spring on
-    _lowest_to_long_double(s, k, low, 0.0)
+    _lowest_to_long_double(s, k, low, 0.0, rel=rtol)
 
 
 def _lowest_to_long_double(s, k, low, shift, iterations=8, rel=3e-8):

@@ -283,7 +283,10 @@ class SitePipeline:
         comps = {c.component: c for c in loads.components} if loads is not None else {}
         states = self.bank.states
         out = []
-        for t in transitions:
+        # criticals first: where a condition's warning and critical change in the same update, a
+        # reader of the stream in order sees the critical before the warning it inhibits (or
+        # stops inhibiting); otherwise in the bank's order
+        for t in sorted(transitions, key=lambda t: t.rule.severity != "critical"):
             crit = self._critical_of.get(t.identity)
             inh = crit is not None and inhibited(t.rule.severity, states[crit].state)
             msg = alert_message(site, t, comps.get(t.rule.component), self.settings.exposure_s, inhibited=inh)
