@@ -411,7 +411,7 @@ def _responses(pipes: list[SitePipeline], winds: list[WindState],
         if moved:
             shares[j] = res.input_moments.m[:, :, :o]
     if not moved:
-        return zero_by_symmetry(static, np.sqrt(np.maximum(mom[:, :, 0], 0.0))), mom
+        return static, mom
     u0 = np.array([w.mean_speed_m_s for w in winds])[:, None]
     f2 = (np.array([w.mean_speed_m_s for w in moved[0]])[:, None] / u0) ** 2
     calm = np.stack([p.calm_static() for p in pipes])
@@ -432,7 +432,7 @@ def _responses(pipes: list[SitePipeline], winds: list[WindState],
             r = analyze(s.structure, moved[4][j], s.method, k_design=s.k_design, describe_modes=0,
                         grid_points=s.grid_points, peak_points=s.peak_points)
             static[5, j], mom[5, j] = r.static.outputs, (r.moments.m0, r.moments.m1, r.moments.m2, r.moments.m4)
-    return zero_by_symmetry(static, np.sqrt(np.maximum(mom[:, :, 0], 0.0))), mom
+    return static, mom
 
 
 def component_probabilities(static, moments: SpectralMoments, has, limits, line, exposure):
@@ -549,6 +549,8 @@ def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
         moved = _moved(pipes, estimates, winds)
         k_states = 1 + len(moved)
         by_state_static, by_state_mom = _responses(pipes, winds, moved)
+        # statics that are zero by symmetry as 0 (as load_columns reports them), for every state
+        by_state_static = zero_by_symmetry(by_state_static, np.sqrt(np.maximum(by_state_mom[..., 0, :], 0.0)))
         all_static, all_mom = by_state_static.reshape(k_states * n, -1), by_state_mom.reshape(k_states * n, 4, -1)
         static, mom = all_static[:n], all_mom[:n]
         k_design = np.array([p.settings.k_design for p in pipes])[:, None]
