@@ -114,10 +114,12 @@ def _exposure_and_method(exposure_s, method: Method) -> np.ndarray:
 
 
 def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
-                             method: Method = "vanmarcke") -> NDArray[np.float64]:
+                             method: Method = "vanmarcke", survival: bool = False) -> NDArray[np.float64]:
     """Vectorised :func:`exceedance_probability` over arrays (broadcast together) of means,
     moments, levels, exposures (s) and ``upper`` flags: one call for every output of a model,
-    or of many sites. Element-wise only: an element's value does not depend on the others."""
+    or of many sites. Element-wise only: an element's value does not depend on the others.
+    ``survival``: 1 - P instead (no crossing), computed as Phi(r) exp(-eta T) so that it keeps
+    its digits where P is within a few eps of 1."""
     ex = _exposure_and_method(exposure_s, method)
     arrays = [np.asarray(a, float) for a in (mean, m0, m1, m2, level)]
     up = np.asarray(upper, bool)
@@ -139,14 +141,20 @@ def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
             eta = np.fmin(nu0 * e * clump / -np.expm1(-half_r2), nu0)
         # a level on the near side of the mean: the mean-crossing rate (see exceedance_probability)
         eta = np.where(r > 0, eta, nu0)
-        p = 1.0 - scipy.special.ndtr(r) * np.exp(-eta * ex)
+        # 1 - Phi(r) exp(-eta T), written as Phi(-r) + Phi(r) (1 - exp(-eta T)) so that a small
+        # probability keeps its digits (1 - (1 - p) rounds every p below 1.1e-16 to a multiple
+        # of it, and a band taken in probit space from such a p jumps from 1e-300 to 1)
+        if survival:
+            p = scipy.special.ndtr(r) * np.exp(-eta * ex)
+        else:
+            p = scipy.special.ndtr(-r) + scipy.special.ndtr(r) * -np.expm1(-eta * ex)
     if not np.all(m0 > 0):  # no fluctuation: the level is crossed only if already beyond it
-        p = np.where(m0 > 0, p, np.where(dist > 0, 0.0, 1.0))
+        p = np.where(m0 > 0, p, np.where(dist > 0, 0.0, 1.0) if not survival else np.where(dist > 0, 1.0, 0.0))
     return np.clip(p, 0.0, 1.0)
 
 
 def two_sided_exceedance_probabilities(mean, m0, m1, m2, upper_level, lower_level, exposure_s,
-                                       method: Method = "vanmarcke") -> NDArray[np.float64]:
+                                       method: Method = "vanmarcke", survival: bool = False) -> NDArray[np.float64]:
     """Probability that the load leaves the band [``lower_level``, ``upper_level``] at least once
     within ``exposure_s`` (s): an overload of |load| beyond a limit is the band [-limit, limit].
     Arrays broadcast together, element-wise only (as :func:`exceedance_probabilities`).
@@ -168,7 +176,8 @@ def two_sided_exceedance_probabilities(mean, m0, m1, m2, upper_level, lower_leve
     Monte Carlo; with the (1 - q)^2 within 10 % or three standard errors.) The union bound (the
     two one-sided probabilities added) counts each clump of a narrow-band process twice: for
     line_2 at +-3.5 sigma over 600 s it gave 0.86 against 0.65 by Monte Carlo
-    (tests/test_exceedance_monte_carlo.py)."""
+    (tests/test_exceedance_monte_carlo.py). ``survival``: 1 - P instead (the band never left),
+    A exp(-eta T), which keeps its digits where P is within a few eps of 1."""
     ex = _exposure_and_method(exposure_s, method)
     mean, m0, m1, m2, hi, lo = np.broadcast_arrays(*(np.asarray(a, float) for a in
                                                      (mean, m0, m1, m2, upper_level, lower_level)))
@@ -191,10 +200,19 @@ def two_sided_exceedance_probabilities(mean, m0, m1, m2, upper_level, lower_leve
                 return np.where(r > 0, single / (1.0 + np.exp(-x) * reach), nu0)
 
             eta = rate(r_u, r_l) + rate(r_l, r_u)
-        inside = np.clip(scipy.special.ndtr(r_u) + scipy.special.ndtr(r_l) - 1.0, 0.0, 1.0)
-        p = 1.0 - inside * np.exp(-eta * ex)
+        # 1 - A exp(-eta T) with A = 1 - outside, as outside + A (1 - exp(-eta T)): a small
+        # probability keeps its digits (see exceedance_probabilities)
+        outside = np.clip(scipy.special.ndtr(-r_u) + scipy.special.ndtr(-r_l), 0.0, 1.0)
+        if survival:
+            # A itself from the two tails where the mean is beyond a barrier (A small, no 1 - x)
+            inside = np.where(r_u < 0, scipy.special.ndtr(r_u) - scipy.special.ndtr(-r_l),
+                              np.where(r_l < 0, scipy.special.ndtr(r_l) - scipy.special.ndtr(-r_u), 1.0 - outside))
+            p = np.clip(inside, 0.0, 1.0) * np.exp(-eta * ex)
+        else:
+            p = outside + (1.0 - outside) * -np.expm1(-eta * ex)
     if not np.all(m0 > 0):  # no fluctuation: exceeded only if already outside the band
-        p = np.where(m0 > 0, p, np.where((mean < hi) & (mean > lo), 0.0, 1.0))
+        inside_band = (mean < hi) & (mean > lo)
+        p = np.where(m0 > 0, p, np.where(inside_band, 1.0, 0.0) if survival else np.where(inside_band, 0.0, 1.0))
     return np.clip(p, 0.0, 1.0)
 
 

@@ -14,10 +14,12 @@ from moorwatch.model.exceedance import (
     Process,
     crossing_rate_hz,
     design_level,
+    exceedance_probabilities,
     exceedance_probability,
     expected_maximum,
     point_probability,
     slack_probability,
+    two_sided_exceedance_probabilities,
 )
 from moorwatch.model.moments import spectral_moments
 from moorwatch.model.turbulence import fft_omegas, gaussian_series
@@ -172,3 +174,84 @@ def test_point_probabilities_and_expected_maxima_against_their_closed_forms(mean
         assert expected_maxima([mean], [m0], [m2], exposure)[0] == mean
     assert over[0] == pytest.approx(want_over, rel=1e-9, abs=1e-300)
     assert slack[0] == pytest.approx(want_slack, rel=1e-9, abs=1e-300)
+
+
+@pytest.mark.parametrize("method", ["poisson", "vanmarcke"])
+@pytest.mark.parametrize("r", [0.5, 3.0, 8.0, 12.0, 20.0, 30.0])
+def test_small_probabilities_and_their_complements_keep_their_digits(method, r):
+    """P = 1 - A exp(-eta T) and its complement 1 - P = A exp(-eta T) against the same formulas
+    in 400-digit arithmetic (mpmath), one- and two-sided, to 1e-12 relative: far in the tail
+    (P down to 1e-190) and near certainty (1 - P down to 1e-300), where 1 - (1 - x) in double
+    precision would round P to a multiple of 1.1e-16 and leave 1 - P no digits at all."""
+    import mpmath
+
+    mpmath.mp.dps = 400  # 1 - surv keeps 200 digits beyond a P of 1e-196
+    m0, m1, m2, exposure = 4.0, 1.0, 0.5, 600.0
+    sigma, nu0 = 2.0, math.sqrt(m2 / m0) / (2 * math.pi)
+    q = math.sqrt(1.0 - m1 * m1 / (m0 * m2))
+    from moorwatch.model.exceedance import BANDWIDTH_EXPONENT
+
+    def rate(rr):  # the single barrier's rate, as exceedance_probabilities and its docstring give it
+        e = mpmath.exp(-rr * rr / 2)
+        if method == "poisson":
+            return nu0 * e
+        clump = 1 - mpmath.exp(-mpmath.sqrt(2 * mpmath.pi) * mpmath.mpf(q) ** BANDWIDTH_EXPONENT * rr)
+        return min(nu0 * e * clump / (1 - e), mpmath.mpf(nu0))
+
+    for level, upper in ((r * sigma, True), (-r * sigma, True)):  # beyond the level, and already past it
+        rr = mpmath.mpf(level) / sigma
+        a = mpmath.ncdf(rr)
+        eta = rate(rr) if rr > 0 else mpmath.mpf(nu0)
+        surv = a * mpmath.exp(-eta * exposure)
+        p = exceedance_probabilities(0.0, m0, m1, m2, level, exposure, upper, method)
+        s = exceedance_probabilities(0.0, m0, m1, m2, level, exposure, upper, method, survival=True)
+        assert float(p) == pytest.approx(float(1 - surv), rel=1e-12, abs=1e-300)
+        assert float(s) == pytest.approx(float(surv), rel=1e-12, abs=1e-300)
+    if method == "poisson":  # two-sided: the band [-r sigma, r sigma], Rice's rates of both barriers added
+        rr = mpmath.mpf(r)
+        inside = 2 * mpmath.ncdf(rr) - 1
+        surv = inside * mpmath.exp(-2 * nu0 * mpmath.exp(-rr * rr / 2) * exposure)
+        p = two_sided_exceedance_probabilities(0.0, m0, m1, m2, r * sigma, -r * sigma, exposure, "poisson")
+        s = two_sided_exceedance_probabilities(0.0, m0, m1, m2, r * sigma, -r * sigma, exposure, "poisson",
+                                               survival=True)
+        assert float(p) == pytest.approx(float(1 - surv), rel=1e-12, abs=1e-300)
+        assert float(s) == pytest.approx(float(surv), rel=1e-12, abs=1e-300)
+        # the mean beyond the upper barrier: inside from the two far tails
+        s_out = two_sided_exceedance_probabilities(3 * r * sigma, m0, m1, m2, r * sigma, -r * sigma, exposure,
+                                                   "poisson", survival=True)
+        ru, rl = mpmath.mpf(-2 * r), mpmath.mpf(4 * r)
+        inside = mpmath.ncdf(ru) - mpmath.ncdf(-rl)
+        eta = nu0 * (mpmath.exp(-ru * ru / 2) + mpmath.exp(-rl * rl / 2))
+        assert float(s_out) == pytest.approx(float(inside * mpmath.exp(-eta * exposure)), rel=1e-10, abs=1e-300)
+
+
+def test_a_band_near_certainty_does_not_move_with_the_last_bit_of_the_arithmetic():
+    """The pipeline's 5 to 95 % bands (``_bands``: the central and moved states' probabilities in
+    probit space) for a line whose slack is near certain: P = 1 - 1.6e-7 at the central state
+    and 1 - 3e-16 at a moved one. Changes of 1e-12 to 2e-10 in the RMS, what another CPU's
+    rounding does, move the band by about that much. Before the probit was taken from the
+    complement, the moved P's eps-steps (1 - 2.2e-16 or 1 - 3.3e-16) made the lower edge jump
+    between 0.511 and 0.565 over the same sweep; a replayed log's band moved from 0.215 to 0.249."""
+    from moorwatch.model.moments import SpectralMoments
+    from moorwatch.service.pipeline.site import _bands, component_probabilities
+
+    class _Pipe:  # what _bands reads of a pipeline
+        class settings:
+            band_z = 1.6448536269514722
+
+    edges = []
+    for k in range(200):
+        # five states (central, then four moved), one line: mean tension 390 N, sigma 200 to 251 N
+        sig = np.array([[200.0], [250.7308894], [200.0], [210.0], [200.0]]) * (1.0 + k * 1e-12)
+        m0 = sig**2
+        mom = SpectralMoments(m0, 0.8 * m0, m0, m0)  # 1 rad/s, q = 0.6
+        args = (np.full((5, 1), 390.0), mom, np.array([False]), np.array([0.0]), np.array([True]),
+                np.full((5, 1), 600.0))
+        every = component_probabilities(*args)
+        lo, hi = _bands([_Pipe()], every, 1, component_probabilities(*args, survival=True))
+        p = every[1]
+        assert 1 - 1e-6 < p[0, 0] < 1 - 1e-8 and 1 - 1e-15 < p[1, 0] < 1  # the case the docstring names
+        assert lo[1][0, 0] < p[0, 0] <= hi[1][0, 0]
+        edges.append((lo[1][0, 0], hi[1][0, 0]))
+    edges = np.array(edges)
+    assert np.abs(np.diff(edges, axis=0)).max() < 1e-9

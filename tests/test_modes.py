@@ -109,8 +109,12 @@ def test_a_cut_off_beyond_the_basis_falls_back_to_every_mode(default_structure):
 
 def test_the_analysis_reports_the_modes_asked_for(default_structure):
     """The result holds at least report_modes modes even where the subspace's are fewer: the
-    dense solver's then, with the same response (the modes below the cut-off are the same)."""
+    dense solver's then, with the same response (the modes below the cut-off are the same, each
+    converged to an inverse-iteration residual of SUBSPACE_TOL, 1e-8, or better: the two
+    responses agree to that order, not to the bit; 1.3e-9 on an AMD EPYC's kernels, under 1e-9
+    where this test was first run)."""
     from moorwatch.model.analysis import analyze
+    from moorwatch.model.modes import SUBSPACE_TOL
     from moorwatch.model.turbulence import WindState
 
     low = analyze(default_structure, WindState(20.0, 1.5), describe_modes=0)
@@ -118,7 +122,7 @@ def test_the_analysis_reports_the_modes_asked_for(default_structure):
     assert low.modes.omega_rad_s.size < 40 <= many.modes.omega_rad_s.size
     assert low.n_modes_used == many.n_modes_used
     for a, b in zip(low.loads, many.loads, strict=True):
-        assert b.rms == pytest.approx(a.rms, rel=1e-9) and b.static == a.static
+        assert b.rms == pytest.approx(a.rms, rel=10 * SUBSPACE_TOL) and b.static == a.static
 
 
 def test_the_direct_lapack_calls_give_scipys_results_bit_for_bit_and_name_a_matrix_that_is_not_positive():

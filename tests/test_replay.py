@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import signal
 import time
 from pathlib import Path
@@ -15,6 +16,7 @@ import zenoh
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from recent import RECENT_T0
+from scipy.special import ndtri
 
 from moorwatch.model.synthesis import Scenario, Segment, add_spikes, scenario_blocks
 from moorwatch.replay.errors import LogError
@@ -49,17 +51,66 @@ def transitions(alerts) -> list[tuple]:
             (a.identity, a.from_state, a.to_state, a.time_ns) for a in alerts]
 
 
+_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+
+
+def disagreements(x, y, path: str = "") -> list[str]:
+    """Where a recorded output (x) and a replayed one (y) differ beyond what another CPU's
+    rounding explains. The analysis's iterations (the friction's root to 1e-11 in log c, the
+    subspace's residuals to 1e-8) converge to about 1e-9 of an RMS, not to the bit: with
+    OpenBLAS's SandyBridge kernels and numpy without AVX2 and FMA the golden log's RMS values
+    moved by up to 4.2e-9, a static of 0.01 N by 6e-9 N. So: numbers within 1e-7 relative or
+    1e-6 absolute (SI units); probabilities (fields p_*, 'probability', 'band') within 1e-7
+    relative in probit space z = Phi^-1(P), since a tail probability moves by r^2 times its
+    RMS's relative change (4e-9 in an RMS is 5e-6 in a probability at 35 sigma, 1.2e-7 in its
+    z), or within 1e-12 absolute (a P near 1 is held to eps: 1 - 1e-14 has no digits left for
+    its probit, which moves by 6e-4 per eps at 7.7 sigma); the numbers within text (3
+    significant figures) by one unit in the last figure.
+    Everything else exactly."""
+    prob = any(part.startswith("p_") or part in ("probability", "band") for part in path.split("."))
+    if isinstance(x, dict) and isinstance(y, dict):
+        if set(x) != set(y):
+            return [f"{path}: fields {sorted(set(x) ^ set(y))}"]
+        return [d for k in x for d in disagreements(x[k], y[k], f"{path}.{k}")]
+    if isinstance(x, list) and isinstance(y, list):
+        if len(x) != len(y):
+            return [f"{path}: {len(x)} against {len(y)} items"]
+        return [d for i, (u, v) in enumerate(zip(x, y, strict=True)) for d in disagreements(u, v, path)]
+    if isinstance(x, float | int) and isinstance(y, float | int) and not isinstance(x, bool):
+        if x == y:
+            return []
+        if prob:
+            zx, zy = (float(ndtri(min(max(v, 1e-300), 1.0 - 1e-16))) for v in (x, y))
+            ok = abs(zx - zy) <= 1e-7 * max(1.0, abs(zx)) or abs(x - y) <= 1e-12  # near 1: eps absolute
+        else:
+            ok = abs(x - y) <= 1e-7 * max(abs(x), abs(y)) + 1e-6
+        return [] if ok else [f"{path}: {x!r} against {y!r}"]
+    if isinstance(x, str) and isinstance(y, str) and x != y:
+        nx, ny = _NUMBER.findall(x), _NUMBER.findall(y)
+        same_text = _NUMBER.sub("#", x) == _NUMBER.sub("#", y) and len(nx) == len(ny)
+        if same_text and all(abs(float(a) - float(b)) <= 1.01 * 10 ** (math.floor(math.log10(abs(float(a)))) - 2)
+                             if float(a) else float(a) == float(b) for a, b in zip(nx, ny, strict=True)):
+            return []
+        return [f"{path}: {x!r} against {y!r}"]
+    return [] if x == y else [f"{path}: {x!r} against {y!r}"]
+
+
 def test_golden_log_replays_to_its_recorded_outputs():
     """Every estimate, load and alert transition the golden log recorded comes back: the same
     count, the same times and the same alert transitions; the numbers bit for bit on the
-    machine that wrote it (scripts/make_golden_log.py), and within 1e-9 anywhere (another
-    CPU's SIMD and BLAS kernels may round the last bit differently)."""
+    machine that wrote it (scripts/make_golden_log.py), and anywhere within what another CPU's
+    SIMD and BLAS kernels explain (:func:`disagreements`: the analysis's iterations converge
+    to 1e-10 of an RMS there, not to the bit)."""
     mem = MemorySink()
     res = replay([GOLDEN], [mem], compare=True)
     c = res.comparison
     assert not any(c["missing"].values()) and not any(c["extra"].values())
     assert c["matched"]["estimate"] + c["mismatched"].get("estimate", 0) == len(recorded(GOLDEN, "estimate"))
-    assert c["max_rel_diff"] <= 1e-9, c["examples"]
+    for kind, got in (("estimate", mem.estimates), ("loads", mem.loads), ("alerts", mem.alerts)):
+        want = recorded(GOLDEN, kind)
+        assert len(got) == len(want)
+        bad = [d for w, g in zip(want, got, strict=True) for d in disagreements(w, json.loads(g.model_dump_json()))]
+        assert not bad, (kind, len(bad), bad[:5])
     assert transitions(mem.alerts) == transitions(recorded(GOLDEN, "alerts"))
     assert [e.time_ns for e in mem.estimates] == [e["time_ns"] for e in recorded(GOLDEN, "estimate")]
     # the rejections come back with the same reasons (7123 accepted when it was written)

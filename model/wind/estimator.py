@@ -30,6 +30,15 @@ from moorwatch.model.wind.scales import integral_scale
 from moorwatch.model.wind.window import IntervalBins, RunningWindow
 
 
+def _part(batch: SampleBatch, a: int, b: int) -> SampleBatch:
+    """Samples a:b of ``batch`` (views)."""
+    def cut(arr):
+        return None if arr is None else arr[a:b]
+
+    return SampleBatch(batch.time_ns[a:b], batch.u_m_s[a:b], batch.v_m_s[a:b], batch.w_m_s[a:b],
+                       cut(batch.temperature_k), cut(batch.diagnostic), cut(batch.valid), batch.horizontal_only)
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class WindEstimate:
     """The wind over the window [start_ns, end_ns); ``time_ns`` = end_ns, the update time.
@@ -336,6 +345,118 @@ class WindEstimator:
             verdicts = np.empty(n, dtype=np.int8)
             verdicts[order] = bad
         return Fed(out, verdicts)
+
+    def feed_blocks(self, batch: SampleBatch, bounds: list[int], received_ns: list[int | None] | None = None,
+                    out: list[Fed] | None = None) -> list[Fed]:
+        """Consecutive messages at once: message k is the samples ``bounds[k]:bounds[k + 1]`` of
+        ``batch``, received at ``received_ns[k]`` (wall clock, ns; None: no 'future' check).
+        Returns (and appends to ``out``, when given, message by message, so that a caller
+        knows how far an exception got) one :class:`Fed` per message, the same to the bit, with
+        the estimator left in the same state, as ``[self.feed(message_k, received_ns[k]) ...]``.
+
+        The usual stream is checked for the whole block at once: a run of messages each in
+        time order, within one interval, after everything taken before it, with no sample out
+        of range or equal to the one before it, none from the future and (checked per
+        message, against the reference of its interval) no spike candidate. Those messages
+        take no verdict but 'accepted', so only the window's sums, the rings and the updates
+        are left to do one message at a time, in the same order as :meth:`feed` does them.
+        Any other message goes through :meth:`feed` itself, and the run starts again after
+        it."""
+        out = [] if out is None else out
+        m = len(bounds) - 1
+        rec = received_ns if received_ns is not None else [None] * m
+        simple = (batch.temperature_k is None and batch.diagnostic is None and batch.valid is None
+                  and not batch.horizontal_only and m >= 2 and len(batch) > 0)
+        if not simple:
+            for k in range(m):
+                out.append(self.feed(_part(batch, bounds[k], bounds[k + 1]), rec[k]))
+            return out
+        q = self.quality
+        t = batch.time_ns.astype(np.int64, copy=False)
+        x = np.column_stack([batch.u_m_s, batch.v_m_s, batch.w_m_s])
+        bins = t // self.cadence_ns
+        lo = np.asarray(bounds[:-1], dtype=np.int64)
+        hi = np.asarray(bounds[1:], dtype=np.int64)
+        nonempty = hi > lo
+        # per sample: out of range or not finite (max |x| <= limit is False for NaN)
+        with np.errstate(invalid="ignore"):
+            instr = ~(np.abs(x).max(axis=1) <= q.max_component_m_s)
+        # per pair (s - 1, s), at s: not later, the same values, another interval, a gap
+        steps = t[1:] - t[:-1]
+        same = np.all(x[1:] == x[:-1], axis=1)
+        link_bad = np.concatenate([[False], (steps <= 0) | same])
+        inner_bad = link_bad | np.concatenate([[False], bins[1:] != bins[:-1]])
+        gap = np.concatenate([[False], steps > 2.0 * NS / self.rate_hz])
+
+        def count(flags: NDArray[np.bool_], a: NDArray[np.int64], b: NDArray[np.int64]) -> NDArray[np.int64]:
+            cs = np.concatenate([[0], np.cumsum(flags)])
+            return cs[np.maximum(b, a)] - cs[a]
+
+        first = np.minimum(lo, len(t) - 1)
+        inner_a = np.minimum(lo + 1, hi)  # the pairs inside message k: lo + 1 .. hi - 1
+        clean = nonempty & (count(instr, lo, hi) == 0) & (count(inner_bad, inner_a, hi) == 0)
+        if received_ns is not None and math.isfinite(q.max_future_s):
+            ahead = round(q.max_future_s * NS)
+            last_t = t[np.maximum(hi - 1, 0)]
+            clean &= np.array([r is None or int(lt) <= r + ahead for r, lt in zip(rec, last_t.tolist(), strict=True)])
+        linked = np.zeros(m, bool)
+        linked[1:] = nonempty[:-1] & ~link_bad[first[1:]]
+        gap_free = (count(gap, inner_a, hi) == 0).tolist()
+        clean_l, linked_l = clean.tolist(), linked.tolist()
+        lo_l, hi_l, bins_first = lo.tolist(), hi.tolist(), bins[first].tolist()
+        k = 0
+        while k < m:
+            a, b = lo_l[k], hi_l[k]
+            if clean_l[k] and self._may_start(int(t[a]), x[a], bins_first[k]):
+                while True:  # a run of clean messages from k
+                    fed = self._take_clean(t[a:b], x[a:b], bins_first[k], gap_free[k])
+                    if fed is None:  # a spike candidate: message k goes the long way
+                        break
+                    out.append(fed)
+                    k += 1
+                    if k >= m or not (clean_l[k] and linked_l[k]):
+                        break
+                    a, b = lo_l[k], hi_l[k]
+                if k >= m:
+                    break
+                if fed is not None:  # the run ended before message k: test it afresh
+                    continue
+            out.append(self.feed(_part(batch, lo_l[k], hi_l[k]), rec[k]))
+            k += 1
+        return out
+
+    def _may_start(self, t0: int, x0: Array, b0: int) -> bool:
+        """Whether a message whose first sample is (t0, x0) in interval b0 can be neither late,
+        a duplicate nor the continuation of a run of equal samples (see :meth:`feed_blocks`)."""
+        return ((self._last_time is None or t0 > self._last_time)
+                and (self._published_upto is None or b0 > self._published_upto)
+                and (self._last_value is None or tuple(x0.tolist()) != self._last_value))
+
+    def _take_clean(self, t: NDArray[np.int64], x: Array, b: int, gap_free: bool) -> Fed | None:
+        """One message of a clean run (:meth:`feed_blocks`): what :meth:`feed` does with it, in
+        its order, knowing that no check but the spike test can reject a sample; None, with
+        nothing changed, when the spike test would look at a sample."""
+        ref = self._spike_reference(b)
+        if ref is not None:
+            if self._is_outlier(x, ref).any():
+                return None
+            self._outlier_run = 0
+        out = self._publish_until(int(t[0]))
+        self._same_run = 0
+        self._last_value = (float(x[-1, 0]), float(x[-1, 1]), float(x[-1, 2]))
+        self._bins.add(b, x)
+        self._remember(t)
+        self._store_raw(t, x)
+        prev = self._last_time
+        limit = 2.0 * NS / self.rate_hz
+        if gap_free and self._first_bin is not None and prev is not None and int(t[0]) - prev <= limit:
+            self._last_time = int(t[-1])  # later than everything taken before (the run's condition)
+            self.accepted += len(t)
+        else:
+            self._after_accept(t)
+        self._late_run = 0
+        out.extend(self._publish_until(int(t[-1])))
+        return Fed(out, np.zeros(len(t), dtype=np.int8))
 
     def _watch_clock(self, bad: NDArray[np.int8]) -> None:
         """After ``resync_s`` of samples all late (none accepted) the sensor's clock has jumped

@@ -57,6 +57,24 @@ def to_batch(samples: list[SonicSample]) -> SampleBatch:
     return SampleBatch(t, uvw[:, 0], uvw[:, 1], uvw[:, 2], temp, diag, valid)
 
 
+def to_blocks(messages: list[list[SonicSample]]) -> tuple[SampleBatch, list[int]] | None:
+    """Several messages' valid wire samples as one :class:`moorwatch.model.wind.SampleBatch`
+    and the bounds of each message in it (message k: samples ``bounds[k]:bounds[k + 1]``), for
+    :meth:`moorwatch.model.wind.WindEstimator.feed_blocks`; None where a sample carries a
+    vendor's optional field (temperature, diagnostic, validity), which :func:`to_batch` gives
+    each message as that message has them."""
+    flat = [s for msg in messages for s in msg]
+    if any(s.temperature_k is not None or s.diagnostic is not None or s.valid is not None for s in flat):
+        return None
+    n = len(flat)
+    t = np.fromiter([s.time_ns for s in flat], dtype=np.int64, count=n)
+    uvw = np.array([(s.u_m_s, s.v_m_s, s.w_m_s) for s in flat], dtype=float).reshape(n, 3)
+    bounds = [0]
+    for msg in messages:
+        bounds.append(bounds[-1] + len(msg))
+    return SampleBatch(t, uvw[:, 0], uvw[:, 1], uvw[:, 2]), bounds
+
+
 class ErrorPolicy(Enum):
     """What a failing sink (a full disk, a viewer gone) does to the run."""
 
@@ -191,29 +209,30 @@ class Monitor:
     # ---- the one entry ---------------------------------------------------------------------
     def feed(self, inputs: list[SiteInput]) -> list[FeedResult]:
         """Valid samples of messages, in the order received: each counted as received; every
-        site's estimator first (:meth:`SitePipeline.estimate`), then the loads of all their
-        updates in one :func:`compute_loads` (the same numbers as one at a time), then per
+        site's estimator first (a site's messages together: :meth:`SitePipeline.estimate_blocks`),
+        then the loads of all their updates in one :func:`compute_loads` (the same numbers as
+        one at a time), then per
         message its alerts (:meth:`SitePipeline.complete`) and sinks, in order. A sample the
         estimator rejects is logged with its reason, the sample itself and its position in its
         message, so that a replay can rebuild the message exactly. An input for a site that is
         not configured is rejected as ``unknown_site``; an unexpected error in one message's
         estimator or sinks is counted as ``internal_error`` for that message alone."""
+        fed_of: list = [None] * len(inputs)  # per input: its Fed, else None (not known, or an error)
+        by_site: dict[str, list[int]] = {}
+        for i, inp in enumerate(inputs):
+            self.counts.received += 1
+            if self._known(inp.site, inp.payload, inp.recv_ns):
+                by_site.setdefault(inp.site, []).append(i)
+        for site, idx in by_site.items():
+            self._estimate_site(self.pipelines[site], [inputs[i] for i in idx], idx, fed_of)
         stage: list = []
         jobs: list[LoadJob] = []
         out: list[FeedResult] = []
-        for inp in inputs:
-            self.counts.received += 1
-            if not self._known(inp.site, inp.payload, inp.recv_ns):
+        for inp, fed in zip(inputs, fed_of, strict=True):
+            if fed is None:
                 out.append(FeedResult(inp.site))
                 continue
             pipe = self.pipelines[inp.site]
-            try:
-                fed = pipe.estimate(to_batch(inp.samples), inp.recv_ns)
-            except Exception:
-                log.exception("unexpected error in the estimator of %s", inp.site)
-                self.reject(inp.site, "internal_error", "see the service log", None, inp.payload, inp.recv_ns)
-                out.append(FeedResult(inp.site))
-                continue
             need = [LoadJob(pipe, e) for e in fed.estimates if pipe.needs_loads(e)]
             result = FeedResult(inp.site, fed.estimates, verdict_labels(fed.verdicts))
             stage.append((inp, result, len(jobs), len(need)))
@@ -233,6 +252,31 @@ class Monitor:
                 log.exception("unexpected error finishing a message of %s", inp.site)
                 self.reject(inp.site, "internal_error", "see the service log", None, None, inp.recv_ns)
         return out
+
+    def _estimate_site(self, pipe: SitePipeline, inputs: list[SiteInput], idx: list[int], fed_of: list) -> None:
+        """Step 1 for one site's inputs (in order): together where they are more than one
+        (:meth:`SitePipeline.estimate_blocks`), else one by one; ``fed_of[idx[k]]`` gets input
+        k's Fed. An unexpected error is counted as ``internal_error`` for the input it arose
+        in, and the inputs after it are taken one at a time."""
+        done: list = []
+        blocks = to_blocks([inp.samples for inp in inputs]) if len(inputs) > 1 else None
+        if blocks is not None:
+            try:
+                pipe.estimate_blocks(blocks[0], blocks[1], [inp.recv_ns for inp in inputs], done)
+            except Exception:
+                inp = inputs[len(done)]
+                log.exception("unexpected error in the estimator of %s", inp.site)
+                self.reject(inp.site, "internal_error", "see the service log", None, inp.payload, inp.recv_ns)
+                done.append(None)
+        for k, fed in enumerate(done):
+            fed_of[idx[k]] = fed
+        for k in range(len(done), len(inputs)):
+            inp = inputs[k]
+            try:
+                fed_of[idx[k]] = pipe.estimate(to_batch(inp.samples), inp.recv_ns)
+            except Exception:
+                log.exception("unexpected error in the estimator of %s", inp.site)
+                self.reject(inp.site, "internal_error", "see the service log", None, inp.payload, inp.recv_ns)
 
     def _loads(self, jobs: list[LoadJob]) -> list[SiteLoads | None]:
         try:

@@ -191,6 +191,13 @@ class SitePipeline:
         the estimates it published and each sample's verdict."""
         return self.estimator.feed(batch, received_ns)
 
+    def estimate_blocks(self, batch: SampleBatch, bounds: list[int], received_ns: list[int | None],
+                        out: list[Fed]) -> list[Fed]:
+        """Step 1 for consecutive messages of this site at once (message k: samples
+        ``bounds[k]:bounds[k + 1]`` of ``batch``), the same as :meth:`estimate` on each in turn
+        (:meth:`moorwatch.model.wind.WindEstimator.feed_blocks`); appended to ``out``."""
+        return self.estimator.feed_blocks(batch, bounds, received_ns, out)
+
     def needs_loads(self, e: WindEstimate) -> bool:
         """Step 2 applies: an insufficient or calm estimate is never used for probabilities
         (alerts go no_data)."""
@@ -435,21 +442,32 @@ def _responses(pipes: list[SitePipeline], winds: list[WindState],
     return static, mom
 
 
-def component_probabilities(static, moments: SpectralMoments, has, limits, line, exposure):
+def component_probabilities(static, moments: SpectralMoments, has, limits, line, exposure, survival: bool = False):
     """The published probabilities of ``o`` components at ``n`` wind states: ``static`` (n, o)
     in N or N m, ``moments`` of the dynamic parts (n, o), ``has`` (o,) bool: a limit is set,
     ``limits`` (o,) N or N m (> 0), ``line`` (o,) bool: tension-only, ``exposure`` s. Returns
     (p_over, p_slack, now_over, now_slack), each (n, o): overload is |load| beyond the limit
     (two-sided, within the exposure), slack a line's tension below zero (within the exposure);
     the ``now`` ones are point-in-time. NaN without a limit (overload) or where the component is
-    not a line (slack)."""
+    not a line (slack). ``survival``: each one's complement 1 - P instead, computed so that it
+    keeps its digits where P is within a few eps of 1 (for the bands' probit transform)."""
     m0, m1, m2 = moments.m0, moments.m1, moments.m2
     # overload: |load| beyond the limit, the band [-limit, limit] left at least once (two-sided)
-    p_over = np.where(has, two_sided_exceedance_probabilities(static, m0, m1, m2, limits, -limits, exposure), np.nan)
-    p_low = exceedance_probabilities(static, m0, m1, m2, 0.0, exposure, False)  # tension below zero
-    now_over = np.where(has, point_probabilities(static, m0, limits, True)
-                        + point_probabilities(static, m0, -limits, False), np.nan)
-    now_slack = point_probabilities(static, m0, 0.0, False)
+    p_over = np.where(has, two_sided_exceedance_probabilities(static, m0, m1, m2, limits, -limits, exposure,
+                                                              survival=survival), np.nan)
+    p_low = exceedance_probabilities(static, m0, m1, m2, 0.0, exposure, False, survival=survival)  # tension < 0
+    if survival:  # within the limits now: the two one-sided tails taken from the far side of the mean
+        below_hi = point_probabilities(static, m0, limits, False)
+        below_lo = point_probabilities(static, m0, -limits, False)
+        above_lo = point_probabilities(static, m0, -limits, True)
+        above_hi = point_probabilities(static, m0, limits, True)
+        now_over = np.where(has, np.clip(np.where(static >= 0, below_hi - below_lo, above_lo - above_hi), 0.0, 1.0),
+                            np.nan)
+        now_slack = point_probabilities(static, m0, 0.0, True)
+    else:
+        now_over = np.where(has, point_probabilities(static, m0, limits, True)
+                            + point_probabilities(static, m0, -limits, False), np.nan)
+        now_slack = point_probabilities(static, m0, 0.0, False)
     return p_over, np.where(line, p_low, np.nan), now_over, np.where(line, now_slack, np.nan)
 
 
@@ -501,15 +519,20 @@ def _moved(pipes: list[SitePipeline], estimates: list[WindEstimate], winds: list
     return moved
 
 
-def _bands(pipes: list[SitePipeline], every: tuple, n: int) -> tuple[list, list]:
+def _bands(pipes: list[SitePipeline], every: tuple, n: int, spare: tuple) -> tuple[list, list]:
     """The 5 to 95 % band of every probability from ``every`` (the four probability arrays of
     :func:`component_probabilities` over the central states, rows 0..n-1, then each block of n moved
-    states of :func:`_moved`): in probit space z = Phi^-1(P) the inputs' effects add in
-    quadrature (independent errors, first order), and the band is Phi(z -/+ z_band sd_z)."""
+    states of :func:`_moved`) and ``spare``, their complements (``survival=True``): in probit
+    space z = Phi^-1(P) the inputs' effects add in quadrature (independent errors, first
+    order), and the band is Phi(z -/+ z_band sd_z). Above P = 1/2, z = -Phi^-1(1 - P) from the
+    complement: a P within a few eps of 1 has no digits left for its own probit, and a band
+    from it would move with the last bit of the arithmetic."""
     zb = np.array([p.settings.band_z for p in pipes])[:, None]
     lo, hi = [], []
-    for x in every:
-        z = ndtri(np.clip(x, _P_FLOOR, 1.0 - _P_CEIL)).reshape(-1, n, x.shape[1])
+    for x, c_x in zip(every, spare, strict=True):
+        with np.errstate(invalid="ignore"):
+            z = np.where(x > 0.5, -ndtri(np.clip(c_x, _P_FLOOR, 1.0)), ndtri(np.clip(x, _P_FLOOR, 1.0)))
+        z = np.clip(z, -_Z_CAP, _Z_CAP).reshape(-1, n, x.shape[1])
         sd = np.sqrt(((z[1:] - z[0]) ** 2).sum(axis=0))
         c = x[:n]
         # the central value inside its band (at the floor and ceiling the probit clips it)
@@ -518,8 +541,10 @@ def _bands(pipes: list[SitePipeline], every: tuple, n: int) -> tuple[list, list]
     return lo, hi
 
 
-#: probabilities are clipped to [_P_FLOOR, 1 - _P_CEIL] before the probit transform
-_P_FLOOR, _P_CEIL = 1e-300, 1e-16
+#: probabilities and their complements are clipped to at least _P_FLOOR before the probit
+#: transform, which is then within +-_Z_CAP (= -Phi^-1(_P_FLOOR))
+_P_FLOOR = 1e-300
+_Z_CAP = float(-ndtri(_P_FLOOR))
 
 
 def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
@@ -561,11 +586,11 @@ def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
         limits = np.where(has, np.stack([p.limits for p in pipes]), 0.0)
         line = pipes[0].tension
         tile = (k_states, 1)
-        every = component_probabilities(all_static, SpectralMoments(all_mom[:, 0], all_mom[:, 1], all_mom[:, 2],
-                                                                    all_mom[:, 3]),
-                                        np.tile(has, tile), np.tile(limits, tile), line, np.tile(exposure, tile))
+        args = (all_static, SpectralMoments(all_mom[:, 0], all_mom[:, 1], all_mom[:, 2], all_mom[:, 3]),
+                np.tile(has, tile), np.tile(limits, tile), line, np.tile(exposure, tile))
+        every = component_probabilities(*args)
         central = tuple(x[:n] for x in every)
-        band_lo, band_hi = _bands(pipes, every, n)
+        band_lo, band_hi = _bands(pipes, every, n, component_probabilities(*args, survival=True))
         emax = expected_maxima(static, moments.m0, moments.m2, exposure)
         lists = {"static": static.tolist(), "rms": cols.rms.tolist(), "design": cols.design.tolist(),
                  "ups": cols.upcrossing_rate_hz.tolist(), "valid": cols.linear_valid.tolist(),

@@ -1,0 +1,123 @@
+"""The estimator's block path (``WindEstimator.feed_blocks``, what replay and a site's flood of
+messages go through) against its message-at-a-time path (``feed``): the same estimates to the
+bit, the same verdicts and the same state after, on streams with every fault the estimator
+checks, cut into messages aligned with its intervals and not, grouped into blocks at random."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from moorwatch.model import synthesis as syn
+from moorwatch.model.turbulence import WindState
+from moorwatch.model.wind import NS, SampleBatch, WindEstimator
+from moorwatch.model.wind.quality import QualityConfig
+
+RATE = 20.0
+T0 = 1_800_000_000 * NS
+
+
+def _plain(b: SampleBatch) -> SampleBatch:
+    """Without the optional fields (the usual wire message: time and three components)."""
+    return SampleBatch(b.time_ns, b.u_m_s, b.v_m_s, b.w_m_s)
+
+
+def _concat(parts: list[SampleBatch]) -> tuple[SampleBatch, list[int]]:
+    bounds = [0]
+    for p in parts:
+        bounds.append(bounds[-1] + len(p))
+
+    def cat(name):
+        arrs = [getattr(p, name) for p in parts]
+        return None if arrs[0] is None else np.concatenate(arrs)
+
+    return SampleBatch(cat("time_ns"), cat("u_m_s"), cat("v_m_s"), cat("w_m_s"), cat("temperature_k"),
+                       cat("diagnostic"), cat("valid")), bounds
+
+
+def _state(est: WindEstimator) -> tuple:
+    return (dict(est.rejections), est.accepted, est.gaps, est.stuck_seen, est.clock_resets, list(est.outages),
+            est._published_upto, est._last_time, est._last_value, est._same_run, est._outlier_run, est._late_run,
+            est._main.acc.tolist(), est._spike_win.acc.tolist(), est._bins.sums.tobytes())
+
+
+def _stream(seed: int, faults: bool, optional: bool, aligned: bool) -> list[SampleBatch]:
+    rng = np.random.default_rng(seed)
+    b, _ = syn.sonic_record(WindState(14.0, 1.6), 250.0, RATE, 420.0, rng, syn.SensorPose(10.0, 2.0, 0.0),
+                            start_ns=T0)
+    if faults:
+        b, _ = syn.add_spikes(b, 0.01, 12.0, rng)
+        b = syn.drop(b, 0.05, rng)
+        b = syn.nan_bursts(b, 3, 20, rng)
+        b = syn.stuck(b, 2000, 40)
+        b = syn.duplicate(b, 0.005, rng)
+        b = syn.reorder(b, 0.005, rng)
+        if optional:
+            b = syn.flag_diagnostics(b, 0.002, rng)
+    if not optional:
+        b = _plain(b)
+    if aligned:
+        return syn.split(b)
+    cuts = np.sort(rng.choice(np.arange(1, len(b)), size=len(b) // 17, replace=False))
+    edges = [0, *cuts.tolist(), len(b)]
+    return [SampleBatch(b.time_ns[a:z], b.u_m_s[a:z], b.v_m_s[a:z], b.w_m_s[a:z],
+                        None if b.temperature_k is None else b.temperature_k[a:z],
+                        None if b.diagnostic is None else b.diagnostic[a:z],
+                        None if b.valid is None else b.valid[a:z]) for a, z in zip(edges[:-1], edges[1:], strict=True)]
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), faults=st.booleans(), optional=st.booleans(), aligned=st.booleans(),
+       group=st.integers(2, 64), received=st.sampled_from(["none", "on time", "some ahead"]))
+def test_blocks_give_what_messages_one_at_a_time_give(seed, faults, optional, aligned, group, received):
+    messages = _stream(seed, faults, optional, aligned)
+    rng = np.random.default_rng(seed + 1)
+    recv = []
+    for m in messages:
+        if received == "none" or len(m) == 0:
+            recv.append(None)
+        else:  # a message received as its last sample was taken, or a few sent from the future
+            late = int(m.time_ns.max()) + 50_000_000
+            recv.append(late - 10 * NS if received == "some ahead" and rng.random() < 0.02 else late)
+    q = QualityConfig()
+    one = WindEstimator("s", RATE, window_s=120.0, quality=q)
+    many = WindEstimator("s", RATE, window_s=120.0, quality=q)
+    want = [one.feed(m, r if received != "none" else None) for m, r in zip(messages, recv, strict=True)]
+    got = []
+    k = 0
+    while k < len(messages):
+        n = int(rng.integers(1, group + 1))
+        batch, bounds = _concat(messages[k:k + n])
+        many.feed_blocks(batch, bounds, recv[k:k + n] if received != "none" else None, got)
+        k += n
+    assert len(got) == len(want)
+    for w, g in zip(want, got, strict=True):
+        assert repr(g.estimates) == repr(w.estimates)  # repr: every float to the bit, NaN included
+        assert g.verdicts.tolist() == w.verdicts.tolist()
+    assert _state(many) == _state(one)
+
+
+def test_a_clean_stream_takes_the_block_path_and_a_spike_leaves_it_for_one_message():
+    """The block path is the one taken for the usual stream (no message goes through ``feed``),
+    and a message with a spike candidate goes through ``feed`` alone."""
+    rng = np.random.default_rng(3)
+    b, _ = syn.sonic_record(WindState(12.0, 1.2), 90.0, RATE, 400.0, rng, start_ns=T0)
+    messages = syn.split(_plain(b))
+    spiky = messages[350]
+    spiky.u_m_s[7] += 25.0  # far beyond the reference's 5.5 sigma
+    est = WindEstimator("s", RATE, window_s=120.0)
+    calls = []
+    feed = est.feed
+
+    def counted(batch, received_ns=None):
+        calls.append(len(batch))
+        return feed(batch, received_ns)
+
+    est.feed = counted
+    batch, bounds = _concat(messages)
+    out = est.feed_blocks(batch, bounds, None)
+    assert len(out) == len(messages)
+    assert calls == [len(spiky)]
+    assert out[350].verdicts.tolist().count(10) == 1  # Reason.SPIKE
+    assert est.rejections["spike"] == 1
