@@ -114,12 +114,12 @@ def _exposure_and_method(exposure_s, method: Method) -> np.ndarray:
 
 
 def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
-                             method: Method = "vanmarcke", survival: bool = False) -> NDArray[np.float64]:
+                             method: Method = "vanmarcke", survival: bool | Literal["both"] = False):
     """Vectorised :func:`exceedance_probability` over arrays (broadcast together) of means,
     moments, levels, exposures (s) and ``upper`` flags: one call for every output of a model,
     or of many sites. Element-wise only: an element's value does not depend on the others.
     ``survival``: 1 - P instead (no crossing), computed as Phi(r) exp(-eta T) so that it keeps
-    its digits where P is within a few eps of 1."""
+    its digits where P is within a few eps of 1; "both": (P, 1 - P) from one evaluation."""
     ex = _exposure_and_method(exposure_s, method)
     arrays = [np.asarray(a, float) for a in (mean, m0, m1, m2, level)]
     up = np.asarray(upper, bool)
@@ -144,17 +144,24 @@ def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
         # 1 - Phi(r) exp(-eta T), written as Phi(-r) + Phi(r) (1 - exp(-eta T)) so that a small
         # probability keeps its digits (1 - (1 - p) rounds every p below 1.1e-16 to a multiple
         # of it, and a band taken in probit space from such a p jumps from 1e-300 to 1)
-        if survival:
-            p = scipy.special.ndtr(r) * np.exp(-eta * ex)
-        else:
-            p = scipy.special.ndtr(-r) + scipy.special.ndtr(r) * -np.expm1(-eta * ex)
+        a = scipy.special.ndtr(r)
+        p = scipy.special.ndtr(-r) + a * -np.expm1(-eta * ex) if survival is not True else None
+        q = a * np.exp(-eta * ex) if survival else None
     if not np.all(m0 > 0):  # no fluctuation: the level is crossed only if already beyond it
-        p = np.where(m0 > 0, p, np.where(dist > 0, 0.0, 1.0) if not survival else np.where(dist > 0, 1.0, 0.0))
-    return np.clip(p, 0.0, 1.0)
+        p = None if p is None else np.where(m0 > 0, p, np.where(dist > 0, 0.0, 1.0))
+        q = None if q is None else np.where(m0 > 0, q, np.where(dist > 0, 1.0, 0.0))
+    return _pick(p, q, survival)
+
+
+def _pick(p, q, survival):
+    """P, 1 - P or both (``survival`` False, True, "both"), clipped to [0, 1]."""
+    if survival == "both":
+        return np.clip(p, 0.0, 1.0), np.clip(q, 0.0, 1.0)
+    return np.clip(q if survival else p, 0.0, 1.0)
 
 
 def two_sided_exceedance_probabilities(mean, m0, m1, m2, upper_level, lower_level, exposure_s,
-                                       method: Method = "vanmarcke", survival: bool = False) -> NDArray[np.float64]:
+                                       method: Method = "vanmarcke", survival: bool | Literal["both"] = False):
     """Probability that the load leaves the band [``lower_level``, ``upper_level``] at least once
     within ``exposure_s`` (s): an overload of |load| beyond a limit is the band [-limit, limit].
     Arrays broadcast together, element-wise only (as :func:`exceedance_probabilities`).
@@ -177,7 +184,8 @@ def two_sided_exceedance_probabilities(mean, m0, m1, m2, upper_level, lower_leve
     two one-sided probabilities added) counts each clump of a narrow-band process twice: for
     line_2 at +-3.5 sigma over 600 s it gave 0.86 against 0.65 by Monte Carlo
     (tests/test_exceedance_monte_carlo.py). ``survival``: 1 - P instead (the band never left),
-    A exp(-eta T), which keeps its digits where P is within a few eps of 1."""
+    A exp(-eta T), which keeps its digits where P is within a few eps of 1; "both": (P, 1 - P)
+    from one evaluation."""
     ex = _exposure_and_method(exposure_s, method)
     mean, m0, m1, m2, hi, lo = np.broadcast_arrays(*(np.asarray(a, float) for a in
                                                      (mean, m0, m1, m2, upper_level, lower_level)))
@@ -203,17 +211,18 @@ def two_sided_exceedance_probabilities(mean, m0, m1, m2, upper_level, lower_leve
         # 1 - A exp(-eta T) with A = 1 - outside, as outside + A (1 - exp(-eta T)): a small
         # probability keeps its digits (see exceedance_probabilities)
         outside = np.clip(scipy.special.ndtr(-r_u) + scipy.special.ndtr(-r_l), 0.0, 1.0)
+        p = outside + (1.0 - outside) * -np.expm1(-eta * ex) if survival is not True else None
+        q = None
         if survival:
             # A itself from the two tails where the mean is beyond a barrier (A small, no 1 - x)
             inside = np.where(r_u < 0, scipy.special.ndtr(r_u) - scipy.special.ndtr(-r_l),
                               np.where(r_l < 0, scipy.special.ndtr(r_l) - scipy.special.ndtr(-r_u), 1.0 - outside))
-            p = np.clip(inside, 0.0, 1.0) * np.exp(-eta * ex)
-        else:
-            p = outside + (1.0 - outside) * -np.expm1(-eta * ex)
+            q = np.clip(inside, 0.0, 1.0) * np.exp(-eta * ex)
     if not np.all(m0 > 0):  # no fluctuation: exceeded only if already outside the band
         inside_band = (mean < hi) & (mean > lo)
-        p = np.where(m0 > 0, p, np.where(inside_band, 1.0, 0.0) if survival else np.where(inside_band, 0.0, 1.0))
-    return np.clip(p, 0.0, 1.0)
+        p = None if p is None else np.where(m0 > 0, p, np.where(inside_band, 0.0, 1.0))
+        q = None if q is None else np.where(m0 > 0, q, np.where(inside_band, 1.0, 0.0))
+    return _pick(p, q, survival)
 
 
 def exceedance_probability(p: Process, level: float, exposure_s: float, upper: bool = True,

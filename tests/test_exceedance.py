@@ -247,8 +247,10 @@ def test_a_band_near_certainty_does_not_move_with_the_last_bit_of_the_arithmetic
         mom = SpectralMoments(m0, 0.8 * m0, m0, m0)  # 1 rad/s, q = 0.6
         args = (np.full((5, 1), 390.0), mom, np.array([False]), np.array([0.0]), np.array([True]),
                 np.full((5, 1), 600.0))
-        every = component_probabilities(*args)
-        lo, hi = _bands([_Pipe()], every, 1, component_probabilities(*args, survival=True))
+        every, spare = component_probabilities(*args, survival=True)
+        assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(every, component_probabilities(*args),
+                                                                          strict=True))
+        lo, hi = _bands([_Pipe()], every, 1, spare)
         p = every[1]
         assert 1 - 1e-6 < p[0, 0] < 1 - 1e-8 and 1 - 1e-15 < p[1, 0] < 1  # the case the docstring names
         assert lo[1][0, 0] < p[0, 0] <= hi[1][0, 0]

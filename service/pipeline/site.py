@@ -442,33 +442,40 @@ def _responses(pipes: list[SitePipeline], winds: list[WindState],
     return static, mom
 
 
-def component_probabilities(static, moments: SpectralMoments, has, limits, line, exposure, survival: bool = False):
+def component_probabilities(static, moments: SpectralMoments, has, limits, line, exposure,
+                            survival: bool = False) -> tuple:
     """The published probabilities of ``o`` components at ``n`` wind states: ``static`` (n, o)
     in N or N m, ``moments`` of the dynamic parts (n, o), ``has`` (o,) bool: a limit is set,
     ``limits`` (o,) N or N m (> 0), ``line`` (o,) bool: tension-only, ``exposure`` s. Returns
     (p_over, p_slack, now_over, now_slack), each (n, o): overload is |load| beyond the limit
     (two-sided, within the exposure), slack a line's tension below zero (within the exposure);
     the ``now`` ones are point-in-time. NaN without a limit (overload) or where the component is
-    not a line (slack). ``survival``: each one's complement 1 - P instead, computed so that it
-    keeps its digits where P is within a few eps of 1 (for the bands' probit transform)."""
+    not a line (slack). ``survival``: (those four, their four complements 1 - P), the
+    complements computed so that they keep their digits where P is within a few eps of 1 (for
+    the bands' probit transform), from the same evaluation."""
     m0, m1, m2 = moments.m0, moments.m1, moments.m2
+    how = "both" if survival else False
     # overload: |load| beyond the limit, the band [-limit, limit] left at least once (two-sided)
-    p_over = np.where(has, two_sided_exceedance_probabilities(static, m0, m1, m2, limits, -limits, exposure,
-                                                              survival=survival), np.nan)
-    p_low = exceedance_probabilities(static, m0, m1, m2, 0.0, exposure, False, survival=survival)  # tension < 0
-    if survival:  # within the limits now: the two one-sided tails taken from the far side of the mean
-        below_hi = point_probabilities(static, m0, limits, False)
-        below_lo = point_probabilities(static, m0, -limits, False)
-        above_lo = point_probabilities(static, m0, -limits, True)
-        above_hi = point_probabilities(static, m0, limits, True)
-        now_over = np.where(has, np.clip(np.where(static >= 0, below_hi - below_lo, above_lo - above_hi), 0.0, 1.0),
-                            np.nan)
-        now_slack = point_probabilities(static, m0, 0.0, True)
-    else:
-        now_over = np.where(has, point_probabilities(static, m0, limits, True)
-                            + point_probabilities(static, m0, -limits, False), np.nan)
-        now_slack = point_probabilities(static, m0, 0.0, False)
-    return p_over, np.where(line, p_low, np.nan), now_over, np.where(line, now_slack, np.nan)
+    over = two_sided_exceedance_probabilities(static, m0, m1, m2, limits, -limits, exposure, survival=how)
+    low = exceedance_probabilities(static, m0, m1, m2, 0.0, exposure, False, survival=how)  # tension < 0
+    p_over, c_over = over if survival else (over, None)
+    p_low, c_low = low if survival else (low, None)
+    now_over = np.where(has, point_probabilities(static, m0, limits, True)
+                        + point_probabilities(static, m0, -limits, False), np.nan)
+    now_slack = point_probabilities(static, m0, 0.0, False)
+    probs = (np.where(has, p_over, np.nan), np.where(line, p_low, np.nan), now_over, np.where(line, now_slack, np.nan))
+    if not survival:
+        return probs
+    # within the limits now: the two one-sided tails taken from the far side of the mean
+    below_hi = point_probabilities(static, m0, limits, False)
+    below_lo = point_probabilities(static, m0, -limits, False)
+    above_lo = point_probabilities(static, m0, -limits, True)
+    above_hi = point_probabilities(static, m0, limits, True)
+    c_now_over = np.where(has, np.clip(np.where(static >= 0, below_hi - below_lo, above_lo - above_hi), 0.0, 1.0),
+                          np.nan)
+    c_now_slack = point_probabilities(static, m0, 0.0, True)
+    return probs, (np.where(has, c_over, np.nan), np.where(line, c_low, np.nan), c_now_over,
+                   np.where(line, c_now_slack, np.nan))
 
 
 #: the Dryden lateral and vertical autocorrelations' integral of rho^2 in units of their
@@ -588,9 +595,9 @@ def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
         tile = (k_states, 1)
         args = (all_static, SpectralMoments(all_mom[:, 0], all_mom[:, 1], all_mom[:, 2], all_mom[:, 3]),
                 np.tile(has, tile), np.tile(limits, tile), line, np.tile(exposure, tile))
-        every = component_probabilities(*args)
+        every, spare = component_probabilities(*args, survival=True)
         central = tuple(x[:n] for x in every)
-        band_lo, band_hi = _bands(pipes, every, n, component_probabilities(*args, survival=True))
+        band_lo, band_hi = _bands(pipes, every, n, spare)
         emax = expected_maxima(static, moments.m0, moments.m2, exposure)
         lists = {"static": static.tolist(), "rms": cols.rms.tolist(), "design": cols.design.tolist(),
                  "ups": cols.upcrossing_rate_hz.tolist(), "valid": cols.linear_valid.tolist(),
