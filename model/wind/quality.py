@@ -42,6 +42,8 @@ REASONS: tuple[str, ...] = tuple(r.label for r in Reason)
 
 def verdict_labels(verdicts: NDArray[np.int8]) -> list[str]:
     """Per sample: '' where accepted (0), else its :class:`Reason`'s label."""
+    if not verdicts.any():  # the usual message: every sample accepted
+        return [""] * len(verdicts)
     return ["" if k == 0 else REASONS[k - 1] for k in verdicts.tolist()]
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import operator
 import time
 import uuid
 from collections import Counter
@@ -37,6 +38,7 @@ from moorwatch.service.pipeline.protocol import (
 from moorwatch.service.pipeline.site import LoadJob, SiteLoads, SitePipeline, compute_loads
 
 log = logging.getLogger("moorwatch.service")
+_TIME_NS = operator.attrgetter("time_ns")
 
 
 def to_batch(samples: list[SonicSample]) -> SampleBatch:
@@ -313,7 +315,7 @@ class Monitor:
             log.warning("site %s: no samples for %.1f s of event time (from %d to %d ns): samples were missed",
                         site, (b - a) / 1e9, a, b)
         if accepted:
-            self.last_sample_ns[site] = max(s.time_ns for s in accepted)
+            self.last_sample_ns[site] = max(map(_TIME_NS, accepted))
         for sink in self.immediate:
             self._each(sink, "events", site, ev, inp.recv_ns)
         if self.defer_logs:

@@ -383,8 +383,7 @@ class SitePipeline:
         return out
 
 
-def _responses(pipes: list[SitePipeline], winds: list[WindState],
-               moved: list[list[WindState]]) -> tuple[NDArray, NDArray]:
+def _responses(pipes: list[SitePipeline], winds: list[WindState], moved: Moved | None) -> tuple[NDArray, NDArray]:
     """Static (k, n, o) and moments (k, n, 4, o) m0, m1, m2, m4 of each pipe's structure at its
     wind (k = 0) and at each of its moved states (``moved``, k = 1.., from :func:`_moved`).
 
@@ -398,7 +397,7 @@ def _responses(pipes: list[SitePipeline], winds: list[WindState],
     at 20 m/s). Moved scales (``scales = 'estimated'``) rerun the analysis."""
     structure = pipes[0].settings.structure
     n, o = len(pipes), len(structure.output_names)
-    k = 1 + len(moved)
+    k = 1 + (moved.count if moved is not None else 0)
     static, mom = np.zeros((k, n, o)), np.zeros((k, n, 4, o))
     shares = np.zeros((n, 4, 3, o))
     done = np.zeros(n, bool)
@@ -412,31 +411,31 @@ def _responses(pipes: list[SitePipeline], winds: list[WindState],
     for j in np.flatnonzero(~done):  # no table, or outside it: the exact analysis
         s = pipes[j].settings
         res = analyze(s.structure, winds[j], s.method, k_design=s.k_design, describe_modes=0,
-                      grid_points=s.grid_points, peak_points=s.peak_points, input_moments=bool(moved))
+                      grid_points=s.grid_points, peak_points=s.peak_points, input_moments=moved is not None)
         m = res.moments
         static[0, j], mom[0, j] = res.static.outputs, (m.m0, m.m1, m.m2, m.m4)
-        if moved:
+        if moved is not None:
             shares[j] = res.input_moments.m[:, :, :o]
-    if not moved:
+    if moved is None:
         return static, mom
     u0 = np.array([w.mean_speed_m_s for w in winds])[:, None]
-    f2 = (np.array([w.mean_speed_m_s for w in moved[0]])[:, None] / u0) ** 2
+    f2 = (moved.speed_m_s[:, None] / u0) ** 2
     calm = np.stack([p.calm_static() for p in pipes])
     static[1] = calm + (static[0] - calm) * f2
     mom[1] = mom[0] * f2[:, :, None]
     s0 = np.array([w.sigmas_m_s for w in winds])
     for i in range(3):
-        si = np.array([w.sigmas_m_s[i] for w in moved[1 + i]])
+        si = moved.sigmas_m_s[i]
         g = np.where(s0[:, i] > 0, (si / np.where(s0[:, i] > 0, s0[:, i], 1.0)) ** 2 - 1.0, 0.0)
         static[2 + i] = static[0]
         mom[2 + i] = mom[0] + g[:, None, None] * shares[:, :, i]
-    if len(moved) > 4:
+    if moved.scales is not None:
         for j, p in enumerate(pipes):
             s = p.settings
             if s.scales != "estimated":  # its scales are the paper's: nothing moves
                 static[5, j], mom[5, j] = static[0, j], mom[0, j]
                 continue
-            r = analyze(s.structure, moved[4][j], s.method, k_design=s.k_design, describe_modes=0,
+            r = analyze(s.structure, moved.scales[j], s.method, k_design=s.k_design, describe_modes=0,
                         grid_points=s.grid_points, peak_points=s.peak_points)
             static[5, j], mom[5, j] = r.static.outputs, (r.moments.m0, r.moments.m1, r.moments.m2, r.moments.m4)
     return static, mom
@@ -504,26 +503,43 @@ def estimate_uncertainties(e: WindEstimate, window_s: float, scales_m: tuple[flo
     return sd_u, du, dv, dw, dl
 
 
-def _moved(pipes: list[SitePipeline], estimates: list[WindEstimate], winds: list[WindState]) -> list[list[WindState]]:
+@dataclass(frozen=True, slots=True)
+class Moved:
+    """Each update's wind state moved by one standard uncertainty of each uncertain input
+    (:func:`_moved`): ``speed_m_s`` (n,) the mean speed U + sd(U); ``sigmas_m_s`` (3, n) sigma_u,
+    sigma_v, sigma_w each times (1 + its relative uncertainty), the others left; ``scales`` the
+    states with the integral scales moved (where any site of the call estimates them), else
+    None."""
+
+    speed_m_s: NDArray[np.float64]
+    sigmas_m_s: NDArray[np.float64]
+    scales: list[WindState] | None
+
+    @property
+    def count(self) -> int:
+        """How many moved states each update has."""
+        return 4 if self.scales is None else 5
+
+
+def _moved(pipes: list[SitePipeline], estimates: list[WindEstimate], winds: list[WindState]) -> Moved:
     """Each update's wind state moved by one standard uncertainty of each uncertain input of its
     estimate (:func:`estimate_uncertainties`): U, sigma_u, sigma_v, sigma_w, and the scales
     where any site of the call estimates them."""
-    moved: list[list[WindState]] = [[] for _ in range(4)]
     estimated = any(p.settings.scales == "estimated" for p in pipes)
-    if estimated:
-        moved.append([])
-    for p, e, w in zip(pipes, estimates, winds, strict=True):
+    n = len(pipes)
+    speed = np.empty(n)
+    sig = np.empty((3, n))
+    scales: list[WindState] | None = [] if estimated else None
+    for j, (p, e, w) in enumerate(zip(pipes, estimates, winds, strict=True)):
         s = p.settings
         sd_u, du, dv, dw, dl = estimate_uncertainties(e, s.window_s, w.scales_m, s.scales == "estimated")
         su, sv, sw = w.sigmas_m_s
-        lu, lv, lw = w.scales_m
-        moved[0].append(WindState(w.mean_speed_m_s + sd_u, su, sv, sw, lu, lv, lw))
-        moved[1].append(WindState(w.mean_speed_m_s, su * (1 + du), sv, sw, lu, lv, lw))
-        moved[2].append(WindState(w.mean_speed_m_s, su, sv * (1 + dv), sw, lu, lv, lw))
-        moved[3].append(WindState(w.mean_speed_m_s, su, sv, sw * (1 + dw), lu, lv, lw))
-        if estimated:
-            moved[4].append(WindState(w.mean_speed_m_s, su, sv, sw, lu * (1 + dl), lv * (1 + dl), lw * (1 + dl)))
-    return moved
+        speed[j] = w.mean_speed_m_s + sd_u
+        sig[0, j], sig[1, j], sig[2, j] = su * (1 + du), sv * (1 + dv), sw * (1 + dw)
+        if scales is not None:
+            lu, lv, lw = w.scales_m
+            scales.append(WindState(w.mean_speed_m_s, su, sv, sw, lu * (1 + dl), lv * (1 + dl), lw * (1 + dl)))
+    return Moved(speed, sig, scales)
 
 
 def _bands(pipes: list[SitePipeline], every: tuple, n: int, spare: tuple) -> tuple[list, list]:
@@ -579,7 +595,7 @@ def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
         # the wind states: each update's own, then the same moved by one standard uncertainty per
         # input (_moved): all in one response call and one probability call
         moved = _moved(pipes, estimates, winds)
-        k_states = 1 + len(moved)
+        k_states = 1 + moved.count
         by_state_static, by_state_mom = _responses(pipes, winds, moved)
         # statics that are zero by symmetry as 0 (as load_columns reports them), for every state
         by_state_static = zero_by_symmetry(by_state_static, np.sqrt(np.maximum(by_state_mom[..., 0, :], 0.0)))
