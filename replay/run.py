@@ -14,6 +14,7 @@ from __future__ import annotations
 import gc
 import json
 import math
+import re
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterator
@@ -22,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
+from scipy.special import ndtri
 
 from moorwatch.model.analysis import prepare
 from moorwatch.model.spec import parse_model_toml
@@ -98,14 +100,70 @@ def check_recorded_models(path: str | Path, cfg: ServiceConfig, models: dict[str
 
 
 # ---- comparison with the recorded outputs -------------------------------------------------
+_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+
+
+def disagreements(x: Any, y: Any, path: str = "") -> list[str]:
+    """Where a recorded output (x, a message's JSON value) and a replayed one (y) differ beyond
+    what another CPU's rounding explains; [] where they agree within it.
+
+    The analysis's iterations (the friction's root to 1e-11 in log c, the subspace's residuals
+    to 1e-8) converge to about 1e-9 of an RMS, not to the bit: with OpenBLAS's SandyBridge
+    kernels and numpy without AVX2 and FMA the golden log's RMS values moved by up to 4.2e-9, a
+    static of 0.01 N by 6e-9 N. So: numbers within 1e-7 relative or 1e-6 absolute (SI units);
+    probabilities (fields p_*, 'probability', 'band') within 1e-7 relative in probit space z =
+    Phi^-1(P), since a tail probability moves by r^2 times its RMS's relative change (4e-9 in an
+    RMS is 5e-6 in a probability at 35 sigma, 1.2e-7 in its z), or above 1/2 within 1e-12
+    absolute (a P near 1 is held to eps: 1 - 1e-14 has no digits left for its probit, which moves by 6e-4 per
+    eps at 7.7 sigma); the numbers within text (3 significant figures) by one unit in the last
+    figure. Everything else exactly (keys, lengths, strings, booleans, states)."""
+    prob = any(part.startswith("p_") or part in ("probability", "band") for part in path.split("."))
+    if isinstance(x, dict) and isinstance(y, dict):
+        if set(x) != set(y):
+            return [f"{path}: fields {sorted(set(x) ^ set(y))}"]
+        return [d for k in x for d in disagreements(x[k], y[k], f"{path}.{k}")]
+    if isinstance(x, list) and isinstance(y, list):
+        if len(x) != len(y):
+            return [f"{path}: {len(x)} against {len(y)} items"]
+        return [d for u, v in zip(x, y, strict=True) for d in disagreements(u, v, path)]
+    if (isinstance(x, float | int) and isinstance(y, float | int) and not isinstance(x, bool)
+            and not isinstance(y, bool)):
+        if x == y:
+            return []
+        if prob:
+            zx, zy = (float(ndtri(min(max(v, 1e-300), 1.0 - 1e-16))) for v in (x, y))
+            ok = abs(zx - zy) <= 1e-7 * max(1.0, abs(zx)) or (abs(x - y) <= 1e-12 and min(x, y) > 0.5)
+        else:
+            ok = abs(x - y) <= 1e-7 * max(abs(x), abs(y)) + 1e-6
+        return [] if ok else [f"{path}: {x!r} against {y!r}"]
+    if isinstance(x, str) and isinstance(y, str) and x != y:
+        nx, ny = _NUMBER.findall(x), _NUMBER.findall(y)
+        if _NUMBER.sub("#", x) == _NUMBER.sub("#", y) and len(nx) == len(ny) and all(
+                _last_figure(float(a), float(b)) for a, b in zip(nx, ny, strict=True)):
+            return []
+        return [f"{path}: {x!r} against {y!r}"]
+    return [] if x == y else [f"{path}: {x!r} against {y!r}"]
+
+
+def _last_figure(a: float, b: float) -> bool:
+    """Two numbers printed to 3 significant figures that differ by at most one in the last."""
+    if a == b:
+        return True
+    if a == 0 or not (math.isfinite(a) and math.isfinite(b)):
+        return False
+    return abs(a - b) <= 1.01 * 10 ** (math.floor(math.log10(abs(a))) - 2)
+
+
 @dataclass
 class Comparison:
     """Replayed against recorded outputs, per site and kind, in order (constant memory while
-    the two stay in step). ``matched``, ``mismatched``, ``missing`` (recorded, not replayed)
-    and ``extra`` (replayed, not recorded) count messages; ``examples`` keeps the first few
-    differences."""
+    the two stay in step). ``matched`` (the same JSON), ``close`` (different only within another
+    CPU's rounding: :func:`disagreements`), ``mismatched`` (beyond it), ``missing`` (recorded,
+    not replayed) and ``extra`` (replayed, not recorded) count messages; ``examples`` keeps the
+    first few differences (beyond rounding first)."""
 
     matched: Counter = field(default_factory=Counter)
+    close: Counter = field(default_factory=Counter)
     mismatched: Counter = field(default_factory=Counter)
     missing: Counter = field(default_factory=Counter)
     extra: Counter = field(default_factory=Counter)
@@ -116,6 +174,12 @@ class Comparison:
 
     @property
     def identical(self) -> bool:
+        """Every recorded output came back, the same to the bit (the same machine's replay)."""
+        return self.reproduced and not sum(self.close.values())
+
+    @property
+    def reproduced(self) -> bool:
+        """Every recorded output came back, the same within another CPU's rounding."""
         return not (sum(self.mismatched.values()) or sum(self.missing.values()) or sum(self.extra.values()))
 
     def recorded(self, out: RecordedOutput) -> None:
@@ -135,14 +199,14 @@ class Comparison:
             x, y = a.popleft(), b.popleft()
             if x == y:
                 self.matched[kind] += 1
-            else:
-                self.mismatched[kind] += 1
-                rel = _max_rel_diff(x, y)
-                self.max_rel_diff = max(self.max_rel_diff, rel)
-                if len(self.examples) < 5:
-                    diff = sorted(k for k in set(x) | set(y) if x.get(k) != y.get(k))
-                    self.examples.append(f"{site} {kind} at {x.get('time_ns')}: fields {diff} differ "
-                                         f"(largest relative difference {rel:.3g})")
+                continue
+            rel = _max_rel_diff(x, y)
+            self.max_rel_diff = max(self.max_rel_diff, rel)
+            beyond = disagreements(x, y)
+            (self.mismatched if beyond else self.close)[kind] += 1
+            if beyond and len(self.examples) < 5:
+                self.examples.append(f"{site} {kind} at {x.get('time_ns')}: {'; '.join(beyond[:3])} "
+                                     f"(largest relative difference {rel:.3g})")
 
     def finish(self) -> None:
         for (_, kind), q in self._rec.items():
@@ -151,7 +215,8 @@ class Comparison:
             self.extra[kind] += len(q)
 
     def summary(self) -> dict:
-        return {"identical": self.identical, "matched": dict(self.matched), "mismatched": dict(self.mismatched),
+        return {"identical": self.identical, "reproduced": self.reproduced, "matched": dict(self.matched),
+                "close": dict(self.close), "mismatched": dict(self.mismatched),
                 "missing": dict(self.missing), "extra": dict(self.extra), "examples": self.examples,
                 "max_rel_diff": self.max_rel_diff}
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import signal
 import time
 from pathlib import Path
@@ -16,12 +15,11 @@ import zenoh
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from recent import RECENT_T0
-from scipy.special import ndtri
 
 from moorwatch.model.synthesis import Scenario, Segment, add_spikes, scenario_blocks
 from moorwatch.replay.errors import LogError
 from moorwatch.replay.reader import Scan
-from moorwatch.replay.run import replay
+from moorwatch.replay.run import disagreements, replay
 from moorwatch.replay.sources import FieldMapping, time_ns_of
 from moorwatch.service.cli.commands import log_metadata, recover
 from moorwatch.service.cli.main import main
@@ -51,61 +49,19 @@ def transitions(alerts) -> list[tuple]:
             (a.identity, a.from_state, a.to_state, a.time_ns) for a in alerts]
 
 
-_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
-
-
-def disagreements(x, y, path: str = "") -> list[str]:
-    """Where a recorded output (x) and a replayed one (y) differ beyond what another CPU's
-    rounding explains. The analysis's iterations (the friction's root to 1e-11 in log c, the
-    subspace's residuals to 1e-8) converge to about 1e-9 of an RMS, not to the bit: with
-    OpenBLAS's SandyBridge kernels and numpy without AVX2 and FMA the golden log's RMS values
-    moved by up to 4.2e-9, a static of 0.01 N by 6e-9 N. So: numbers within 1e-7 relative or
-    1e-6 absolute (SI units); probabilities (fields p_*, 'probability', 'band') within 1e-7
-    relative in probit space z = Phi^-1(P), since a tail probability moves by r^2 times its
-    RMS's relative change (4e-9 in an RMS is 5e-6 in a probability at 35 sigma, 1.2e-7 in its
-    z), or within 1e-12 absolute (a P near 1 is held to eps: 1 - 1e-14 has no digits left for
-    its probit, which moves by 6e-4 per eps at 7.7 sigma); the numbers within text (3
-    significant figures) by one unit in the last figure.
-    Everything else exactly."""
-    prob = any(part.startswith("p_") or part in ("probability", "band") for part in path.split("."))
-    if isinstance(x, dict) and isinstance(y, dict):
-        if set(x) != set(y):
-            return [f"{path}: fields {sorted(set(x) ^ set(y))}"]
-        return [d for k in x for d in disagreements(x[k], y[k], f"{path}.{k}")]
-    if isinstance(x, list) and isinstance(y, list):
-        if len(x) != len(y):
-            return [f"{path}: {len(x)} against {len(y)} items"]
-        return [d for i, (u, v) in enumerate(zip(x, y, strict=True)) for d in disagreements(u, v, path)]
-    if isinstance(x, float | int) and isinstance(y, float | int) and not isinstance(x, bool):
-        if x == y:
-            return []
-        if prob:
-            zx, zy = (float(ndtri(min(max(v, 1e-300), 1.0 - 1e-16))) for v in (x, y))
-            ok = abs(zx - zy) <= 1e-7 * max(1.0, abs(zx)) or abs(x - y) <= 1e-12  # near 1: eps absolute
-        else:
-            ok = abs(x - y) <= 1e-7 * max(abs(x), abs(y)) + 1e-6
-        return [] if ok else [f"{path}: {x!r} against {y!r}"]
-    if isinstance(x, str) and isinstance(y, str) and x != y:
-        nx, ny = _NUMBER.findall(x), _NUMBER.findall(y)
-        same_text = _NUMBER.sub("#", x) == _NUMBER.sub("#", y) and len(nx) == len(ny)
-        if same_text and all(abs(float(a) - float(b)) <= 1.01 * 10 ** (math.floor(math.log10(abs(float(a)))) - 2)
-                             if float(a) else float(a) == float(b) for a, b in zip(nx, ny, strict=True)):
-            return []
-        return [f"{path}: {x!r} against {y!r}"]
-    return [] if x == y else [f"{path}: {x!r} against {y!r}"]
-
-
 def test_golden_log_replays_to_its_recorded_outputs():
     """Every estimate, load and alert transition the golden log recorded comes back: the same
     count, the same times and the same alert transitions; the numbers bit for bit on the
     machine that wrote it (scripts/make_golden_log.py), and anywhere within what another CPU's
-    SIMD and BLAS kernels explain (:func:`disagreements`: the analysis's iterations converge
-    to 1e-10 of an RMS there, not to the bit)."""
+    SIMD and BLAS kernels explain (:func:`moorwatch.replay.run.disagreements`: the analysis's
+    iterations converge to about 1e-9 of an RMS, not to the bit)."""
     mem = MemorySink()
     res = replay([GOLDEN], [mem], compare=True)
     c = res.comparison
     assert not any(c["missing"].values()) and not any(c["extra"].values())
-    assert c["matched"]["estimate"] + c["mismatched"].get("estimate", 0) == len(recorded(GOLDEN, "estimate"))
+    assert c["reproduced"], c["examples"]
+    assert sum(c["matched"].values()) + sum(c["close"].values()) == sum(
+        len(recorded(GOLDEN, k)) for k in ("estimate", "loads", "alerts"))
     for kind, got in (("estimate", mem.estimates), ("loads", mem.loads), ("alerts", mem.alerts)):
         want = recorded(GOLDEN, kind)
         assert len(got) == len(want)
@@ -117,6 +73,61 @@ def test_golden_log_replays_to_its_recorded_outputs():
     assert res.accepted == 7123
     assert res.rejected == {"invalid_sample": 1, "spike": 72, "non_finite": 4, "malformed_json": 1,
                             "unknown_site": 1}
+
+
+def _golden_with_loads_scaled(path: Path, factor: float) -> None:
+    """A copy of the golden log (its metadata, channels and every record) whose recorded loads
+    messages have every RMS multiplied by ``factor``."""
+    from mcap.reader import make_reader as reader_of
+
+    with open(GOLDEN, "rb") as f, open(path, "wb") as out:
+        r = reader_of(f)
+        w = Writer(out, compression=CompressionType.ZSTD)
+        w.start(profile="", library="a test's copy")
+        for meta in r.iter_metadata():
+            w.add_metadata(meta.name, meta.metadata)
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for sch, ch, m in r.iter_messages(log_time_order=False):
+            if sch.id not in schemas:
+                schemas[sch.id] = w.register_schema(sch.name, sch.encoding, sch.data)
+            if ch.id not in channels:
+                channels[ch.id] = w.register_channel(ch.topic, ch.message_encoding, schemas[sch.id])
+            data = m.data
+            if ch.topic.endswith("/loads"):
+                d = json.loads(data)
+                for c in d["components"]:
+                    c["rms"] *= factor
+                data = json.dumps(d).encode()
+            w.add_message(channels[ch.id], log_time=m.log_time, data=data, publish_time=m.publish_time,
+                          sequence=m.sequence)
+        w.finish()
+
+
+def test_compare_tells_another_cpus_rounding_from_a_difference(tmp_path, capsys):
+    """`replay --compare` on a log whose recorded RMS values are 2e-9 off (what another CPU's
+    kernels do): reproduced within rounding, exit 0, the loads counted as 'within rounding';
+    2e-5 off (a real change of the model or the code): DIFFERENT, exit 1, with the field named.
+    And the comparator itself: within rounding for 1e-8 in an RMS and 1e-9 in a tail
+    probability's probit, not for 1e-6 or a changed state."""
+    near, far = tmp_path / "near.mcap", tmp_path / "far.mcap"
+    _golden_with_loads_scaled(near, 1 + 2e-9)
+    _golden_with_loads_scaled(far, 1 + 2e-5)
+    assert main(["replay", str(near), "--compare"]) == 0
+    text = capsys.readouterr().out
+    assert "within another CPU's rounding" in text and "'loads': 624" in text.split("within rounding")[1]
+    assert main(["replay", str(far), "--compare"]) == 1
+    text = capsys.readouterr().out
+    assert "DIFFERENT" in text and ".components.rms" in text
+    assert not disagreements({"rms": 1000.0}, {"rms": 1000.0 * (1 + 1e-8)})
+    assert disagreements({"rms": 1000.0}, {"rms": 1000.0 * (1 + 1e-6)})
+    p = 3e-20  # about 9.2 sigma
+    assert not disagreements({"p_slack": p}, {"p_slack": p * (1 + 1e-7)})
+    assert disagreements({"p_slack": p}, {"p_slack": p * 1.01})
+    assert not disagreements({"p_slack": 1 - 1e-14}, {"p_slack": 1 - 1e-14 + 2.2e-16})
+    assert disagreements({"to_state": "firing"}, {"to_state": "pending"})
+    assert not disagreements({"summary": "P = 3.86e-14"}, {"summary": "P = 3.87e-14"})
+    assert disagreements({"summary": "P = 3.86e-14"}, {"summary": "P = 3.96e-14"})
 
 
 def test_the_golden_log_summary_is_the_one_written_beside_it():

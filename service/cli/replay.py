@@ -124,7 +124,7 @@ def run_replay(args) -> int:
                 s.discard()
         raise
     _print_result(res, args.out)
-    if args.compare and res.comparison and not res.comparison["identical"]:
+    if args.compare and res.comparison and not res.comparison["reproduced"]:
         return 1
     return 0
 
@@ -139,9 +139,12 @@ def _print_result(res, out: str | None) -> None:
         print(f"{f}: the log was not finished (its writer died): read up to its last complete chunk ({why})")
     if res.comparison is not None:
         c = res.comparison
-        verdict = "identical to the recorded outputs" if c["identical"] else "DIFFERENT from the recorded outputs"
-        print(f"comparison: {verdict}: matched {c['matched']}, mismatched {c['mismatched']}, "
-              f"missing {c['missing']}, extra {c['extra']}")
+        verdict = ("identical to the recorded outputs" if c["identical"] else
+                   "the recorded outputs within another CPU's rounding (docs/operations.md, \"Replay\"): largest "
+                   f"relative difference {c['max_rel_diff']:.3g}" if c["reproduced"] else
+                   "DIFFERENT from the recorded outputs")
+        print(f"comparison: {verdict}: matched {c['matched']}, within rounding {c['close']}, mismatched "
+              f"{c['mismatched']}, missing {c['missing']}, extra {c['extra']}")
         for ex in c["examples"]:
             print(f"  {ex}")
     if out:
