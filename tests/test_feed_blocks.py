@@ -1,7 +1,9 @@
-"""The estimator's block path (``WindEstimator.feed_blocks``, what replay and a site's flood of
-messages go through) against its message-at-a-time path (``feed``): the same estimates to the
-bit, the same verdicts and the same state after, on streams with every fault the estimator
-checks, cut into messages aligned with its intervals and not, grouped into blocks at random."""
+"""The estimator's short ways against its reference, every check in turn (``_feed_full``): the
+block path (``WindEstimator.feed_blocks``, what replay and a site's flood of messages go
+through) and one message's short way (``feed``, what the live service's usual message takes)
+give the same estimates to the bit, the same verdicts and the same state after, on streams with
+every fault the estimator checks, cut into messages aligned with its intervals and not, grouped
+into blocks at random."""
 
 from __future__ import annotations
 
@@ -53,8 +55,12 @@ def _stream(seed: int, faults: bool, optional: bool, aligned: bool) -> list[Samp
         b = syn.stuck(b, 2000, 40)
         b = syn.duplicate(b, 0.005, rng)
         b = syn.reorder(b, 0.005, rng)
-        if optional:
+        if optional:  # the sensor's own fields: a diagnostic word, temperatures out of range, validity off
             b = syn.flag_diagnostics(b, 0.002, rng)
+            temp = b.temperature_k.copy()
+            temp[rng.choice(len(b), size=len(b) // 300, replace=False)] = 400.0
+            valid = rng.random(len(b)) > 0.003
+            b = SampleBatch(b.time_ns, b.u_m_s, b.v_m_s, b.w_m_s, temp, b.diagnostic, valid)
     if not optional:
         b = _plain(b)
     if aligned:
@@ -83,7 +89,10 @@ def test_blocks_give_what_messages_one_at_a_time_give(seed, faults, optional, al
     q = QualityConfig()
     one = WindEstimator("s", RATE, window_s=120.0, quality=q)
     many = WindEstimator("s", RATE, window_s=120.0, quality=q)
-    want = [one.feed(m, r if received != "none" else None) for m, r in zip(messages, recv, strict=True)]
+    each = WindEstimator("s", RATE, window_s=120.0, quality=q)
+    pairs = list(zip(messages, recv if received != "none" else [None] * len(recv), strict=True))
+    want = [one._feed_full(m, r) for m, r in pairs]
+    alone = [each.feed(m, r) for m, r in pairs]
     got = []
     k = 0
     while k < len(messages):
@@ -91,33 +100,38 @@ def test_blocks_give_what_messages_one_at_a_time_give(seed, faults, optional, al
         batch, bounds = _concat(messages[k:k + n])
         many.feed_blocks(batch, bounds, recv[k:k + n] if received != "none" else None, got)
         k += n
-    assert len(got) == len(want)
-    for w, g in zip(want, got, strict=True):
-        assert repr(g.estimates) == repr(w.estimates)  # repr: every float to the bit, NaN included
-        assert g.verdicts.tolist() == w.verdicts.tolist()
-    assert _state(many) == _state(one)
+    assert len(got) == len(want) == len(alone)
+    for w, g, a in zip(want, got, alone, strict=True):
+        assert repr(g.estimates) == repr(w.estimates) == repr(a.estimates)  # every float to the bit, NaN too
+        assert g.verdicts.tolist() == w.verdicts.tolist() == a.verdicts.tolist()
+    assert _state(many) == _state(one) == _state(each)
 
 
-def test_a_clean_stream_takes_the_block_path_and_a_spike_leaves_it_for_one_message():
-    """The block path is the one taken for the usual stream (no message goes through ``feed``),
-    and a message with a spike candidate goes through ``feed`` alone."""
+def test_a_clean_stream_takes_the_short_ways_and_a_spike_leaves_them_for_one_message():
+    """The short ways are the ones taken for the usual stream (no message goes through
+    ``_feed_full``), in blocks and one message at a time, and a message with a spike candidate
+    goes through ``_feed_full`` alone."""
     rng = np.random.default_rng(3)
     b, _ = syn.sonic_record(WindState(12.0, 1.2), 90.0, RATE, 400.0, rng, start_ns=T0)
     messages = syn.split(_plain(b))
     spiky = messages[350]
     spiky.u_m_s[7] += 25.0  # far beyond the reference's 5.5 sigma
-    est = WindEstimator("s", RATE, window_s=120.0)
-    calls = []
-    feed = est.feed
+    for blocks in (True, False):
+        est = WindEstimator("s", RATE, window_s=120.0)
+        calls = []
+        full = est._feed_full
 
-    def counted(batch, received_ns=None):
-        calls.append(len(batch))
-        return feed(batch, received_ns)
+        def counted(batch, received_ns=None, full=full, calls=calls):
+            calls.append(len(batch))
+            return full(batch, received_ns)
 
-    est.feed = counted
-    batch, bounds = _concat(messages)
-    out = est.feed_blocks(batch, bounds, None)
-    assert len(out) == len(messages)
-    assert calls == [len(spiky)]
-    assert out[350].verdicts.tolist().count(10) == 1  # Reason.SPIKE
-    assert est.rejections["spike"] == 1
+        est._feed_full = counted
+        if blocks:
+            batch, bounds = _concat(messages)
+            out = est.feed_blocks(batch, bounds, None)
+        else:
+            out = [est.feed(m) for m in messages]
+        assert len(out) == len(messages)
+        assert calls == [len(spiky)]
+        assert out[350].verdicts.tolist().count(10) == 1  # Reason.SPIKE
+        assert est.rejections["spike"] == 1

@@ -30,6 +30,34 @@ from moorwatch.model.wind.scales import integral_scale
 from moorwatch.model.wind.window import IntervalBins, RunningWindow
 
 
+def _instrument_flagged(batch: SampleBatch, q: QualityConfig) -> NDArray[np.bool_]:
+    """Per sample (n,): what the sensor's own fields reject (the validity flag off, a non-zero
+    diagnostic word, a temperature outside its bounds or NaN); all False where it sends none."""
+    bad = np.zeros(len(batch), bool)
+    if batch.valid is not None:
+        bad |= ~batch.valid.astype(bool)
+    if batch.diagnostic is not None:
+        bad |= batch.diagnostic != 0
+    if batch.temperature_k is not None:
+        tk = batch.temperature_k
+        with np.errstate(invalid="ignore"):
+            bad |= ~((tk >= q.min_temperature_k) & (tk <= q.max_temperature_k))
+    return bad
+
+
+def _instrument_clean(batch: SampleBatch, q: QualityConfig) -> bool:
+    """Whether none of the sensor's own fields rejects a sample (:func:`_instrument_flagged`
+    all False), by one reduction per field."""
+    if batch.valid is not None and not batch.valid.all():
+        return False
+    if batch.diagnostic is not None and batch.diagnostic.any():
+        return False
+    if batch.temperature_k is not None:
+        tk = batch.temperature_k
+        return bool(tk.min() >= q.min_temperature_k) and bool(tk.max() <= q.max_temperature_k)  # NaN: False
+    return True
+
+
 def _part(batch: SampleBatch, a: int, b: int) -> SampleBatch:
     """Samples a:b of ``batch`` (views)."""
     def cut(arr):
@@ -306,7 +334,48 @@ class WindEstimator:
         its own batch triggers, and the spike reference of an interval ends one interval
         earlier. ``received_ns``: when the batch was received (wall clock, ns); with it, the
         samples stamped more than ``quality.max_future_s`` after it are rejected as 'future'
-        and move no clock."""
+        and move no clock.
+
+        The usual block (in time order, within one interval, after everything taken, nothing
+        out of range, equal to its neighbour, from the future or a spike candidate) takes the
+        short way of :meth:`feed_blocks`; anything else the checks one by one (:meth:`_feed_full`),
+        with the same result to the bit."""
+        fed = self._feed_usual(batch, received_ns)
+        return self._feed_full(batch, received_ns) if fed is None else fed
+
+    def _feed_usual(self, batch: SampleBatch, received_ns: int | None) -> Fed | None:
+        """:meth:`feed` of a block that none of the checks but the spike test could reject, by
+        :meth:`_take_clean`; None, with nothing changed, for any other block."""
+        n = len(batch)
+        if n == 0 or batch.horizontal_only:
+            return None
+        t = batch.time_ns
+        t0, t1 = int(t[0]), int(t[-1])
+        b = t0 // self.cadence_ns
+        if t1 // self.cadence_ns != b:
+            return None
+        q = self.quality
+        if received_ns is not None and math.isfinite(q.max_future_s) and t1 > received_ns + round(q.max_future_s * NS):
+            return None
+        x = np.empty((n, 3))
+        x[:, 0], x[:, 1], x[:, 2] = batch.u_m_s, batch.v_m_s, batch.w_m_s
+        with np.errstate(invalid="ignore"):
+            if not np.abs(x).max() <= q.max_component_m_s:  # False for NaN too
+                return None
+        if not _instrument_clean(batch, q):
+            return None
+        gap_free = True
+        if n > 1:
+            steps = t[1:] - t[:-1]
+            if steps.min() <= 0 or (x[1:] == x[:-1]).all(axis=1).any():
+                return None
+            gap_free = bool(steps.max() <= 2.0 * NS / self.rate_hz)
+        if not self._may_start(t0, x[0], b):
+            return None
+        return self._take_clean(t.astype(np.int64, copy=False), x, b, gap_free)
+
+    def _feed_full(self, batch: SampleBatch, received_ns: int | None = None) -> Fed:
+        """:meth:`feed` by every check in turn: the reference of the short ways."""
         n = len(batch)
         if n == 0:
             return Fed([], np.zeros(0, dtype=np.int8))
@@ -356,17 +425,17 @@ class WindEstimator:
 
         The usual stream is checked for the whole block at once: a run of messages each in
         time order, within one interval, after everything taken before it, with no sample out
-        of range or equal to the one before it, none from the future and (checked per
+        of range, flagged by the sensor's own fields or equal to the one before it, none from
+        the future and (checked per
         message, against the reference of its interval) no spike candidate. Those messages
         take no verdict but 'accepted', so only the window's sums, the rings and the updates
         are left to do one message at a time, in the same order as :meth:`feed` does them.
-        Any other message goes through :meth:`feed` itself, and the run starts again after
-        it."""
+        Any other message goes through every check in turn (:meth:`_feed_full`), and the run
+        starts again after it."""
         out = [] if out is None else out
         m = len(bounds) - 1
         rec = received_ns if received_ns is not None else [None] * m
-        simple = (batch.temperature_k is None and batch.diagnostic is None and batch.valid is None
-                  and not batch.horizontal_only and m >= 2 and len(batch) > 0)
+        simple = not batch.horizontal_only and m >= 2 and len(batch) > 0
         if not simple:
             for k in range(m):
                 out.append(self.feed(_part(batch, bounds[k], bounds[k + 1]), rec[k]))
@@ -380,7 +449,7 @@ class WindEstimator:
         nonempty = hi > lo
         # per sample: out of range or not finite (max |x| <= limit is False for NaN)
         with np.errstate(invalid="ignore"):
-            instr = ~(np.abs(x).max(axis=1) <= q.max_component_m_s)
+            instr = ~(np.abs(x).max(axis=1) <= q.max_component_m_s) | _instrument_flagged(batch, q)
         # per pair (s - 1, s), at s: not later, the same values, another interval, a gap
         steps = t[1:] - t[:-1]
         same = np.all(x[1:] == x[:-1], axis=1)
@@ -421,7 +490,7 @@ class WindEstimator:
                     break
                 if fed is not None:  # the run ended before message k: test it afresh
                     continue
-            out.append(self.feed(_part(batch, lo_l[k], hi_l[k]), rec[k]))
+            out.append(self._feed_full(_part(batch, lo_l[k], hi_l[k]), rec[k]))
             k += 1
         return out
 

@@ -62,19 +62,29 @@ def to_batch(samples: list[SonicSample]) -> SampleBatch:
 def to_blocks(messages: list[list[SonicSample]]) -> tuple[SampleBatch, list[int]] | None:
     """Several messages' valid wire samples as one :class:`moorwatch.model.wind.SampleBatch`
     and the bounds of each message in it (message k: samples ``bounds[k]:bounds[k + 1]``), for
-    :meth:`moorwatch.model.wind.WindEstimator.feed_blocks`; None where a sample carries a
-    vendor's optional field (temperature, diagnostic, validity), which :func:`to_batch` gives
-    each message as that message has them."""
+    :meth:`moorwatch.model.wind.WindEstimator.feed_blocks`, with what :func:`to_batch` gives
+    each message: a missing diagnostic word is 0 and a missing validity flag True there too. A
+    missing temperature is NaN there, but only within a message that has one, and NaN fails the
+    temperature check: where some samples have a temperature and some do not, None (each
+    message through :func:`to_batch`)."""
     flat = [s for msg in messages for s in msg]
-    if any(s.temperature_k is not None or s.diagnostic is not None or s.valid is not None for s in flat):
-        return None
     n = len(flat)
+    temps = [s.temperature_k for s in flat]
+    with_temp = sum(v is not None for v in temps)
+    if 0 < with_temp < n:
+        return None
     t = np.fromiter([s.time_ns for s in flat], dtype=np.int64, count=n)
     uvw = np.array([(s.u_m_s, s.v_m_s, s.w_m_s) for s in flat], dtype=float).reshape(n, 3)
+    temp = np.array(temps, dtype=float) if with_temp else None
+    diag = valid = None
+    if any(s.diagnostic is not None for s in flat):
+        diag = np.array([0 if s.diagnostic is None else s.diagnostic for s in flat], dtype=np.int64)
+    if any(s.valid is not None for s in flat):
+        valid = np.array([True if s.valid is None else s.valid for s in flat], dtype=bool)
     bounds = [0]
     for msg in messages:
         bounds.append(bounds[-1] + len(msg))
-    return SampleBatch(t, uvw[:, 0], uvw[:, 1], uvw[:, 2]), bounds
+    return SampleBatch(t, uvw[:, 0], uvw[:, 1], uvw[:, 2], temp, diag, valid), bounds
 
 
 class ErrorPolicy(Enum):
