@@ -23,7 +23,7 @@ from moorwatch.model.timebase import NS
 from moorwatch.model.wind import REASONS
 from moorwatch.replay.errors import LogError
 from moorwatch.replay.reader import Record
-from moorwatch.service.pipeline.protocol import SilenceMessage, SonicSample
+from moorwatch.service.pipeline.protocol import SAMPLES, SilenceMessage, SonicSample
 
 ESTIMATOR_REASONS = frozenset(REASONS)
 
@@ -253,18 +253,42 @@ def foreign_inputs(records: Iterable[Record], topic: str, site: str, mapping: Fi
     naming the field. Consecutive one-sample messages are grouped into one input per second of
     their event time (received at the group's last log time), as a logger's block would be:
     the estimator takes a block as it takes the same samples one by one in time order, at a
-    fraction of the cost."""
-    held: list[SonicSample] = []
-    held_recv = 0
+    fraction of the cost. A group's samples are validated together when it is complete (one
+    call for the second's 20 samples); where one of them is invalid they are validated one by
+    one, and the inputs and rejections come out in the order of the messages, as if each had
+    been validated on arrival."""
+    held: list[tuple[dict, Record]] = []  # the open second's samples, not yet validated
     held_sec: int | None = None
     keys = ("u", "v", "w", "time") + (("temperature",) if mapping.temperature else ())
     paths = [(k, getattr(mapping, k), tuple(getattr(mapping, k).split("."))) for k in keys]  # split once
 
+    def invalid(rec: Record, exc: Exception) -> RejectInput:
+        return RejectInput(site, "invalid_sample", f"{topic}: {exc}".replace("\n", " ")[:500], None,
+                           rec.data[:2048], rec.log_time)
+
     def release() -> Iterator[Input]:
         nonlocal held, held_sec
-        if held:
-            yield WindInput(site, held, held_recv)
-        held, held_sec = [], None
+        group, held, held_sec = held, [], None
+        if not group:
+            return
+        try:
+            yield WindInput(site, SAMPLES.validate_python([raw for raw, _ in group]), group[-1][1].log_time)
+            return
+        except ValidationError:
+            pass
+        good: list[SonicSample] = []
+        recv = 0
+        for raw, rec in group:  # one by one: the inputs before an invalid sample, its rejection, the rest
+            try:
+                good.append(SonicSample.model_validate(raw))
+                recv = rec.log_time
+            except (ValueError, TypeError, ValidationError) as exc:
+                if good:
+                    yield WindInput(site, good, recv)
+                    good = []
+                yield invalid(rec, exc)
+        if good:
+            yield WindInput(site, good, recv)
 
     for rec in records:
         if rec.topic != topic:
@@ -290,6 +314,21 @@ def foreign_inputs(records: Iterable[Record], topic: str, site: str, mapping: Fi
                     if all(isinstance(v, list) and len(v) == n for v in vals.values()) else [vals])
         else:  # one sample (the usual message of such a recorder)
             rows = [vals]
+        if len(rows) == 1:  # held for its second, validated with it
+            row = rows[0]
+            try:
+                t = time_ns_of(row["time"], mapping.time_unit)
+            except (ValueError, TypeError) as exc:
+                yield from release()
+                yield invalid(rec, exc)
+                continue
+            sec = t // NS
+            if held_sec is not None and sec != held_sec:
+                yield from release()
+            held.append(({"time_ns": t, "u_m_s": row["u"], "v_m_s": row["v"], "w_m_s": row["w"],
+                          "temperature_k": row.get("temperature")}, rec))
+            held_sec = sec
+            continue
         good = []
         for row in rows:
             try:
@@ -298,15 +337,8 @@ def foreign_inputs(records: Iterable[Record], topic: str, site: str, mapping: Fi
                     "w_m_s": row["w"], "temperature_k": row.get("temperature")}))
             except (ValueError, TypeError, ValidationError) as exc:
                 yield from release()
-                yield RejectInput(site, "invalid_sample", f"{topic}: {exc}".replace("\n", " ")[:500], None,
-                                  rec.data[:2048], rec.log_time)
-        if len(good) == 1 and len(rows) == 1:
-            sec = good[0].time_ns // NS
-            if held_sec is not None and sec != held_sec:
-                yield from release()
-            held.append(good[0])
-            held_recv, held_sec = rec.log_time, sec
-        elif good:
+                yield invalid(rec, exc)
+        if good:
             yield from release()
             yield WindInput(site, good, rec.log_time)
     yield from release()

@@ -1,3 +1,3 @@
-from moorwatch.service.cli.main import main
+from moorwatch.service.cli.main import entry
 
-raise SystemExit(main())
+entry()

@@ -379,5 +379,30 @@ def main(argv: list[str] | None = None) -> int:
     return 1
 
 
+#: commands that hold Zenoh sessions until a signal: their process ends by os._exit once
+#: everything is closed (see :func:`entry`)
+_ZENOH_DAEMONS = ("serve", "router")
+
+
+def entry() -> None:
+    """The ``moorwatch`` command (and ``python -m moorwatch.service.cli``): :func:`main`, then
+    the process ends. ``serve`` and ``router`` end by ``os._exit`` once :func:`main` has
+    returned: by then their Zenoh sessions are closed, their logs finished and their log lines
+    written, and what is left to the interpreter's shutdown is only Zenoh's own native threads.
+    One of them calling into Python while the interpreter finalises is ended by
+    ``pthread_exit``, whose unwinding the native frames do not let through: glibc then aborts
+    the process ("FATAL: exception not rethrown", SIGABRT), which tests/test_fleet.py saw in
+    about one run in eight after a SIGTERM."""
+    argv = sys.argv[1:]
+    code = main(argv)
+    if argv[:1] and argv[0] in _ZENOH_DAEMONS:
+        try:
+            sys.stdout.flush()  # stderr is line-buffered, and may be a pipe nobody reads: left alone
+        except (OSError, ValueError):
+            pass
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
