@@ -19,6 +19,7 @@ from moorwatch.model.wind.quality import (
     QualityConfig,
     Reason,
     instrument_checks,
+    instrument_clean,
     inverse_3x3,
     mahalanobis_outliers,
     mark,
@@ -28,34 +29,6 @@ from moorwatch.model.wind.quality import (
 from moorwatch.model.wind.samples import Array, SampleBatch, rotation_to_mean_wind
 from moorwatch.model.wind.scales import integral_scale
 from moorwatch.model.wind.window import IntervalBins, RunningWindow
-
-
-def _instrument_flagged(batch: SampleBatch, q: QualityConfig) -> NDArray[np.bool_]:
-    """Per sample (n,): what the sensor's own fields reject (the validity flag off, a non-zero
-    diagnostic word, a temperature outside its bounds or NaN); all False where it sends none."""
-    bad = np.zeros(len(batch), bool)
-    if batch.valid is not None:
-        bad |= ~batch.valid.astype(bool)
-    if batch.diagnostic is not None:
-        bad |= batch.diagnostic != 0
-    if batch.temperature_k is not None:
-        tk = batch.temperature_k
-        with np.errstate(invalid="ignore"):
-            bad |= ~((tk >= q.min_temperature_k) & (tk <= q.max_temperature_k))
-    return bad
-
-
-def _instrument_clean(batch: SampleBatch, q: QualityConfig) -> bool:
-    """Whether none of the sensor's own fields rejects a sample (:func:`_instrument_flagged`
-    all False), by one reduction per field."""
-    if batch.valid is not None and not batch.valid.all():
-        return False
-    if batch.diagnostic is not None and batch.diagnostic.any():
-        return False
-    if batch.temperature_k is not None:
-        tk = batch.temperature_k
-        return bool(tk.min() >= q.min_temperature_k) and bool(tk.max() <= q.max_temperature_k)  # NaN: False
-    return True
 
 
 def _part(batch: SampleBatch, a: int, b: int) -> SampleBatch:
@@ -337,15 +310,16 @@ class WindEstimator:
         and move no clock.
 
         The usual block (in time order, within one interval, after everything taken, nothing
-        out of range, equal to its neighbour, from the future or a spike candidate) takes the
-        short way of :meth:`feed_blocks`; anything else the checks one by one (:meth:`_feed_full`),
-        with the same result to the bit."""
+        out of range, flagged by the sensor, equal to its neighbour, from the future or a spike
+        candidate) takes a short way (:meth:`_feed_usual`); anything else the checks one by one
+        (:meth:`_feed_full`), with the same result to the bit."""
         fed = self._feed_usual(batch, received_ns)
         return self._feed_full(batch, received_ns) if fed is None else fed
 
     def _feed_usual(self, batch: SampleBatch, received_ns: int | None) -> Fed | None:
-        """:meth:`feed` of a block that none of the checks but the spike test could reject, by
-        :meth:`_take_clean`; None, with nothing changed, for any other block."""
+        """:meth:`feed` of a block that none of the checks but the spike test could reject: the
+        checks that need no history on the whole block, then :meth:`_take_clean`; None, with
+        nothing changed, for any other block."""
         n = len(batch)
         if n == 0 or batch.horizontal_only:
             return None
@@ -359,10 +333,7 @@ class WindEstimator:
             return None
         x = np.empty((n, 3))
         x[:, 0], x[:, 1], x[:, 2] = batch.u_m_s, batch.v_m_s, batch.w_m_s
-        with np.errstate(invalid="ignore"):
-            if not np.abs(x).max() <= q.max_component_m_s:  # False for NaN too
-                return None
-        if not _instrument_clean(batch, q):
+        if not instrument_clean(batch, slice(None), x, q):
             return None
         gap_free = True
         if n > 1:
@@ -426,10 +397,10 @@ class WindEstimator:
         The usual stream is checked for the whole block at once: a run of messages each in
         time order, within one interval, after everything taken before it, with no sample out
         of range, flagged by the sensor's own fields or equal to the one before it, none from
-        the future and (checked per
-        message, against the reference of its interval) no spike candidate. Those messages
-        take no verdict but 'accepted', so only the window's sums, the rings and the updates
-        are left to do one message at a time, in the same order as :meth:`feed` does them.
+        the future and (checked per message, against the reference of its interval) no spike
+        candidate. Those messages take no verdict but 'accepted', so only the window's sums,
+        the rings and the updates are left to do one message at a time, in the same order as
+        :meth:`feed` does them (:meth:`_take_clean`, as :meth:`_feed_usual` does for one).
         Any other message goes through every check in turn (:meth:`_feed_full`), and the run
         starts again after it."""
         out = [] if out is None else out
@@ -447,9 +418,10 @@ class WindEstimator:
         lo = np.asarray(bounds[:-1], dtype=np.int64)
         hi = np.asarray(bounds[1:], dtype=np.int64)
         nonempty = hi > lo
-        # per sample: out of range or not finite (max |x| <= limit is False for NaN)
-        with np.errstate(invalid="ignore"):
-            instr = ~(np.abs(x).max(axis=1) <= q.max_component_m_s) | _instrument_flagged(batch, q)
+        # per sample: anything the checks that need no history reject
+        flagged = np.zeros(len(t), dtype=np.int8)
+        instrument_checks(batch, slice(None), x, q, flagged)
+        instr = flagged != 0
         # per pair (s - 1, s), at s: not later, the same values, another interval, a gap
         steps = t[1:] - t[:-1]
         same = np.all(x[1:] == x[:-1], axis=1)
@@ -496,15 +468,16 @@ class WindEstimator:
 
     def _may_start(self, t0: int, x0: Array, b0: int) -> bool:
         """Whether a message whose first sample is (t0, x0) in interval b0 can be neither late,
-        a duplicate nor the continuation of a run of equal samples (see :meth:`feed_blocks`)."""
+        a duplicate nor the continuation of a run of equal samples (the short ways' condition on
+        the estimator's state: :meth:`_feed_usual`, :meth:`feed_blocks`)."""
         return ((self._last_time is None or t0 > self._last_time)
                 and (self._published_upto is None or b0 > self._published_upto)
                 and (self._last_value is None or tuple(x0.tolist()) != self._last_value))
 
     def _take_clean(self, t: NDArray[np.int64], x: Array, b: int, gap_free: bool) -> Fed | None:
-        """One message of a clean run (:meth:`feed_blocks`): what :meth:`feed` does with it, in
-        its order, knowing that no check but the spike test can reject a sample; None, with
-        nothing changed, when the spike test would look at a sample."""
+        """A clean message (:meth:`_feed_usual`, :meth:`feed_blocks`): what :meth:`_feed_full` does with it, in its
+        order, knowing that no check but the spike test can reject a sample; None, with nothing
+        changed, when the spike test would look at a sample."""
         ref = self._spike_reference(b)
         if ref is not None:
             if self._is_outlier(x, ref).any():

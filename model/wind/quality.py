@@ -77,13 +77,10 @@ def mark(bad: NDArray[np.int8], mask: NDArray[np.bool_], reason: Reason) -> None
     bad[mask & (bad == 0)] = reason
 
 
-def instrument_checks(batch: SampleBatch, order, x: Array, q: QualityConfig, bad: NDArray[np.int8]) -> None:
-    """The checks that need no history, on a batch sorted by ``order`` (an index or a slice) with
-    velocities ``x`` (n, 3) m/s in that order: non_finite, out_of_range (any |component| beyond
-    ``max_component_m_s``), sensor_invalid, diagnostic and temperature (K, outside
-    [min_temperature_k, max_temperature_k]). Marks ``bad`` (n,) in place."""
-    # one cheap test for the usual clean block: max |x| <= limit is False for NaN too (the max of
-    # an array with a NaN is NaN), and so are the temperature bounds
+def instrument_clean(batch: SampleBatch, order, x: Array, q: QualityConfig) -> bool:
+    """Whether :func:`instrument_checks` would reject nothing (same arguments): one cheap test
+    for the usual clean block. max |x| <= limit is False for NaN too (the max of an array with a
+    NaN is NaN), and so are the temperature bounds."""
     with np.errstate(invalid="ignore"):
         clean = bool(np.abs(x).max() <= q.max_component_m_s)
     if clean and batch.valid is not None:
@@ -93,7 +90,15 @@ def instrument_checks(batch: SampleBatch, order, x: Array, q: QualityConfig, bad
     if clean and batch.temperature_k is not None:
         tk = batch.temperature_k[order]
         clean = bool(tk.min() >= q.min_temperature_k) and bool(tk.max() <= q.max_temperature_k)
-    if clean:
+    return clean
+
+
+def instrument_checks(batch: SampleBatch, order, x: Array, q: QualityConfig, bad: NDArray[np.int8]) -> None:
+    """The checks that need no history, on a batch sorted by ``order`` (an index or a slice) with
+    velocities ``x`` (n, 3) m/s in that order: non_finite, out_of_range (any |component| beyond
+    ``max_component_m_s``), sensor_invalid, diagnostic and temperature (K, outside
+    [min_temperature_k, max_temperature_k]). Marks ``bad`` (n,) in place."""
+    if instrument_clean(batch, order, x, q):
         return
     finite = np.isfinite(x).all(axis=1)
     if not finite.all():

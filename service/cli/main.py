@@ -391,8 +391,8 @@ def entry() -> None:
     written, and what is left to the interpreter's shutdown is only Zenoh's own native threads.
     One of them calling into Python while the interpreter finalises is ended by
     ``pthread_exit``, whose unwinding the native frames do not let through: glibc then aborts
-    the process ("FATAL: exception not rethrown", SIGABRT), which tests/test_fleet.py saw in
-    about one run in eight after a SIGTERM."""
+    the process ("FATAL: exception not rethrown", SIGABRT), which tests/test_fleet.py saw twice
+    in about a dozen full runs, after a SIGTERM."""
     argv = sys.argv[1:]
     code = main(argv)
     if argv[:1] and argv[0] in _ZENOH_DAEMONS:

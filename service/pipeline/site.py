@@ -459,17 +459,15 @@ def component_probabilities(static, moments: SpectralMoments, has, limits, line,
     low = exceedance_probabilities(static, m0, m1, m2, 0.0, exposure, False, survival=how)  # tension < 0
     p_over, c_over = over if survival else (over, None)
     p_low, c_low = low if survival else (low, None)
-    now_over = np.where(has, point_probabilities(static, m0, limits, True)
-                        + point_probabilities(static, m0, -limits, False), np.nan)
+    above_hi, below_lo = point_probabilities(static, m0, limits, True), point_probabilities(static, m0, -limits, False)
+    now_over = np.where(has, above_hi + below_lo, np.nan)
     now_slack = point_probabilities(static, m0, 0.0, False)
     probs = (np.where(has, p_over, np.nan), np.where(line, p_low, np.nan), now_over, np.where(line, now_slack, np.nan))
     if not survival:
         return probs
     # within the limits now: the two one-sided tails taken from the far side of the mean
     below_hi = point_probabilities(static, m0, limits, False)
-    below_lo = point_probabilities(static, m0, -limits, False)
     above_lo = point_probabilities(static, m0, -limits, True)
-    above_hi = point_probabilities(static, m0, limits, True)
     c_now_over = np.where(has, np.clip(np.where(static >= 0, below_hi - below_lo, above_lo - above_hi), 0.0, 1.0),
                           np.nan)
     c_now_slack = point_probabilities(static, m0, 0.0, True)
