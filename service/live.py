@@ -7,8 +7,9 @@ a burst and failing sinks isolated (counted, logged, the service runs on). A Zen
 hands (key, payload, receive time) to a bounded queue and counts what it has to drop; one worker
 thread drains the queue in order, taking what has queued up as one batch
 (:meth:`~moorwatch.service.pipeline.monitor.Monitor.handle_many`: the loads of a burst's updates
-are computed together). When idle it warms the response tables. Status queryables answer from a snapshot the
-worker keeps.
+are computed together). When idle it warms the response tables. A status or alerts query is
+handed to the worker too and answered between its rounds, from the state as it is then (nothing
+is rebuilt for nobody: a snapshot of every site each second was a stall of the worker).
 """
 
 from __future__ import annotations
@@ -188,10 +189,11 @@ MAX_BATCH = 256  # messages the worker takes at once
 #: what a site may have handled in one round of the worker (at least one message): a site that
 #: floods large messages gets this much per round while every other site gets its own
 ROUND_BYTES = 128 * 1024
-
-
-def _encoded(body: bytes | dict) -> bytes:
-    return body if isinstance(body, bytes) else json.dumps(body).encode()
+#: what the worker spends at most on status queries between two rounds (s; at least one query),
+#: so that a wildcard query over hundreds of sites delays no update by more
+QUERY_SLICE_S = 0.002
+#: queued beside the wind when a query arrives: it wakes an idle worker to answer it
+_WAKE = None
 
 
 class Service:
@@ -225,10 +227,11 @@ class Service:
         self._rounds: dict[str, deque] = {}  # per site, what the worker took from the queue, in order
         self._stop_by: float | None = None
         self._stop = threading.Event()
-        self._snapshot: dict[str, bytes | dict] = {}
+        self._queries: deque = deque()  # (query, key): status and alerts queries the worker answers
+        self._query_lock = threading.Lock()
+        self._worker_done = False  # then queries are answered in their callbacks (nothing else runs)
         self._alerts_cache: dict[str, tuple[tuple, list, bytes, float]] = {}  # (pipeline, version), alerts, JSON, when
         self._rules_status = {site: p.rules_status() for site, p in pipelines.items()}
-        self._lock = threading.Lock()
         self.missed = 0  # messages a sensor published that the subscriber could not recover
         self._missed_logged = 0
         self.sub = wind_subscriber(session, f"{prefix}/*/wind", self._on_sample, self._on_miss)
@@ -241,7 +244,6 @@ class Service:
                 self._declare_site(site)
         self._tables = list({id(p.table): p.table for p in pipelines.values() if p.table is not None}.values())
         self._worker = threading.Thread(target=self._run, name="moorwatch-pipeline", daemon=True)
-        self._refresh_snapshot()
         if fleet is not None:
             self.fleet = Fleet(session, prefix, fleet, self)
         self._worker.start()
@@ -329,10 +331,11 @@ class Service:
         self.missed += n  # logged by the worker (a callback never blocks)
 
     def _on_query(self, q: zenoh.Query, key: str) -> None:
-        """The queryable on ``key`` answers under its own key from the worker's latest snapshot,
-        so that a wildcard query (``<prefix>/*/status``) gets one reply per site. A site's
-        status is encoded here, on demand (its parts are never changed once in a snapshot):
-        the worker does not encode 200 sites' statuses every second."""
+        """The queryable on ``key`` answers under its own key, so that a wildcard query
+        (``<prefix>/*/status``) gets one reply per site. A silence request is checked here; a
+        status or alerts query is handed to the worker, which answers it between its rounds
+        (:meth:`_answer_queries`) from the state as it then is, and finishes it; once the worker
+        has stopped, here."""
         if q.payload is not None and key.endswith("/alerts"):
             try:
                 self._on_silence_query(q, key)
@@ -344,9 +347,39 @@ class Service:
                 # until the garbage collector ran, and the querier would wait for its timeout
                 q.drop()
             return
-        with self._lock:
-            body = self._snapshot.get(key, b"{}")
-        q.reply(key, _encoded(body))
+        with self._query_lock:
+            deferred = not self._worker_done
+            if deferred:
+                self._queries.append((q, key))
+        if not deferred:
+            self._answer(q, key)
+            return
+        try:
+            self.q.put_nowait(_WAKE)  # an idle worker waits on the wind queue
+        except queue.Full:
+            pass  # busy: it answers after its round
+
+    def _answer(self, q: zenoh.Query, key: str) -> None:
+        try:
+            q.reply(key, self._status_body(key))
+        except Exception:
+            log.exception("unexpected error answering a query on %s", key)
+            try:
+                q.reply_err(b"internal error: see the service log")
+            except zenoh.ZError:
+                pass  # the querier has gone
+        finally:
+            q.drop()  # finished: the querier does not wait for its timeout
+
+    def _answer_queries(self) -> None:
+        """Answer the queued status and alerts queries, for at most :data:`QUERY_SLICE_S` (the
+        rest after the next round)."""
+        end = time.monotonic() + QUERY_SLICE_S
+        while self._queries:
+            q, key = self._queries.popleft()
+            self._answer(q, key)
+            if time.monotonic() > end:
+                break
 
     def _on_silence_query(self, q: zenoh.Query, key: str) -> None:
         """A query with a :class:`SilenceRequest` payload on ``<prefix>/<site>/alerts``: checked here
@@ -391,6 +424,8 @@ class Service:
             except queue.Empty:
                 break
         for item in moved:
+            if item is _WAKE:
+                continue
             parts = item[0].split("/")
             self._rounds.setdefault(parts[-2] if len(parts) >= 2 else "?", deque()).append(item)
         out: list = []
@@ -428,6 +463,8 @@ class Service:
                     gc.disable()
                     gc_off_since = time.monotonic()
                 mon.handle_many(items)
+            if self._queries:
+                self._answer_queries()
             if self.fleet is not None:
                 try:
                     self.fleet.step()
@@ -444,7 +481,7 @@ class Service:
             # housekeeping once a second, between bursts (or when a second overdue)
             if now - last_flush >= 1.0 and (idle or now - last_flush >= 2.0):
                 mon.flush()
-                self._refresh_snapshot()
+                self._log_missed()
                 last_flush = time.monotonic()
             # idle: fill the response tables around the wind speeds in use, a node (~8 ms) at a
             # time, so that a wind rising into new speeds does not compute them in its updates
@@ -461,43 +498,50 @@ class Service:
             except Exception:  # an analysis that fails here fails in the update too, and is counted there
                 log.exception("warming a response table failed")
 
-    def _refresh_snapshot(self) -> None:
+    def _log_missed(self) -> None:
         if self.missed > self._missed_logged:
             log.warning("zenoh: %d wind messages were missed and could not be recovered from their publishers",
                         self.missed - self._missed_logged)
             self._missed_logged = self.missed
-        snap: dict[str, bytes | dict] = {}
+
+    def _status_body(self, key: str) -> bytes:
+        """The answer to a query on ``key``: the service's status, a site's status or its current
+        alerts (JSON), from the state as it is (the worker's thread, or after it stopped)."""
         mon = self.monitor
-        total = {"health": "ok", "counts": {"received": mon.counts.received, "accepted": mon.counts.accepted,
-                                            "dropped": mon.counts.dropped, "rejected": dict(mon.rejections),
-                                            "backlog": self._queued(), "sink_errors": mon.sink_errors,
-                                            "missed": self.missed},
-                 "sites": sorted(self.pipelines), "configuration": mon.config}
-        snap[f"{self.prefix}/status"] = json.dumps(total).encode()
-        for site, pipe in self.pipelines.items():
-            cached = self._alerts_cache.get(site)
-            if cached is None or cached[0] != (id(pipe), pipe.alerts_version) or time.monotonic() - cached[3] > 10.0:
-                # rebuilt when an alert state changed, and every 10 s for the peaks: 36 rules x 200
-                # sites of pydantic dumps each second was an eighth of the worker's time
-                alerts = [a.model_dump() for a in pipe.current_alerts()]
-                cached = ((id(pipe), pipe.alerts_version), alerts, json.dumps(alerts).encode(), time.monotonic())
-                self._alerts_cache[site] = cached
-            est = pipe.last_estimate
-            # encoded when asked (_on_query): a fresh dict each time, the cached alerts list as is
-            snap[f"{self.prefix}/{site}/status"] = {
-                "site": site, "health": "ok" if est is not None and est.sufficient else "no_data",
-                "last_sample_ns": mon.last_sample_ns[site], "counts": dict(mon.site_counts[site]),
-                "estimator_rejections": dict(pipe.estimator.rejections),
-                "last_outage_ns": list(pipe.estimator.outages[-1]) if pipe.estimator.outages else None,
-                "firing": pipe.firing_conditions(), "silences": pipe.silences_status(),
-                "monitoring": self._rules_status[site], "alerts": cached[1]}
-            if self.fleet is not None:
-                d = self.fleet.decisions.get(site)
-                snap[f"{self.prefix}/{site}/status"].update(
-                    instance=self.fleet.me, role=d.role if d else None, holders=list(d.holders) if d else [])
-            snap[f"{self.prefix}/{site}/alerts"] = cached[2]
-        with self._lock:
-            self._snapshot = snap
+        if key == f"{self.prefix}/status":
+            return json.dumps({"health": "ok", "counts": {
+                "received": mon.counts.received, "accepted": mon.counts.accepted, "dropped": mon.counts.dropped,
+                "rejected": dict(mon.rejections), "backlog": self._queued(), "sink_errors": mon.sink_errors,
+                "missed": self.missed}, "sites": sorted(self.pipelines), "configuration": mon.config}).encode()
+        site, _, kind = key[len(self.prefix) + 1:].rpartition("/")
+        pipe = self.pipelines.get(site)
+        if pipe is None:
+            return b"{}"
+        if kind == "alerts":
+            return self._alerts_of(site, pipe)[1]
+        est = pipe.last_estimate
+        body = {
+            "site": site, "health": "ok" if est is not None and est.sufficient else "no_data",
+            "last_sample_ns": mon.last_sample_ns[site], "counts": dict(mon.site_counts[site]),
+            "estimator_rejections": dict(pipe.estimator.rejections),
+            "last_outage_ns": list(pipe.estimator.outages[-1]) if pipe.estimator.outages else None,
+            "firing": pipe.firing_conditions(), "silences": pipe.silences_status(),
+            "monitoring": self._rules_status[site], "alerts": self._alerts_of(site, pipe)[0]}
+        if self.fleet is not None:
+            d = self.fleet.decisions.get(site)
+            body.update(instance=self.fleet.me, role=d.role if d else None, holders=list(d.holders) if d else [])
+        return json.dumps(body).encode()
+
+    def _alerts_of(self, site: str, pipe: SitePipeline) -> tuple[list, bytes]:
+        """A site's current alerts (dicts, and their JSON): rebuilt when an alert state has
+        changed, and for the peaks when they are over 10 s old (36 rules of pydantic dumps per
+        site; a dashboard that polls every site each second costs one rebuild per site per 10 s)."""
+        cached = self._alerts_cache.get(site)
+        if cached is None or cached[0] != (id(pipe), pipe.alerts_version) or time.monotonic() - cached[3] > 10.0:
+            alerts = [a.model_dump() for a in pipe.current_alerts()]
+            cached = ((id(pipe), pipe.alerts_version), alerts, json.dumps(alerts).encode(), time.monotonic())
+            self._alerts_cache[site] = cached
+        return cached[1], cached[2]
 
     def wait_idle(self, timeout_s: float = 10.0) -> bool:
         """Block until the queue is drained (tests)."""
@@ -518,7 +562,11 @@ class Service:
         self._stop_by = time.monotonic() + self.stop_s
         self._stop.set()
         self._worker.join()
-        self._refresh_snapshot()
+        with self._query_lock:  # from now on a query is answered in its callback
+            self._worker_done = True
+            pending, self._queries = list(self._queries), deque()
+        for q, key in pending:
+            self._answer(q, key)
         if self.fleet is not None:  # its token last: the others take over where this one stopped
             self.fleet.close()
         for s in self.monitor.sinks:

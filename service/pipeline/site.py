@@ -459,18 +459,18 @@ def component_probabilities(static, moments: SpectralMoments, has, limits, line,
     low = exceedance_probabilities(static, m0, m1, m2, 0.0, exposure, False, survival=how)  # tension < 0
     p_over, c_over = over if survival else (over, None)
     p_low, c_low = low if survival else (low, None)
-    above_hi, below_lo = point_probabilities(static, m0, limits, True), point_probabilities(static, m0, -limits, False)
+    # the point-in-time tails at the three levels (limit, -limit, 0), each side in one call:
+    # element-wise, the numbers of one call per level and side
+    levels = np.stack(np.broadcast_arrays(limits, -limits, np.zeros_like(static)))
+    above_hi, above_lo, c_now_slack = point_probabilities(static, m0, levels, True)
+    below_hi, below_lo, now_slack = point_probabilities(static, m0, levels, False)
     now_over = np.where(has, above_hi + below_lo, np.nan)
-    now_slack = point_probabilities(static, m0, 0.0, False)
     probs = (np.where(has, p_over, np.nan), np.where(line, p_low, np.nan), now_over, np.where(line, now_slack, np.nan))
     if not survival:
         return probs
     # within the limits now: the two one-sided tails taken from the far side of the mean
-    below_hi = point_probabilities(static, m0, limits, False)
-    above_lo = point_probabilities(static, m0, -limits, True)
     c_now_over = np.where(has, np.clip(np.where(static >= 0, below_hi - below_lo, above_lo - above_hi), 0.0, 1.0),
                           np.nan)
-    c_now_slack = point_probabilities(static, m0, 0.0, True)
     return probs, (np.where(has, c_over, np.nan), np.where(line, c_low, np.nan), c_now_over,
                    np.where(line, c_now_slack, np.nan))
 
@@ -549,17 +549,19 @@ def _bands(pipes: list[SitePipeline], every: tuple, n: int, spare: tuple) -> tup
     complement: a P within a few eps of 1 has no digits left for its own probit, and a band
     from it would move with the last bit of the arithmetic."""
     zb = np.array([p.settings.band_z for p in pipes])[:, None]
-    lo, hi = [], []
-    for x, c_x in zip(every, spare, strict=True):
-        with np.errstate(invalid="ignore"):
-            z = np.where(x > 0.5, -ndtri(np.clip(c_x, _P_FLOOR, 1.0)), ndtri(np.clip(x, _P_FLOOR, 1.0)))
-        z = np.clip(z, -_Z_CAP, _Z_CAP).reshape(-1, n, x.shape[1])
-        sd = np.sqrt(((z[1:] - z[0]) ** 2).sum(axis=0))
-        c = x[:n]
-        # the central value inside its band (at the floor and ceiling the probit clips it)
-        lo.append(np.where(np.isnan(c), np.nan, np.fmin(ndtr(z[0] - zb * sd), c)))
-        hi.append(np.where(np.isnan(c), np.nan, np.fmax(ndtr(z[0] + zb * sd), c)))
-    return lo, hi
+    # the four probabilities stacked (4, states, o): each operation once, element-wise
+    x, c_x = np.stack(every), np.stack(spare)
+    with np.errstate(invalid="ignore"):
+        z = np.where(x > 0.5, -ndtri(np.clip(c_x, _P_FLOOR, 1.0)), ndtri(np.clip(x, _P_FLOOR, 1.0)))
+    z = np.clip(z, -_Z_CAP, _Z_CAP).reshape(len(every), -1, n, x.shape[2])
+    d = z[:, 1:] - z[:, :1]
+    sd = np.sqrt((d * d).sum(axis=1))
+    z0, c = z[:, 0], x[:, :n]
+    # the central value inside its band (at the floor and ceiling the probit clips it)
+    gone = np.isnan(c)
+    lo = np.where(gone, np.nan, np.fmin(ndtr(z0 - zb * sd), c))
+    hi = np.where(gone, np.nan, np.fmax(ndtr(z0 + zb * sd), c))
+    return list(lo), list(hi)
 
 
 #: probabilities and their complements are clipped to at least _P_FLOOR before the probit
