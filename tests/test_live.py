@@ -244,6 +244,33 @@ def test_a_wildcard_status_query_gets_one_reply_per_site(router):
     assert got == [("moorwatch/a/status", "a"), ("moorwatch/b/status", "b"), ("moorwatch/c/status", "c")]
 
 
+def test_status_queries_over_many_sites_are_answered_in_slices_and_after_close(router, monkeypatch):
+    """The worker answers status and alerts queries between its rounds, a slice of its time at a
+    time: a wildcard query over 40 sites, each slice held to one answer, gets all 40 replies;
+    a query that waits while the service closes is answered too, by close()."""
+    import moorwatch.service.live as live
+
+    monkeypatch.setattr(live, "QUERY_SLICE_S", 0.0)  # one answer per slice: every query in a later one
+    endpoint, _ = router
+    ids = [f"s{i:02d}" for i in range(40)]
+    cfg = load_config(None, sites=[{"id": i} for i in ids], zenoh={"endpoints": [endpoint]})
+    with client(endpoint) as svc, client(endpoint) as viewer:
+        service = build_service(cfg, svc, [])
+        time.sleep(0.5)
+        status = list(viewer.get("moorwatch/*/status", timeout=10.0))
+        alerts = list(viewer.get("moorwatch/*/alerts", timeout=10.0))
+        service._stop.set()  # the worker ends; a query now waits for close()
+        service._worker.join()
+        late = viewer.get("moorwatch/s07/status", timeout=10.0)
+        time.sleep(0.3)
+        service.close()
+        late = list(late)
+    assert sorted(json.loads(r.ok.payload.to_bytes())["site"] for r in status) == ids
+    assert sorted(str(r.ok.key_expr) for r in alerts) == [f"moorwatch/{i}/alerts" for i in ids]
+    assert all(isinstance(json.loads(r.ok.payload.to_bytes()), list) for r in alerts)
+    assert [json.loads(r.ok.payload.to_bytes())["site"] for r in late] == ["s07"]
+
+
 def test_a_peer_listens_on_loopback_unless_told():
     assert json.loads(zenoh_config("peer").get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
     assert json.loads(zenoh_config("peer", listen=["tcp/0.0.0.0:7447"]).get_json("listen/endpoints")) == [
