@@ -87,7 +87,10 @@ def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: boo
     clock.wrap(site_mod.SitePipeline, "loads_message", "loads messages")
     clock.wrap(site_mod.SitePipeline, "complete", "complete")
     clock.wrap(AlertBank, "update", "alerts")
-    mcap = McapSink(tmp / "stages.mcap")
+    try:  # as serve writes it (mcap.background = true: a child process writes the file)
+        mcap = McapSink(tmp / "stages.mcap", background=True)
+    except TypeError:  # a baseline from before background writing
+        mcap = McapSink(tmp / "stages.mcap")
     clock.wrap(mcap, "samples", "MCAP")
     clock.wrap(mcap, "events", "MCAP ")
     enc = mon.sinks[0]

@@ -153,7 +153,12 @@ def phase(name: str, log: str, out: str | None) -> dict:
         from moorwatch.replay.run import replay
         from moorwatch.service.pipeline.sinks import McapSink
 
-        sinks = [McapSink(out)] if out else []
+        sinks = []
+        if out:  # as `replay --out` writes it: in a child process, where the code has one
+            try:
+                sinks = [McapSink(out, background=True)]
+            except TypeError:  # a baseline from before background writing
+                sinks = [McapSink(out)]
         r = replay([log], sinks)
         res = {"samples": r.samples, "loads": r.loads, "alerts": r.alerts}
     res["wall_s"] = time.perf_counter() - t0

@@ -78,6 +78,21 @@ def test_zenoh_is_imported_only_by_the_live_service_its_fleet_and_the_simulator(
             assert m in ("moorwatch.service.live", "moorwatch.service.fleet", "moorwatch.service.simulate"), m
 
 
+def test_the_background_mcap_writer_starts_on_mcap_alone():
+    """The child process of a background MCAP log imports its module only: no project module,
+    and none of numpy, scipy, pydantic (it starts in a fraction of a second, not the second the
+    model's imports take)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import moorwatch.service.pipeline.mcapfile; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numpy', 'scipy', 'pydantic', 'zenoh') "
+            "or (m.startswith('moorwatch.') and m.count('.') > 2)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "['moorwatch.service.pipeline.mcapfile']"
+    assert _graph()["moorwatch.service.pipeline.mcapfile"] == set()
+
+
 def test_every_package_is_installed_under_the_one_import_name():
     """pyproject.toml lists every folder with an __init__.py as moorwatch.<folder path>, so that
     a wheel holds them all and nothing else."""

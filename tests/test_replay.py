@@ -219,7 +219,7 @@ def test_a_fresh_service_log_replays_identically_and_what_ifs_differ(tmp_path):
 def test_a_log_cut_off_by_sigkill_replays_to_its_last_complete_chunk(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with zenoh.open(zenoh_config("router", listen=[endpoint])):
-        proc, mcap = _serve(tmp_path, endpoint)
+        proc, mcap = _serve(tmp_path, endpoint, background=False)  # the worker writes it: cut off by the kill
         try:
             sent = _feed(endpoint, scenario_blocks(SC, 20.0, 3, T0), 5.0)
             _wait_accepted(endpoint, 20 * sent - 50)

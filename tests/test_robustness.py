@@ -72,11 +72,11 @@ def test_router_restart_mid_stream(tmp_path):
     assert any("gap" in e.flags for e in mem.estimates)
 
 
-def _serve(tmp_path: Path, endpoint: str) -> tuple[subprocess.Popen, Path]:
+def _serve(tmp_path: Path, endpoint: str, background: bool = True) -> tuple[subprocess.Popen, Path]:
     mcap = tmp_path / "serve.mcap"
     cfg = tmp_path / "serve.toml"
     cfg.write_text(f'[[sites]]\nid = "site-a"\nwindow_s = 60.0\n[zenoh]\nendpoints = ["{endpoint}"]\n'
-                   f'[mcap]\npath = "{mcap}"\n')
+                   f'[mcap]\npath = "{mcap}"\nbackground = {str(background).lower()}\n')
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "moorwatch.service.cli", "serve", "--config", str(cfg)],
                             cwd=Path(__file__).resolve().parents[1], env=env, stdout=subprocess.PIPE,
@@ -113,11 +113,15 @@ def _wait_accepted(endpoint: str, n: int, timeout_s: float = 60.0, site: str = "
     raise AssertionError(f"the service did not take {n} samples of {site} in {timeout_s} s")
 
 
-def test_sigkill_leaves_a_log_recoverable_up_to_its_last_second(tmp_path):
+@pytest.mark.parametrize("background", [False, True], ids=["written-by-the-worker", "written-by-a-child"])
+def test_sigkill_leaves_a_log_recoverable_up_to_its_last_second(tmp_path, background):
+    """SIGKILL: the log holds everything taken more than a second before. Written by the
+    worker, it is cut off (recover gives it a footer); written by a child process, the child
+    finishes it when its parent's socket ends, and the ordinary reader reads it whole."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     with zenoh.open(zenoh_config("router", listen=[endpoint])):
-        proc, mcap = _serve(tmp_path, endpoint)
+        proc, mcap = _serve(tmp_path, endpoint, background)
         try:
             sent = _feed(endpoint, scenario_blocks(SC, 20.0, 3, T0), 6.0)
             _wait_accepted(endpoint, 20 * sent)  # it has taken everything sent...
@@ -127,7 +131,19 @@ def test_sigkill_leaves_a_log_recoverable_up_to_its_last_second(tmp_path):
         finally:
             if proc.poll() is None:
                 proc.kill()
-    n, dst = recover(str(mcap), None)
+    if background:
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline:  # the child finishes the file once it sees the socket end
+            with open(mcap, "rb") as f:
+                try:
+                    if make_reader(f).get_summary() is not None:
+                        break
+                except Exception:  # noqa: BLE001 - not finished yet
+                    pass
+            time.sleep(0.2)
+        dst = mcap
+    else:
+        _, dst = recover(str(mcap), None)
     with open(dst, "rb") as f:
         topics = {}
         for _, ch, _m in make_reader(f).iter_messages():

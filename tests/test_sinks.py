@@ -22,12 +22,16 @@ from moorwatch.service.rerun_sink import RerunSink
 SC = Scenario("t", (Segment(200.0, 18.0, None, 0.1),))
 
 
-def run_pipeline(sinks, seconds=200.0):
+def run_pipeline(sinks, seconds=200.0, before=None):
+    """The scenario's blocks through a site pipeline into ``sinks``; ``before(k)`` is called
+    before block k. Returns the pipeline, the blocks and the number of loads updates."""
     cfg = load_config(None, sites=[{"id": "s1", "window_s": 60.0}])
     pipe = SitePipeline(site_settings(cfg.sites[0]))
     blocks = scenario_blocks(SC, 20.0, 5, 1_800_000_000 * 10**9)
     n_ev = 0
-    for b in blocks:
+    for k, b in enumerate(blocks):
+        if before is not None:
+            before(k)
         ev = pipe.feed(b)
         samples = [SonicSample(time_ns=int(b.time_ns[i]), u_m_s=float(b.u_m_s[i]), v_m_s=float(b.v_m_s[i]),
                                w_m_s=float(b.w_m_s[i])) for i in range(len(b))]
@@ -68,7 +72,7 @@ def test_a_log_cut_off_mid_run_is_recovered_up_to_its_last_flush(tmp_path):
     path = tmp_path / "b.mcap"
     sink = McapSink(path, flush_s=0.0)  # flush at every message, as a 1 s timer would
     run_pipeline([sink])
-    sink._fh.flush()
+    sink._file._fh.flush()
     cut = tmp_path / "cut.mcap"
     shutil.copy(path, cut)  # the file as a SIGKILL leaves it: no summary, no footer
     sink.close()
@@ -154,17 +158,12 @@ def test_a_full_disk_ends_the_file_cleanly_and_a_new_one_follows_when_space_retu
     disk = _Disk(free=60_000)
     sink = McapSink(tmp_path / "full.mcap", metadata={"x": {"y": "z"}}, flush_s=0.0, chunk_size=8 * 1024,
                     retry_s=0.0, opener=disk.open)
-    cfg = load_config(None, sites=[{"id": "s1", "window_s": 60.0}])
-    pipe = SitePipeline(site_settings(cfg.sites[0]))
-    blocks = scenario_blocks(SC, 20.0, 5, 1_800_000_000 * 10**9)
-    for k, b in enumerate(blocks):
+
+    def space_returns(k):
         if k == 120:
-            disk.free = 10**9  # space returns
-        ev = pipe.feed(b)
-        samples = [SonicSample(time_ns=int(t), u_m_s=float(u), v_m_s=float(v), w_m_s=float(w))
-                   for t, u, v, w in zip(b.time_ns, b.u_m_s, b.v_m_s, b.w_m_s, strict=True)]
-        sink.samples("s1", samples, int(b.time_ns[-1]))
-        sink.events("s1", ev, int(b.time_ns[-1]))
+            disk.free = 10**9
+
+    _, blocks, _ = run_pipeline([sink], before=space_returns)
     sink.close()
     assert sink.write_failures >= 1 and sink.records_lost > 0 and len(sink.files) >= 2
     assert sum("write failed" in r.message for r in caplog.records) == sink.write_failures
@@ -203,3 +202,83 @@ def test_a_corrupt_chunk_is_skipped_and_counted(tmp_path):
     assert n == len(got)
     with open(dst, "rb") as fh:
         assert make_reader(fh).get_summary().statistics.message_count == n
+
+
+def _records(path):
+    with open(path, "rb") as f:
+        return [(c.topic, m.log_time, m.publish_time, m.sequence, m.data) for _, c, m in make_reader(f).iter_messages()]
+
+
+def test_a_log_written_in_the_background_holds_what_one_written_here_holds(tmp_path):
+    """The same run through a sink writing here and one writing in a child process: the same
+    records (topics, times, sequence numbers, bytes), schemas and metadata, and the same counts;
+    rotation in the child numbers its files as here."""
+    here, there = McapSink(tmp_path / "here.mcap", metadata={"m": {"k": "v"}}), McapSink(
+        tmp_path / "there.mcap", metadata={"m": {"k": "v"}}, background=True)
+    rot = McapSink(tmp_path / "rot.mcap", rotate_bytes=60_000, chunk_size=32 * 1024, background=True)
+    run_pipeline([here, there, rot])
+    for s in (here, there, rot):
+        s.rejected("s1", "malformed_json", "not JSON", None, b"{x", 5)
+        s.close()
+    assert _records(here.files[0]) == _records(there.files[0])
+    assert there.counts == here.counts and there.files == [tmp_path / "there.mcap"]
+    with open(there.files[0], "rb") as f:
+        reader = make_reader(f)
+        assert [m.name for m in reader.iter_metadata()] == ["m"]
+        assert sorted(s.name for s in reader.get_summary().schemas.values()) == sorted(
+            s.name for s in make_reader(open(here.files[0], "rb")).get_summary().schemas.values())
+    assert len(rot.files) >= 2 and rot.files[1] == tmp_path / "rot.001.mcap"
+    # (each file numbers its topics' records from 0, as here)
+    assert sorted(r[:3] + r[4:] for f in rot.files for r in _records(f)) == sorted(
+        r[:3] + r[4:] for r in _records(here.files[0]))
+
+
+def test_a_background_writer_that_dies_loses_only_what_it_held_and_the_log_goes_on(tmp_path, caplog):
+    """The child killed mid-run: the sink logs it, counts the records it had not taken as lost,
+    and writes the rest here, to the next numbered file, finished and readable; the child's own
+    file is recovered up to its last flush."""
+    import os
+    import signal
+
+    sink = McapSink(tmp_path / "bg.mcap", flush_s=0.0, background=True)
+
+    def kill_the_child(k):
+        if k == 100:
+            sink.flush()
+            os.kill(sink._file._proc.pid, signal.SIGKILL)
+            sink._file._proc.wait()
+
+    _, blocks, _ = run_pipeline([sink], before=kill_the_child)
+    sink.close()
+    assert sum("background writer process died" in r.message for r in caplog.records) == 1
+    assert sink.files[0] == tmp_path / "bg.mcap" and sink.files[-1] == tmp_path / "bg.001.mcap"
+    tail = [r for r in _records(sink.files[-1]) if r[0] == "/s1/wind"]  # finished here
+    assert tail[-1][2] == int(blocks[-1].time_ns[0])  # the last block, written here
+    n, dst = recover(str(sink.files[0]), None)  # the child's file, cut off by the kill
+    head = [r for r in _records(dst) if r[0] == "/s1/wind"]
+    assert n > 0 and head and head[-1][2] < tail[0][2]
+    assert sink.records_lost <= 8  # at most a batch in flight: with flush_s 0 every write ships at once
+
+
+def test_a_background_writer_finishes_its_file_when_the_sink_is_gone(tmp_path):
+    """The writing process killed before closing (its socket ends): the child finishes the file,
+    which reads whole, summary and all."""
+    sink = McapSink(tmp_path / "orphan.mcap", background=True)
+    run_pipeline([sink], seconds=60.0)
+    sink._file._ship()
+    sink._file._conn.close()  # as the end of this process would leave it
+    assert sink._file._proc.wait(30) == 0
+    with open(tmp_path / "orphan.mcap", "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary().statistics.message_count == sum(1 for _ in reader.iter_messages()) > 0
+
+
+def test_a_background_log_that_cannot_be_opened_fails_at_start_naming_the_path(tmp_path):
+    """A path that cannot be written (here a directory) fails when the sink is made, in this
+    process, with the path in the error, as a log written here does; and no other opener."""
+    (tmp_path / "adir").mkdir()
+    for background in (False, True):
+        with pytest.raises(OSError, match="adir"):
+            McapSink(tmp_path / "adir", background=background)
+    with pytest.raises(ValueError, match="opener"):
+        McapSink(tmp_path / "y.mcap", background=True, opener=_Disk(10).open)

@@ -45,7 +45,8 @@ def _sinks(cfg: ServiceConfig, settings: dict, extra: list | None = None) -> lis
         sinks.append(McapSink(instance_path(cfg.mcap.path, cfg), metadata=log_metadata(cfg),
                               rotate_bytes=int(cfg.mcap.rotate_mb * 1e6) if cfg.mcap.rotate_mb else None,
                               rotate_s=cfg.mcap.rotate_s, log_time=cfg.mcap.log_time,
-                              structures={s: st.structure for s, st in settings.items()}))
+                              structures={s: st.structure for s, st in settings.items()},
+                              background=cfg.mcap.background))
     if cfg.rerun.mode != "off":
         from moorwatch.service.rerun_sink import RerunSink, open_recording
 

@@ -104,7 +104,7 @@ def run_replay(args) -> int:
 
             eff = ServiceConfig(sites=[SiteConfig(id=args.site[0] if args.site else "replay")])
         sinks.append(McapSink(args.out, metadata=replay_metadata(eff, models, files), log_time="event",
-                              structures={s: st.structure for s, st in settings.items()}))
+                              structures={s: st.structure for s, st in settings.items()}, background=True))
     if args.rerun:
         from moorwatch.service.pipeline.config import rerun_override
         from moorwatch.service.rerun_sink import RerunSink, open_recording

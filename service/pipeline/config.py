@@ -104,6 +104,8 @@ class McapConfig(_Strict):
         "event time (the samples' own); publish_time is always the event time")
     rotate_mb: float | None = Field(None, gt=0)
     rotate_s: float | None = Field(None, gt=0)
+    background: bool = Field(True, description="write the log in a child process (the mcap writer's per-record "
+                             "work and its compression on another core); false: in the service's worker")
 
 
 class RerunConfig(_Strict):

@@ -12,15 +12,12 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import time
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
-from mcap.writer import CompressionType, Writer
-
 from moorwatch.model.timebase import NS
 from moorwatch.service.pipeline.events import Events
+from moorwatch.service.pipeline.mcapfile import BackgroundFile, McapFile
 from moorwatch.service.pipeline.protocol import (
     SAMPLES,
     AlertMessage,
@@ -115,133 +112,57 @@ class McapSink:
     log cut off there; ``moorwatch recover`` gives it a footer) and is logged once; until a new
     numbered file can be opened (tried every ``retry_s``) the records are counted in
     ``records_lost`` and dropped, so the service runs on. ``opener``: how files are opened
-    (``open``; tests pass one whose disk fills up)."""
+    (``open``; tests pass one whose disk fills up). The records are encoded here and the file is
+    written by a :class:`~moorwatch.service.pipeline.mcapfile.McapFile`; with ``background`` by
+    a child process (:class:`~moorwatch.service.pipeline.mcapfile.BackgroundFile`: the mcap
+    writer's per-record work and the compression on another core; ``counts``, ``files``,
+    ``write_failures`` and ``records_lost`` then as of the child's last flush, final after
+    :meth:`close`)."""
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
                  flush_s: float = 1.0, rotate_bytes: int | None = None, rotate_s: float | None = None,
                  chunk_size: int = 256 * 1024, retry_s: float = 5.0, opener=open,
-                 log_time: Literal["received", "event"] = "received", structures: dict | None = None):
+                 log_time: Literal["received", "event"] = "received", structures: dict | None = None,
+                 background: bool = False):
         self.structures = dict(structures or {})
         self._scenes = {site: SceneState.of(st) for site, st in self.structures.items()}
         if log_time not in ("received", "event"):
             raise ValueError(f"log_time {log_time!r}: expected 'received' or 'event'")
         self.event_log_time = log_time == "event"
         self.base = Path(path)
-        self.base.parent.mkdir(parents=True, exist_ok=True)
-        self.metadata = metadata or {}
         self.flush_s = flush_s
-        self.rotate_bytes = rotate_bytes
-        self.rotate_s = rotate_s
-        self.chunk_size = chunk_size
-        self.retry_s = retry_s
-        self._opener = opener
-        self.files: list[Path] = []
-        self.counts: dict[str, int] = {}
-        self.write_failures = 0  # failure episodes (each ends a file)
-        self.records_lost = 0
-        self._broken_since: float | None = None  # time.monotonic() of the failure, while no file is open
-        self._good_bytes = 0  # the file's length at its last complete flush
-        self._open()
+        args = dict(metadata=metadata, flush_s=flush_s, rotate_bytes=rotate_bytes, rotate_s=rotate_s,
+                    chunk_size=chunk_size, retry_s=retry_s)
+        if background and opener is not open:
+            raise ValueError("background: the child process opens its files with open(); no other opener")
+        self._file: McapFile | BackgroundFile = BackgroundFile(path, **args) if background else McapFile(
+            path, opener=opener, **args)
+        self._schema_json: dict[str, bytes] = {}
 
-    def _open(self) -> None:
-        n = len(self.files)
-        path = self.base if n == 0 else self.base.with_name(f"{self.base.stem}.{n:03d}{self.base.suffix}")
-        self.files.append(path)
-        self._good_bytes = 0
-        self._fh = self._opener(path, "wb")
-        self._w = Writer(self._fh, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
-        self._w.start(profile="", library="moorwatch")
-        for name, data in self.metadata.items():
-            self._w.add_metadata(name, data)
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
-        self._seq: dict[str, int] = {}
-        self._opened = time.monotonic()
-        self._last_flush = time.monotonic()
+    @property
+    def files(self) -> list[Path]:
+        return self._file.files
 
-    def _schema(self, name: str, schema: dict[str, Any]) -> int:
-        if name not in self._schemas:
-            self._schemas[name] = self._w.register_schema(name, "jsonschema", json.dumps(schema).encode())
-        return self._schemas[name]
+    @property
+    def counts(self) -> dict[str, int]:
+        return self._file.counts
+
+    @property
+    def write_failures(self) -> int:
+        return self._file.write_failures
+
+    @property
+    def records_lost(self) -> int:
+        return self._file.records_lost
 
     def _write(self, topic: str, schema_name: str, schema: dict[str, Any], payload: bytes, log_ns: int,
                pub_ns: int) -> None:
         if self.event_log_time:
             log_ns = pub_ns
-        if self._broken_since is not None and not self._reopen():
-            self.records_lost += 1
-            return
-        try:
-            self._write_record(topic, schema_name, schema, payload, log_ns, pub_ns)
-        except OSError as exc:
-            self._fail(exc)
-            self.records_lost += 1
-
-    def _fail(self, exc: OSError) -> None:
-        """End the file at its last complete chunk and stop writing until :meth:`_reopen`."""
-        self.write_failures += 1
-        log.error("MCAP log %s: write failed (%s); the file ends at its last complete chunk (%d bytes); "
-                  "dropping records until a new file can be opened (retried every %.0f s)",
-                  self.files[-1], exc, self._good_bytes, self.retry_s)
-        try:
-            self._fh.close()
-        except OSError:
-            pass  # its buffer could not be written either: the truncation below removes what did
-        try:
-            os.truncate(self.files[-1], self._good_bytes)
-        except OSError:
-            log.exception("MCAP log %s could not be truncated; `moorwatch recover` reads past its tail",
-                          self.files[-1])
-        self._broken_since = time.monotonic()
-
-    def _reopen(self) -> bool:
-        if time.monotonic() - self._broken_since < self.retry_s:
-            return False
-        try:
-            self._open()
-            self._w.flush()  # the header and metadata on disk, or the disk is still full
-            self._fh.flush()
-        except OSError as exc:
-            # nothing of the new file is usable: remove it (a file with no header is no log)
-            path = self.files.pop()
-            try:
-                self._fh.close()
-            except (OSError, AttributeError):
-                pass
-            try:
-                path.unlink(missing_ok=True)
-            except OSError:
-                log.exception("MCAP log %s could not be removed", path)
-            log.warning("MCAP log: still cannot write (%s); retrying in %.0f s", exc, self.retry_s)
-            self._broken_since = time.monotonic()
-            return False
-        self._good_bytes = self._fh.tell()
-        self._last_flush = time.monotonic()
-        log.warning("MCAP log: writing again, to %s (%d records lost meanwhile)", self.files[-1], self.records_lost)
-        self._broken_since = None
-        return True
-
-    def _write_record(self, topic: str, schema_name: str, schema: dict[str, Any], payload: bytes, log_ns: int,
-                      pub_ns: int) -> None:
-        if topic not in self._channels:
-            self._channels[topic] = self._w.register_channel(topic, "json", self._schema(schema_name, schema))
-        seq = self._seq.get(topic, 0)
-        self._seq[topic] = seq + 1
-        self._w.add_message(self._channels[topic], log_time=log_ns, data=payload, publish_time=pub_ns, sequence=seq)
-        self.counts[topic] = self.counts.get(topic, 0) + 1
-        self._maybe_flush_or_rotate()
-
-    def _maybe_flush_or_rotate(self) -> None:
-        now = time.monotonic()
-        if now - self._last_flush >= self.flush_s:
-            self.flush()
-        if self._broken_since is not None:
-            return
-        if (self.rotate_bytes is not None and self._fh.tell() >= self.rotate_bytes) or (
-                self.rotate_s is not None and now - self._opened >= self.rotate_s):
-            self._finish()
-            if self._broken_since is None:
-                self._open()
+        body = self._schema_json.get(schema_name)
+        if body is None:
+            body = self._schema_json[schema_name] = json.dumps(schema).encode()
+        self._file.write(topic, schema_name, body, payload, log_ns, pub_ns)
 
     # ---- the sink interface --------------------------------------------------------------
     def samples(self, site: str, samples: list[SonicSample], recv_ns: int) -> None:
@@ -290,37 +211,14 @@ class McapSink:
 
     def flush(self) -> None:
         """End the open chunk and write it out, so a crash loses nothing written so far."""
-        if self._broken_since is not None:
-            return
-        try:
-            self._w.flush()  # mcap 1.6: finalises the open chunk
-            self._fh.flush()
-        except OSError as exc:
-            self._fail(exc)
-            return
-        self._good_bytes = self._fh.tell()
-        self._last_flush = time.monotonic()
-
-    def _finish(self) -> None:
-        if self._broken_since is not None:
-            return
-        try:
-            self._w.finish()
-            self._fh.close()
-        except OSError as exc:
-            self._fail(exc)
+        self._file.flush()
 
     def close(self) -> None:
-        self._finish()
+        self._file.close()
 
     def discard(self) -> None:
         """Remove every file this sink wrote (a run that failed leaves nothing behind)."""
-        try:
-            self._fh.close()
-        except OSError:
-            pass
-        for f in self.files:
-            f.unlink(missing_ok=True)
+        self._file.discard()
 
 
 def foxglove_log(a: AlertMessage) -> dict[str, Any]:
