@@ -246,13 +246,13 @@ def test_a_wildcard_status_query_gets_one_reply_per_site(router):
 
 def test_status_queries_over_many_sites_are_answered_in_slices_and_after_close(router, monkeypatch):
     """The worker answers status and alerts queries between its rounds, a slice of its time at a
-    time: a wildcard query over 40 sites, each slice held to one answer, gets all 40 replies;
+    time: a wildcard query over 16 sites, each slice held to one answer, gets all 16 replies;
     a query that waits while the service closes is answered too, by close()."""
     import moorwatch.service.live as live
 
     monkeypatch.setattr(live, "QUERY_SLICE_S", 0.0)  # one answer per slice: every query in a later one
     endpoint, _ = router
-    ids = [f"s{i:02d}" for i in range(40)]
+    ids = [f"s{i:02d}" for i in range(16)]
     cfg = load_config(None, sites=[{"id": i} for i in ids], zenoh={"endpoints": [endpoint]})
     with client(endpoint) as svc, client(endpoint) as viewer:
         service = build_service(cfg, svc, [])

@@ -282,3 +282,19 @@ def test_a_background_log_that_cannot_be_opened_fails_at_start_naming_the_path(t
             McapSink(tmp_path / "adir", background=background)
     with pytest.raises(ValueError, match="opener"):
         McapSink(tmp_path / "y.mcap", background=True, opener=_Disk(10).open)
+
+
+def test_a_background_log_closed_while_its_child_still_flushes_finishes_whole(tmp_path):
+    """close() right after a flush, the child still busy with a large batch: the flush's answer
+    arrives while close() waits for the child's last one, and the file is finished with every
+    record."""
+    sink = McapSink(tmp_path / "busy.mcap", background=True)
+    payload = b'{"x": "' + b"y" * 4000 + b'"}'
+    for k in range(3):
+        for i in range(3000):
+            sink._write("/s/loads", "moorwatch.Loads", {}, payload, 10**9 * k + i, 10**9 * k + i)
+        sink.flush()
+    sink.close()
+    assert sink.counts == {"/s/loads": 9000}
+    with open(tmp_path / "busy.mcap", "rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count == 9000

@@ -329,7 +329,7 @@ class BackgroundFile:
                         break
                     msg = self._conn.recv()
                     self._handle(msg)
-                    if msg[0] == "stats" and msg[2] == how:
+                    if msg[0] == "stats" and msg[2:] == (how,):  # not a flush's answer, still on its way
                         break
             except (EOFError, OSError) as exc:
                 log.error("MCAP log %s: the background writer process ended before finishing its file (%s); "
