@@ -298,3 +298,8 @@ def test_a_background_log_closed_while_its_child_still_flushes_finishes_whole(tm
     assert sink.counts == {"/s/loads": 9000}
     with open(tmp_path / "busy.mcap", "rb") as f:
         assert make_reader(f).get_summary().statistics.message_count == 9000
+    sink.flush()  # after close: nothing to do
+    with pytest.raises(ValueError, match="after the log was closed"):
+        sink._write("/s/loads", "moorwatch.Loads", {}, payload, 0, 0)
+    sink.discard()  # a run that failed after its sinks were closed leaves nothing behind
+    assert not (tmp_path / "busy.mcap").exists()

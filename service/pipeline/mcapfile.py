@@ -237,6 +237,8 @@ class BackgroundFile:
 
     # ---- records in ---------------------------------------------------------------------------
     def write(self, topic: str, schema_name: str, schema: bytes, payload: bytes, log_ns: int, pub_ns: int) -> None:
+        if self._closed:
+            raise ValueError(f"MCAP log {self.base}: a record written after the log was closed")
         if self._inline is not None:
             self._inline.write(topic, schema_name, schema, payload, log_ns, pub_ns)
             return
@@ -297,6 +299,8 @@ class BackgroundFile:
     # ---- flush and end --------------------------------------------------------------------------
     def flush(self) -> None:
         """Hand over what is buffered and have the child end its open chunk."""
+        if self._closed:
+            return
         if self._inline is not None:
             self._inline.flush()
             return
@@ -314,6 +318,9 @@ class BackgroundFile:
         """Hand over the rest, have the child ``how`` ('close': finish the file, 'discard': remove
         its files) and wait for it, at most :data:`CLOSE_S`."""
         if self._closed:
+            if how == "discard":  # after close: the finished files go too
+                for f in self.files:
+                    f.unlink(missing_ok=True)
             return
         self._closed = True
         if self._inline is None:
