@@ -27,6 +27,11 @@ from mcap.writer import CompressionType, Writer
 log = logging.getLogger("moorwatch.service")
 
 
+def numbered(base: Path, n: int) -> Path:
+    """The n-th file of a log at ``base``: ``base`` itself, then ``<stem>.001<suffix>``..."""
+    return base if n == 0 else base.with_name(f"{base.stem}.{n:03d}{base.suffix}")
+
+
 class McapFile:
     """One MCAP log, written here: ``write(topic, schema name, schema JSON, payload, log time,
     publish time)`` per record (times in ns). Rotated to a new numbered file
@@ -57,8 +62,7 @@ class McapFile:
         self._open()
 
     def _open(self) -> None:
-        n = len(self.files)
-        path = self.base if n == 0 else self.base.with_name(f"{self.base.stem}.{n:03d}{self.base.suffix}")
+        path = numbered(self.base, len(self.files))
         self.files.append(path)
         self._good_bytes = 0
         self._fh = self._opener(path, "wb")
@@ -287,10 +291,9 @@ class BackgroundFile:
         lost = sum(1 for r in unsent if r[0] is not None)
         self.records_lost += lost
         n = len(self.files)
-        path = self.base.with_name(f"{self.base.stem}.{n:03d}{self.base.suffix}")
-        while path.exists():
+        while numbered(self.base, n).exists():
             n += 1
-            path = self.base.with_name(f"{self.base.stem}.{n:03d}{self.base.suffix}")
+        path = numbered(self.base, n)
         log.error("MCAP log %s: the background writer process died (%s); %d records lost; writing on in this "
                   "process, to %s (the child's last file may need `moorwatch recover`)", self.base, exc, lost, path)
         self._inline = McapFile(path, **self.kwargs)
@@ -315,48 +318,44 @@ class BackgroundFile:
         self._end("discard")
 
     def _end(self, how: str) -> None:
-        """Hand over the rest, have the child ``how`` ('close': finish the file, 'discard': remove
-        its files) and wait for it, at most :data:`CLOSE_S`."""
-        if self._closed:
-            if how == "discard":  # after close: the finished files go too
-                for f in self.files:
-                    f.unlink(missing_ok=True)
-            return
-        self._closed = True
-        if self._inline is None:
-            self._ship()
-        if self._inline is None and self._send((how,)):
-            end = time.monotonic() + CLOSE_S
-            try:
-                while True:
-                    left = end - time.monotonic()
-                    if left <= 0 or not self._conn.poll(left):
-                        log.error("MCAP log %s: the background writer did not finish within %.0f s", self.base,
-                                  CLOSE_S)
-                        break
-                    msg = self._conn.recv()
-                    self._handle(msg)
-                    if msg[0] == "stats" and msg[2:] == (how,):  # not a flush's answer, still on its way
-                        break
-            except (EOFError, OSError) as exc:
-                log.error("MCAP log %s: the background writer process ended before finishing its file (%s); "
-                          "`moorwatch recover` gives it a footer", self.base, exc)
-        if self._inline is not None:
-            before = [f for f in self.files if f not in self._inline.files]
-            if how == "close":
+        """Hand over the rest, have the child finish the file and wait for it (at most
+        :data:`CLOSE_S`); ``how`` 'discard': then remove every file (also after a close)."""
+        if not self._closed:
+            self._closed = True
+            if self._inline is None:
+                self._ship()
+            if self._inline is None and self._send(("close",)):
+                self._await_close()
+            if self._inline is not None:
+                before = [f for f in self.files if f not in self._inline.files]
                 self._inline.close()
-            else:
-                self._inline.discard()
-            self.files = [*before, *self._inline.files]
-            if how == "discard":
-                for f in self.files:
-                    f.unlink(missing_ok=True)
+                self.files = [*before, *self._inline.files]
+            try:
+                self._proc.wait(10.0)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+            self._conn.close()
+        if how == "discard":
+            for f in self.files:
+                f.unlink(missing_ok=True)
+
+    def _await_close(self) -> None:
+        """The child's answer to 'close' (its final counts), taking what comes before it."""
+        end = time.monotonic() + CLOSE_S
         try:
-            self._proc.wait(10.0)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait()
-        self._conn.close()
+            while True:
+                left = end - time.monotonic()
+                if left <= 0 or not self._conn.poll(left):
+                    log.error("MCAP log %s: the background writer did not finish within %.0f s", self.base, CLOSE_S)
+                    return
+                msg = self._conn.recv()
+                self._handle(msg)
+                if msg[0] == "stats" and msg[2:] == ("close",):  # not a flush's answer, still on its way
+                    return
+        except (EOFError, OSError) as exc:
+            log.error("MCAP log %s: the background writer process ended before finishing its file (%s); "
+                      "`moorwatch recover` gives it a footer", self.base, exc)
 
 
 class _PipeLog(logging.Handler):
@@ -411,10 +410,7 @@ def _child_main() -> None:
         elif kind == "F":
             f.flush()
             conn.send(("stats", _stats(f)))
-        else:
-            if kind == "close":
-                f.close()
-            else:
-                f.discard()
+        else:  # 'close'
+            f.close()
             conn.send(("stats", _stats(f), kind))
             return

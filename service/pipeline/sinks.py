@@ -129,8 +129,6 @@ class McapSink:
         if log_time not in ("received", "event"):
             raise ValueError(f"log_time {log_time!r}: expected 'received' or 'event'")
         self.event_log_time = log_time == "event"
-        self.base = Path(path)
-        self.flush_s = flush_s
         args = dict(metadata=metadata, flush_s=flush_s, rotate_bytes=rotate_bytes, rotate_s=rotate_s,
                     chunk_size=chunk_size, retry_s=retry_s)
         if background and opener is not open:
