@@ -39,24 +39,26 @@ from moorwatch.service.pipeline.site import LoadJob, SiteLoads, SitePipeline, co
 
 log = logging.getLogger("moorwatch.service")
 _TIME_NS = operator.attrgetter("time_ns")
+_FIELDS = operator.attrgetter("time_ns", "u_m_s", "v_m_s", "w_m_s", "temperature_k", "diagnostic", "valid")
 
 
 def to_batch(samples: list[SonicSample]) -> SampleBatch:
     """Valid wire samples as the estimator's :class:`moorwatch.model.wind.SampleBatch`."""
     n = len(samples)
-    t = np.fromiter([s.time_ns for s in samples], dtype=np.int64, count=n)
-    uvw = np.array([(s.u_m_s, s.v_m_s, s.w_m_s) for s in samples], dtype=float).reshape(n, 3)
-    extra = [(s.temperature_k, s.diagnostic, s.valid) for s in samples]
+    if n == 0:
+        return SampleBatch.of([], [], [], [])
+    # the seven fields of every sample in one pass (attrgetter and zip in C, no per-sample tuple
+    # built in Python), each column straight into its array: the same values as field by field
+    t, u, v, w, temp_l, diag_l, valid_l = zip(*map(_FIELDS, samples), strict=True)
     temp = diag = valid = None
-    if any(x != (None, None, None) for x in extra):  # a vendor's optional fields, where given
-        temp_l, diag_l, valid_l = zip(*extra, strict=True)
-        if any(v is not None for v in temp_l):
-            temp = np.array([np.nan if v is None else v for v in temp_l], dtype=float)
-        if any(v is not None for v in diag_l):
-            diag = np.array([0 if v is None else v for v in diag_l], dtype=np.int64)
-        if any(v is not None for v in valid_l):
-            valid = np.array([True if v is None else v for v in valid_l], dtype=bool)
-    return SampleBatch(t, uvw[:, 0], uvw[:, 1], uvw[:, 2], temp, diag, valid)
+    if temp_l.count(None) != n:  # a vendor's optional fields, where given
+        temp = np.array([np.nan if x is None else x for x in temp_l], dtype=float)
+    if diag_l.count(None) != n:
+        diag = np.array([0 if x is None else x for x in diag_l], dtype=np.int64)
+    if valid_l.count(None) != n:
+        valid = np.array([True if x is None else x for x in valid_l], dtype=bool)
+    return SampleBatch(np.array(t, dtype=np.int64), np.array(u, dtype=float), np.array(v, dtype=float),
+                       np.array(w, dtype=float), temp, diag, valid)
 
 
 def to_blocks(messages: list[list[SonicSample]]) -> tuple[SampleBatch, list[int]] | None:
