@@ -545,6 +545,52 @@ def fit(problem: Problem, start: dict[str, float] | None = None, *, global_searc
                      sol.message)
 
 
+def random_search(problem: Problem, start: dict[str, float] | None = None, *, evaluations: int = 10_000,
+                  seed: int = 1, description_weight: float = 1.0,
+                  progress: Callable[[str, int, float], None] | None = None) -> FitResult:
+    """A seeded (1+1) random search from ``start``: ``evaluations`` trials, each moving one to
+    four parameters (at most all) at random by a normal step whose standard deviation is a
+    share of their bounded range drawn log-uniformly from 0.3 % to 15 % (solver coordinates,
+    clipped to the bounds), kept where it lowers the cost. The cost is 1/2 sum r^2 of
+    :meth:`Problem.residuals` with the description residuals times ``description_weight``:
+    where the hinge residuals of mode descriptions flip between orderings of near modes (a
+    veering pair), least squares has no slope to follow and the priors' pull can outweigh
+    them; a weight above 1 lets the search trade the soft priors for the acceptance criteria.
+    Deterministic for a seed. The returned ``cost`` is the weighted one; ``jacobian`` is
+    empty."""
+    lo, hi = problem.bounds()
+    values = dict(problem.initial_values())
+    if start:
+        unknown = sorted(set(start) - set(values))
+        if unknown:
+            raise CalibrationError(f"start: unknown parameters {unknown}")
+        values.update(start)
+    if not (evaluations >= 0 and math.isfinite(description_weight) and description_weight > 0):
+        raise CalibrationError(f"random search: evaluations = {evaluations!r}, description_weight = "
+                               f"{description_weight!r}: expected evaluations >= 0 and a weight > 0")
+    w = np.array([description_weight if "description" in label else 1.0 for label in problem.residual_labels()])
+    x = problem.encode(values)
+    r = problem.residuals(x) * w
+    cost = 0.5 * float(r @ r)
+    rng = np.random.default_rng(seed)
+    lo_s, hi_s = math.log(0.003), math.log(0.15)
+    for k in range(1, evaluations + 1):
+        y = x.copy()
+        m = min(int(rng.integers(1, 5)), x.size)
+        sel = rng.choice(x.size, size=m, replace=False)
+        step = math.exp(rng.uniform(lo_s, hi_s))
+        y[sel] += rng.normal(0.0, step, m) * (hi[sel] - lo[sel])
+        y = np.clip(y, lo, hi)
+        ry = problem.residuals(y) * w
+        cy = 0.5 * float(ry @ ry)
+        if cy < cost:
+            x, cost, r = y, cy, ry
+        if progress is not None:
+            progress("random search", k, cost)
+    return FitResult(problem.decode(x), x, cost, r, np.zeros((r.size, 0)), problem.evaluations,
+                     f"{evaluations} trials")
+
+
 # ---- uncertainty and identifiability ---------------------------------------------------------
 @dataclass(frozen=True)
 class Identifiability:
@@ -635,5 +681,5 @@ def identifiability(problem: Problem, result: FitResult) -> Identifiability:
 __all__ = [
     "CalibrationError", "Evaluation", "FitResult", "Identifiability", "ModeTarget", "Parameter", "Problem",
     "RmsTarget", "StaticTarget", "Targets", "WindSpec", "description_residuals", "fit", "identifiability", "jacobian",
-    "parse_parameters", "parse_targets", "path_builder",
+    "parse_parameters", "parse_targets", "path_builder", "random_search",
 ]

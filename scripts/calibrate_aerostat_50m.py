@@ -28,7 +28,15 @@ sys.path.insert(0, str(ROOT))
 
 from moorwatch.model.aero import estimate_coefficients, lamb_coefficients  # noqa: E402
 from moorwatch.model.analysis import analyze, prepare  # noqa: E402
-from moorwatch.model.calibration import FitResult, Parameter, Problem, fit, identifiability, parse_targets  # noqa: E402
+from moorwatch.model.calibration import (  # noqa: E402
+    FitResult,
+    Parameter,
+    Problem,
+    fit,
+    identifiability,
+    parse_targets,
+    random_search,
+)
 from moorwatch.model.spec import parse_model_dict  # noqa: E402
 from moorwatch.model.turbulence import WindState  # noqa: E402
 from moorwatch.service.cli.calibrate import identifiability_table  # noqa: E402
@@ -417,6 +425,11 @@ def main() -> None:
     ap.add_argument("--acceptance", action="store_true",
                     help="fit the acceptance criteria themselves (hinge residuals, zero inside 80 %% of each "
                          "tolerance; the descriptions with a 0.015 margin on every energy share they compare)")
+    ap.add_argument("--search", type=int, default=0, metavar="N",
+                    help="instead of least squares, a seeded random search of N trials from the start (--seed; "
+                         "model.calibration.random_search), on the acceptance criteria")
+    ap.add_argument("--description-weight", type=float, default=1.0,
+                    help="with --search: the weight of the mode descriptions' residuals (1)")
     ap.add_argument("--start", help="a parameters JSON file to start from instead of the stored one")
     ap.add_argument("--options", action="store_true",
                     help="print the RMS loads with each model-file option beyond the paper switched on")
@@ -444,11 +457,17 @@ def main() -> None:
             print(f"continuation {k}/{args.continuation}: RMS targets {100 * frac:.0f} % of the way, cost "
                   f"{step.cost:.4g}", flush=True)
         prob = problem(start, hinge)
-        res = fit(prob, start, global_search=args.global_search,
-                  subset=args.subset.split(",") if args.subset else None, seed=args.seed, popsize=args.popsize,
-                  generations=args.generations, max_evaluations=args.max_evaluations, workers=args.workers,
-                  progress=progress)
-        print(f"fit: cost {res.cost:.4g}, {res.evaluations} evaluations ({res.status})", flush=True)
+        if args.search:  # instead of least squares (its restarts too)
+            res = random_search(prob, start, evaluations=args.search, seed=args.seed,
+                                description_weight=args.description_weight, progress=progress)
+            print(f"random search: cost {res.cost:.4g} ({res.status})", flush=True)
+            args.restarts = 0
+        else:
+            res = fit(prob, start, global_search=args.global_search,
+                      subset=args.subset.split(",") if args.subset else None, seed=args.seed, popsize=args.popsize,
+                      generations=args.generations, max_evaluations=args.max_evaluations, workers=args.workers,
+                      progress=progress)
+            print(f"fit: cost {res.cost:.4g}, {res.evaluations} evaluations ({res.status})", flush=True)
         rng = np.random.default_rng(args.seed)
         lo, hi = prob.bounds()
         for k in range(args.restarts):  # seeded perturbations of the best point, each polished

@@ -19,6 +19,7 @@ from moorwatch.model.calibration import (
     parse_parameters,
     parse_targets,
     path_builder,
+    random_search,
 )
 from moorwatch.model.spec import parse_model_dict, parse_model_toml
 from moorwatch.model.turbulence import WindState
@@ -116,6 +117,30 @@ set = ["trusses.line_1.mass_per_length_kg_m"]
     assert ident.relative_sd[j] == pytest.approx(0.1, rel=0.2)
 
 
+def test_the_random_search_lowers_the_cost_the_same_way_for_a_seed(base):
+    truth = _true_values(base)
+    params = parse_parameters(_parameters_text(truth, 1.3))
+    problem = Problem(path_builder(base, params), params, parse_targets(_targets_text(base)))
+    x0 = problem.encode(problem.initial_values())
+    start_cost = problem.cost(x0)
+    seen: list[float] = []
+    a = random_search(problem, evaluations=40, seed=3, progress=lambda stage, n, best: seen.append(best))
+    b = random_search(problem, evaluations=40, seed=3)
+    assert a.values == b.values and a.cost == b.cost  # a seed gives the same search
+    assert len(seen) == 40 and all(later <= earlier for earlier, later in zip(seen, seen[1:], strict=False))
+    assert a.cost < 0.5 * start_cost  # 40 trials from 30 % off on three parameters
+    assert a.cost == pytest.approx(problem.cost(a.x), rel=1e-12)  # the cost of the point returned
+    lo, hi = problem.bounds()
+    assert np.all(a.x >= lo) and np.all(a.x <= hi)
+    # the weight multiplies only the description residuals: none here, so the same search
+    c = random_search(problem, evaluations=40, seed=3, description_weight=10.0)
+    assert c.values == a.values
+    with pytest.raises(CalibrationError, match="description_weight = 0.0"):
+        random_search(problem, evaluations=10, description_weight=0.0)
+    with pytest.raises(CalibrationError, match="unknown parameters"):
+        random_search(problem, {"nope": 1.0}, evaluations=1)
+
+
 def test_the_calibrate_command_writes_a_valid_model_and_a_report(base, tmp_path, capsys):
     truth = _true_values(base)
     model = tmp_path / "model.toml"
@@ -138,6 +163,12 @@ def test_the_calibrate_command_writes_a_valid_model_and_a_report(base, tmp_path,
     assert main(["calibrate", str(model), "--parameters", str(params), "--targets", str(targets), "--out",
                  str(out)]) == 2
     assert "exists" in capsys.readouterr().err
+    # a random search after the least squares: from its point, so never worse
+    again = tmp_path / "searched.toml"
+    rep2 = tmp_path / "fit2.json"
+    assert main(["calibrate", str(model), "--parameters", str(params), "--targets", str(targets), "--out", str(again),
+                 "--report", str(rep2), "--max-evaluations", "40", "--search", "8", "--seed", "2"]) == 0
+    assert json.loads(rep2.read_text())["cost"] <= report["cost"]
 
 
 @pytest.mark.parametrize("edit,needle", [

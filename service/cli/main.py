@@ -222,6 +222,12 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--popsize", type=int, default=8, help="the global search's population per parameter")
     ca.add_argument("--generations", type=int, default=50, help="the global search's generations at most")
     ca.add_argument("--max-evaluations", type=int, default=200, help="least-squares iterations at most (200)")
+    ca.add_argument("--search", type=int, default=0, metavar="N",
+                    help="then a seeded random search of N trials (--seed) from the least squares' point, kept "
+                         "where each lowers the cost: for mode descriptions, whose residuals least squares "
+                         "cannot follow across near modes")
+    ca.add_argument("--description-weight", type=float, default=1.0,
+                    help="with --search: the weight of the mode descriptions' residuals (default 1)")
 
     rr_ = sub.add_parser("report", help="a log's wind, alerts and probabilities: PNG plots and an HTML page")
     rr_.add_argument("log", nargs="+", metavar="LOG.mcap", help="the log(s) of one run, in order")
