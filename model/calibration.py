@@ -493,6 +493,17 @@ def _subset_cost(z: Array, problem: Problem, x_full: Array, idx: list[int]) -> f
     return problem.cost(x)
 
 
+def _start_values(problem: Problem, start: dict[str, float] | None) -> dict[str, float]:
+    """The parameters' initial values, updated with ``start`` (every name must be a parameter)."""
+    values = dict(problem.initial_values())
+    if start:
+        unknown = sorted(set(start) - set(values))
+        if unknown:
+            raise CalibrationError(f"start: unknown parameters {unknown}")
+        values.update(start)
+    return values
+
+
 def fit(problem: Problem, start: dict[str, float] | None = None, *, global_search: bool = False,
         subset: list[str] | None = None, seed: int = 1, popsize: int = 8, generations: int = 100,
         max_evaluations: int = 2000, workers: int = 1,
@@ -502,12 +513,7 @@ def fit(problem: Problem, start: dict[str, float] | None = None, *, global_searc
     parameters; the rest held) comes first; then bounded least squares over every parameter.
     ``progress(stage, evaluations, best_cost)`` is called as the fit goes."""
     lo, hi = problem.bounds()
-    values = dict(problem.initial_values())
-    if start:
-        unknown = sorted(set(start) - set(values))
-        if unknown:
-            raise CalibrationError(f"start: unknown parameters {unknown}")
-        values.update(start)
+    values = _start_values(problem, start)
     x0 = np.clip(problem.encode(values), lo, hi)
     names = [p.name for p in problem.parameters]
     best = [math.inf]
@@ -559,12 +565,7 @@ def random_search(problem: Problem, start: dict[str, float] | None = None, *, ev
     Deterministic for a seed. The returned ``cost`` is the weighted one; ``jacobian`` is
     empty."""
     lo, hi = problem.bounds()
-    values = dict(problem.initial_values())
-    if start:
-        unknown = sorted(set(start) - set(values))
-        if unknown:
-            raise CalibrationError(f"start: unknown parameters {unknown}")
-        values.update(start)
+    values = _start_values(problem, start)
     if not (evaluations >= 0 and math.isfinite(description_weight) and description_weight > 0):
         raise CalibrationError(f"random search: evaluations = {evaluations!r}, description_weight = "
                                f"{description_weight!r}: expected evaluations >= 0 and a weight > 0")
