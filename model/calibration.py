@@ -326,6 +326,9 @@ class Evaluation:
     static: Array
     rms: Array
     results: tuple[AnalysisResult, ...]
+    #: per mode target, the relative gap ln(w_next / w) and ln(w / w_prev) to its neighbours, the
+    #: smaller (inf where it has none); empty unless the problem asks for a separation
+    gaps: Array = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass
@@ -340,6 +343,11 @@ class Problem:
     #: form, each target residual r becomes max(0, |r| - h) / (1 - h) (zero within h of its
     #: tolerance, 1 at the tolerance), so that the fit stops improving a target once inside.
     hinge: float | None = None
+    #: None, or a relative frequency gap (0.02: 2 %) that every described mode must keep from its
+    #: neighbours (a hinge residual each, "(separation)"): two modes that do not couple (the
+    #: vertical and the lateral plane of a symmetric model) cross without veering, and at a
+    #: crossing which of them takes the place, and the description, is a coin toss
+    separation: float | None = None
     evaluations: int = field(default=0, init=False)
 
     def __post_init__(self) -> None:
@@ -355,6 +363,8 @@ class Problem:
                                            f"expected one of {sorted(outputs)}")
         structure = prepare(spec)
         n_modes = structure.n
+        if self.separation is not None and not (math.isfinite(self.separation) and self.separation > 0):
+            raise CalibrationError(f"separation = {self.separation!r}: expected a relative gap > 0 (0.02: 2 %)")
         for t in self.targets.modes:
             if t.number > n_modes:
                 raise CalibrationError(f"targets: mode number {t.number}: the model has {n_modes} modes")
@@ -393,6 +403,8 @@ class Problem:
         structure: Structure = prepare(self.spec(values))
         t = self.targets
         need = max((m.number for m in t.modes), default=0)
+        if self.separation is not None:  # the next mode above the last target too
+            need = min(need + 1, structure.n)
         results = [analyze(structure, w, t.method, describe_modes=0, report_modes=need) for w in self._winds]
         first = results[0]
         idx = [m.number - 1 for m in t.modes]
@@ -404,7 +416,12 @@ class Problem:
         ze = first.modes.damping_ratio[idx] if idx else np.zeros(0)
         described = tuple(describe_shares(sh, bool(first.modes.rigid[i])) if sh else ""
                           for sh, i in zip(shares, idx, strict=True))
-        return Evaluation(om, ze, described, shares, static, rms, tuple(results))
+        gaps = np.zeros(0)
+        if self.separation is not None:
+            w = first.modes.omega_rad_s
+            gaps = np.array([min(math.log(w[i + 1] / w[i]) if i + 1 < w.size else math.inf,
+                                 math.log(w[i] / w[i - 1]) if i > 0 and w[i - 1] > 0 else math.inf) for i in idx])
+        return Evaluation(om, ze, described, shares, static, rms, tuple(results), gaps)
 
     def target_residuals(self, ev: Evaluation, hinge: float | None = None) -> Array:
         """The targets' normalised residuals, in the order of :meth:`residual_labels`; with
@@ -415,12 +432,15 @@ class Problem:
             return x if h is None else math.copysign(max(0.0, abs(x) - h) / (1.0 - h), x)
 
         r: list[float] = []
-        for m, om, ze, sh in zip(self.targets.modes, ev.omega_rad_s, ev.damping_ratio, ev.shares, strict=True):
+        for k, (m, om, ze, sh) in enumerate(zip(self.targets.modes, ev.omega_rad_s, ev.damping_ratio, ev.shares,
+                                                 strict=True)):
             r.append(cut(math.log(max(om, 1e-9) / m.omega_rad_s) / math.log1p(m.omega_tolerance)))
             if m.damping_ratio is not None:
                 r.append(cut((ze - m.damping_ratio) / m.damping_tolerance))  # type: ignore[operator]
             if m.description:
                 r += [0.1 * v for v in description_residuals(sh, m.description)]
+                if self.separation is not None:  # in the descriptions' units: 0.1 per point of a per cent short
+                    r.append(0.1 * max(0.0, self.separation - float(ev.gaps[k])) / 0.01)
         for s, v in zip(self.targets.static, ev.static, strict=True):
             r.append(cut((v - s.value) / s.tolerance))
         for s, v in zip(self.targets.rms, ev.rms, strict=True):
@@ -445,6 +465,8 @@ class Problem:
                 out.append(f"mode {m.number} damping")
             if m.description:
                 out += [f"mode {m.number} description ({k})" for k in ("lead", "second", "third")]
+                if self.separation is not None:
+                    out.append(f"mode {m.number} description (separation)")
         out += [f"static {s.output}" for s in self.targets.static]
         out += [f"rms {s.output}" for s in self.targets.rms]
         out += [f"prior {p.name}" for p in self.parameters if p.prior_centre is not None]

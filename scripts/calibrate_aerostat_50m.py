@@ -343,7 +343,8 @@ def evaluate(p: dict[str, float], describe: int = 0):
     return analyze(prepare(spec), WIND, "complex", describe_modes=describe)
 
 
-def problem(start: dict[str, float], hinge: float | None, toward: float = 1.0) -> Problem:
+def problem(start: dict[str, float], hinge: float | None, toward: float = 1.0,
+            separation: float | None = None) -> Problem:
     """The calibration problem from ``start``. ``toward`` < 1 moves the RMS targets only that
     far (geometrically) from the start's own RMS values to the paper's: a continuation that
     follows the fit from a model that meets Table 2 to one that also meets Table 3's RMS."""
@@ -353,7 +354,7 @@ def problem(start: dict[str, float], hinge: float | None, toward: float = 1.0) -
         rms = tuple(t.model_copy(update={"value": now.load(t.output).rms ** (1 - toward) * t.value**toward})
                     for t in targets.rms)
         targets = targets.model_copy(update={"rms": rms})
-    return Problem(build, parameters(start), targets, "aerostat_50m", hinge=hinge)
+    return Problem(build, parameters(start), targets, "aerostat_50m", hinge=hinge, separation=separation)
 
 
 def report(p: dict[str, float]) -> str:
@@ -430,6 +431,9 @@ def main() -> None:
                          "model.calibration.random_search), on the acceptance criteria")
     ap.add_argument("--description-weight", type=float, default=1.0,
                     help="with --search: the weight of the mode descriptions' residuals (1)")
+    ap.add_argument("--separation", type=float,
+                    help="each described mode's relative frequency gap to its neighbours at least this (0.02), "
+                         "so that no description rests on the order of two crossing modes")
     ap.add_argument("--start", help="a parameters JSON file to start from instead of the stored one")
     ap.add_argument("--options", action="store_true",
                     help="print the RMS loads with each model-file option beyond the paper switched on")
@@ -456,7 +460,7 @@ def main() -> None:
             start = step.values
             print(f"continuation {k}/{args.continuation}: RMS targets {100 * frac:.0f} % of the way, cost "
                   f"{step.cost:.4g}", flush=True)
-        prob = problem(start, hinge)
+        prob = problem(start, hinge, separation=args.separation)
         if args.search:  # instead of least squares (its restarts too)
             res = random_search(prob, start, evaluations=args.search, seed=args.seed,
                                 description_weight=args.description_weight, progress=progress)

@@ -237,6 +237,32 @@ def test_the_default_models_targets_file_parses_and_names_its_outputs(default_st
     assert math.isclose(t.wind.mean_speed_m_s, 20.0)
 
 
+def test_a_separation_keeps_described_modes_apart_from_their_neighbours(base):
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "model" / "data" / "aerostat_50m.targets.toml").read_text()
+    truth = _true_values(base)
+    params = parse_parameters(_parameters_text(truth, 1.0))
+    plain = Problem(path_builder(base, params), params, parse_targets(text))
+    values = plain.initial_values()
+    ev = plain.evaluate(values)
+    res = analyze(prepare(parse_model_dict(base)), WindState(20.0, 1.5), describe_modes=0, report_modes=11)
+    w = res.modes.omega_rad_s
+    gap10 = min(math.log(w[10] / w[9]), math.log(w[9] / w[8]))  # mode 10's nearer neighbour
+    wide = Problem(path_builder(base, params), params, parse_targets(text), separation=gap10 + 0.01)
+    ew = wide.evaluate(values)
+    assert ew.gaps[9] == pytest.approx(gap10, rel=1e-9)
+    labels = wide.residual_labels()
+    assert len(labels) == len(plain.residual_labels()) + 10  # one per described mode
+    r = dict(zip(labels, wide.target_residuals(ew), strict=False))
+    assert r["mode 10 description (separation)"] == pytest.approx(0.1 * 0.01 / 0.01, rel=1e-6)  # 1 point short
+    # the other residuals are those of the problem without it
+    r0 = dict(zip(plain.residual_labels(), plain.target_residuals(ev), strict=False))
+    assert all(r[k] == v for k, v in r0.items())
+    with pytest.raises(CalibrationError, match="separation = -0.1"):
+        Problem(path_builder(base, params), params, parse_targets(text), separation=-0.1)
+
+
 def test_the_shipped_example_files_calibrate_the_default_model(base, tmp_path):
     """docs/calibration/*.toml, as the README shows them: valid, and a short fit runs on them
     without getting worse and within the declared bounds."""
