@@ -427,8 +427,8 @@ def main() -> None:
                     help="fit the acceptance criteria themselves (hinge residuals, zero inside 80 %% of each "
                          "tolerance; the descriptions with a 0.015 margin on every energy share they compare)")
     ap.add_argument("--search", type=int, default=0, metavar="N",
-                    help="instead of least squares, a seeded random search of N trials from the start (--seed; "
-                         "model.calibration.random_search), on the acceptance criteria")
+                    help="instead of least squares and its restarts, a seeded random search of N trials from "
+                         "the start (--seed; model.calibration.random_search), on the same cost")
     ap.add_argument("--description-weight", type=float, default=1.0,
                     help="with --search: the weight of the mode descriptions' residuals (1)")
     ap.add_argument("--separation", type=float,
@@ -465,7 +465,6 @@ def main() -> None:
             res = random_search(prob, start, evaluations=args.search, seed=args.seed,
                                 description_weight=args.description_weight, progress=progress)
             print(f"random search: cost {res.cost:.4g} ({res.status})", flush=True)
-            args.restarts = 0
         else:
             res = fit(prob, start, global_search=args.global_search,
                       subset=args.subset.split(",") if args.subset else None, seed=args.seed, popsize=args.popsize,
@@ -474,7 +473,7 @@ def main() -> None:
             print(f"fit: cost {res.cost:.4g}, {res.evaluations} evaluations ({res.status})", flush=True)
         rng = np.random.default_rng(args.seed)
         lo, hi = prob.bounds()
-        for k in range(args.restarts):  # seeded perturbations of the best point, each polished
+        for k in range(0 if args.search else args.restarts):  # seeded perturbations of the best point, polished
             x = np.clip(res.x + rng.normal(0.0, args.restart_scale, res.x.size) * (hi - lo), lo, hi)
             trial = fit(prob, prob.decode(x), max_evaluations=args.max_evaluations, progress=progress)
             print(f"restart {k + 1}/{args.restarts}: cost {trial.cost:.4g} (best {min(res.cost, trial.cost):.4g})",
