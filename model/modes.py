@@ -83,7 +83,8 @@ def solve_modes(k: Array, m: Array, driver: EigenDriver = "gvd") -> tuple[Array,
     return lam, sc[:, None] * psi
 
 
-def check_constrained(structure: Structure, lam: Array, phi: Array, k: Array | None = None) -> Array:
+def check_constrained(structure: Structure, lam: Array, phi: Array, k: Array | None = None,
+                      sizes: Array | None = None) -> Array:
     """Which modes have zero stiffness; raises :class:`UnconstrainedError` unless each is the
     rigid rotation about the bearing axis, and :class:`ModelError` for negative stiffness.
 
@@ -92,7 +93,8 @@ def check_constrained(structure: Structure, lam: Array, phi: Array, k: Array | N
     test independent of the stiffest DOF of the model. The candidates for that test, and the
     bound below which an eigenvalue is negative rather than rounding, are set against the
     largest eigenvalue of the system (max K_ii / M_ii estimates it when ``k`` is given), so that
-    they do not depend on how many of its modes ``lam`` holds."""
+    they do not depend on how many of its modes ``lam`` holds. ``sizes`` (r,): those sums when
+    the caller has them (:func:`term_sizes`)."""
     scale = float(np.max(np.abs(lam), initial=0.0))
     if k is not None:
         dm = np.diag(structure.m)
@@ -103,8 +105,8 @@ def check_constrained(structure: Structure, lam: Array, phi: Array, k: Array | N
     if k is None:
         rigid[cand] = lam[cand] < 1e-12 * scale
     elif cand.size:
-        a = np.abs(phi[:, cand])  # every candidate's sum |K_ij phi_i phi_j| in one product
-        rigid[cand] = lam[cand] <= ZERO_TOL * np.einsum("ij,ij->j", a, np.abs(k) @ a)
+        size = sizes[cand] if sizes is not None else term_sizes(k, phi[:, cand])
+        rigid[cand] = lam[cand] <= ZERO_TOL * size
     m = structure.m
     r = structure.rigid_yaw
     r_norm = float(r @ m @ r)
@@ -259,10 +261,54 @@ def low_modes_of(structure: Structure, k: Array, c: Array, omega_max_rad_s: floa
     return _modes(structure, k, c, lam, phi, n_describe), chol
 
 
+# A mode's quotient phi^T K phi is re-evaluated in extended precision where it is below this
+# fraction f of sum |K_ij phi_i phi_j|. Evaluated in double, the frequency's rounding was
+# measured at 0.006 to 0.12 eps / f (the weathervane mode from 0.3 to 45 m/s; 1.6e-7 at
+# f = 3e-11), so below 1e-8 it would pass 2.6e-9; above, the long double's cost (about 0.05 ms a
+# mode) buys nothing the loads could show. In practice: the weathervane mode in light to
+# moderate wind.
+CANCEL_TOL = 1e-8
+
+
+def term_sizes(k: Array, phi: Array) -> Array:
+    """sum_ij |K_ij phi_i phi_j| (r,) of each column of ``phi`` (n, r): the size of the terms
+    whose sum is its quotient's numerator phi^T K phi, in one product."""
+    a = np.abs(phi)
+    return np.einsum("ij,ij->j", a, np.abs(k) @ a)
+
+
+def sharpen_quotients(k: Array, m: Array, lam: Array, phi: Array, sizes: Array | None = None) -> Array:
+    """The eigenvalues ``lam`` (r,) rad^2/s^2 of the mass-normalised ``phi`` (n, r), with those
+    whose Rayleigh quotient phi^T K phi / phi^T M phi cancels (below ``CANCEL_TOL`` of the sum
+    of its terms' sizes) recomputed with numpy's long double. The quotient's error is second
+    order in the shape's but first order in the rounding of its sum: in light wind the
+    weathervane mode's omega^2 is 3e-11 of the sum, and double evaluation left 1.6e-7 on its
+    frequency (tests/test_modes.py checks 1e-9 against inverse iteration in long double).
+    ``sizes``: :func:`term_sizes` of ``phi`` when the caller has them."""
+    if sizes is None:
+        sizes = term_sizes(k, phi)
+    sel = np.flatnonzero(np.abs(lam) < CANCEL_TOL * sizes)
+    if sel.size == 0:
+        return lam
+    # the sum over K's nonzeros only (a banded element matrix: about a sixteenth of its entries)
+    idx = np.flatnonzero(k != 0)
+    r, c = np.divmod(idx, k.shape[1])
+    kv = k.ravel()[idx].astype(np.longdouble)
+    out = lam.copy()
+    for j in sel:
+        x = phi[:, j]
+        xl = x.astype(np.longdouble)
+        out[j] = float(np.dot(kv * np.take(xl, r), np.take(xl, c)) / (x @ (m @ x)))  # mass: no cancellation
+    return out
+
+
 def _modes(structure: Structure, k: Array, c: Array, lam: Array, phi: Array, n_describe: int) -> Modes:
     """:class:`Modes` from eigenpairs (``lam`` (r,) rad^2/s^2, ``phi`` (n, r) mass-normalised):
-    the rigid ones found, the lowest ``n_describe`` described, the damping ``c`` projected."""
-    rigid = check_constrained(structure, lam, phi, k)
+    the cancelling quotients sharpened (:func:`sharpen_quotients`), the rigid ones found, the
+    lowest ``n_describe`` described, the damping ``c`` projected."""
+    sizes = term_sizes(k, phi)
+    lam = sharpen_quotients(k, structure.m, lam, phi, sizes)
+    rigid = check_constrained(structure, lam, phi, k, sizes)
     omega = np.sqrt(np.clip(lam, 0.0, None))
     omega[rigid] = 0.0
     desc = tuple(describe_mode(structure, phi[:, i], bool(rigid[i])) if i < n_describe else ""

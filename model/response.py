@@ -30,26 +30,53 @@ CArray = NDArray[np.complex128]
 def frequency_grid(omega_modes_rad_s: Array, zeta_modes: Array, omega_min_rad_s: float = 1e-3,
                    omega_max_rad_s: float = 200.0, n_base: int = 240, n_peak: int = 41,
                    span: float = 12.0) -> Array:
-    """A sorted grid (rad/s) that resolves every modal peak: ``n_base`` log-spaced points over
-    [omega_min, omega_max] plus, around each mode w_i below omega_max, ``n_peak`` points spread
-    sinh-wise over +-max(``span`` half-power half-widths, 5 % of w_i), b_i = max(zeta_i, 1e-7) w_i:
-    densest at the peak, and reaching out to where the base grid is fine enough for the tails
-    of even a lightly damped mode. Zero-frequency modes add no points."""
-    base = np.exp(np.linspace(np.log(omega_min_rad_s), np.log(omega_max_rad_s), n_base))
-    base[[0, -1]] = omega_min_rad_s, omega_max_rad_s  # the ends exact, as np.geomspace sets them
+    """A sorted grid (rad/s) over [omega_min, omega_max] that resolves every modal peak and
+    whose spacing changes smoothly from point to point, so that Simpson's rule on it
+    (:func:`moorwatch.model.moments.quadrature_weights`) keeps its order.
+
+    The points are equally spaced in N(w), the integral of a point density (points per rad/s)
+
+        rho(w) = (n_base - 1) / (w ln(omega_max / omega_min))
+                 + sum_i k_i [ (b_i^2 + (w - w_i)^2)^-1/2 - (R_i^2 + (w - w_i)^2)^-1/2 ],
+
+    a log-spaced base of about ``n_base`` points plus, around each peak w_i below omega_max
+    (``omega_modes_rad_s``, with ``zeta_modes`` its relative half-width: a mode's frequency and
+    damping ratio, or a pole's from :func:`pole_peaks`; b_i = max(zeta_i, 1e-7) w_i, capped at
+    w_i, its half-power half-width), the density of ``n_peak`` points spread sinh-wise over
+    +-R_i = +-max(``span`` b_i, 5 % of w_i): spacing about b_i / k_i at the peak, k_i =
+    (n_peak - 1) / (2 asinh(R_i / b_i)), falling off beyond R_i as |w - w_i|^-3. Near peaks add
+    their densities. Peaks at zero frequency add nothing. With no peaks the grid is
+    ``n_base`` log-spaced points.
+
+    Why not the union of a log grid and a cluster per mode: where the two interleave, adjacent
+    intervals differed up to 160 times and Simpson's weights turned negative: on a lightly damped
+    model, 0.17 % of an RMS (docs/model.md, step 7).
+    """
     w = np.asarray(omega_modes_rad_s, float)
     z = np.asarray(zeta_modes, float)
     sel = (w > 0) & (w < omega_max_rad_s)
     w, z = w[sel], z[sel]
     b = np.maximum(np.minimum(np.where(np.isfinite(z), z, 1.0), 1.0), 1e-7) * w
-    # reach at least +-5 % of w_i, where the base grid's spacing takes over the tails
-    a = np.arcsinh(np.maximum(span, 0.05 * w / b))
+    reach = np.maximum(span * b, 0.05 * w)
+    a = np.arcsinh(reach / b)
+    k = (n_peak - 1) / (2.0 * a)
+    # the auxiliary points on which N(w) is integrated: a log grid and a sinh cluster per peak
+    # (each feature of rho resolved), merged where closer than a relative 1e-9
+    base = np.exp(np.linspace(np.log(omega_min_rad_s), np.log(omega_max_rad_s), n_base))
     pts = w[:, None] + b[:, None] * np.sinh(np.linspace(-a, a, n_peak, axis=1))  # (modes, n_peak)
-    parts = [base, pts[(pts > omega_min_rad_s) & (pts < omega_max_rad_s)]]
-    grid = np.sort(np.concatenate(parts))
-    # merge points closer than a relative 1e-9 (duplicates, from overlapping peaks, included)
-    keep = np.concatenate([[True], np.diff(grid) > 1e-9 * grid[1:]])
-    return grid[keep]
+    x = np.sort(np.concatenate([base, pts[(pts > omega_min_rad_s) & (pts < omega_max_rad_s)],
+                                [omega_min_rad_s, omega_max_rad_s]]))
+    x = x[np.concatenate([[True], np.diff(x) > 1e-9 * x[1:]])]
+    # N(x): the base's part exactly, the peaks' by trapezoids on the auxiliary points
+    n_of_x = (n_base - 1) * np.log(x / omega_min_rad_s) / np.log(omega_max_rad_s / omega_min_rad_s)
+    if w.size:
+        d2 = (x[:, None] - w[None, :]) ** 2  # (n_aux, peaks)
+        rho = (k / np.sqrt(d2 + b * b) - k / np.sqrt(d2 + reach * reach)).sum(axis=1)
+        n_of_x[1:] += np.cumsum(0.5 * (rho[1:] + rho[:-1]) * np.diff(x))
+    n = max(int(np.ceil(n_of_x[-1] - 1e-9)), 2)
+    grid = np.interp(np.linspace(0.0, n_of_x[-1], n + 1), n_of_x, x)
+    grid[[0, -1]] = omega_min_rad_s, omega_max_rad_s  # the ends exact
+    return grid
 
 
 def direct_frf(k: Array, m: Array, c: Array, p: Array, q: Array, omega_rad_s: Array,
@@ -129,19 +156,39 @@ def coupled_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array
     return out
 
 
-def complex_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array, q: Array,
-                      omega_rad_s: Array, residual: Array | None = None) -> CArray:
-    """Coupled modal method by complex modes: the first-order form x' = A x + B f of the modal
-    system, A = [[0, I], [-Lambda, -Phi^T C Phi]], is diagonalised once (A = V diag(mu) V^-1);
-    then H(w) = sum_k (Q Phi V_k^top) (V^-1 B)_k / (i w - mu_k) (+ residual). Equal to
-    :func:`coupled_modal_frf` to rounding while the eigenvectors are well conditioned."""
-    qo, pi = _modal_io(phi, p, q)
+def complex_modes(omega_n: Array, modal_damping: Array) -> tuple[CArray, CArray]:
+    """The complex modes of the coupled modal system: the eigenvalues mu (2m,) (1/s) and
+    eigenvectors V (2m, 2m) of its first-order form A = [[0, I], [-Lambda, -Phi^T C Phi]]
+    (``omega_n`` (m,) rad/s, ``modal_damping`` (m, m) 1/s). A pole mu = -s + i w_d puts a peak
+    of half-width s (rad/s) at w_d in every response."""
     nm = omega_n.size
     a = np.zeros((2 * nm, 2 * nm))
     a[:nm, nm:] = np.eye(nm)
     a[nm:, :nm] = -np.diag(omega_n**2)
     a[nm:, nm:] = -modal_damping
     mu, v = np.linalg.eig(a)  # LAPACK's dgeev, as scipy.linalg.eig, with less wrapping
+    return mu, v
+
+
+def pole_peaks(mu: CArray) -> tuple[Array, Array]:
+    """Where the poles ``mu`` (1/s) put the response's peaks, as :func:`frequency_grid` takes
+    them: (w_d (p,) rad/s, s / w_d (p,)) for each pole of positive imaginary part w_d, s = -Re mu
+    its half-power half-width. Real poles (overdamped) put no peak, only a smooth knee."""
+    up = mu[mu.imag > 0]
+    return up.imag.copy(), -up.real / up.imag
+
+
+def complex_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array, q: Array,
+                      omega_rad_s: Array, residual: Array | None = None,
+                      modes: tuple[CArray, CArray] | None = None) -> CArray:
+    """Coupled modal method by complex modes: the first-order form x' = A x + B f of the modal
+    system, A = [[0, I], [-Lambda, -Phi^T C Phi]], is diagonalised once (A = V diag(mu) V^-1,
+    :func:`complex_modes`, or ``modes`` when the caller has them); then H(w) = sum_k
+    (Q Phi V_k^top) (V^-1 B)_k / (i w - mu_k) (+ residual). Equal to
+    :func:`coupled_modal_frf` to rounding while the eigenvectors are well conditioned."""
+    qo, pi = _modal_io(phi, p, q)
+    nm = omega_n.size
+    mu, v = modes if modes is not None else complex_modes(omega_n, modal_damping)
     vin = np.linalg.solve(v, np.vstack([np.zeros_like(pi), pi]).astype(complex))  # (2m, n_in)
     vout = qo @ v[:nm]  # (n_out, 2m): displacement part of each complex mode
     w = np.asarray(omega_rad_s, float)

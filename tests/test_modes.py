@@ -18,10 +18,9 @@ def _compare(structure, k, c, omega_max=200.0, rtol=3e-8):
     full = modes_of(structure, k, c, n_describe=12, refine_below_rad_s=omega_max)
     r = low.omega_rad_s.size
     assert r >= int(np.count_nonzero(full.omega_rad_s < omega_max)) and r < structure.n
-    # the same frequencies to rounding: in light wind the weathervane mode's omega^2 (5e-4
-    # rad^2/s^2 at 0.3 m/s) is 1e-15 of K's norm, and any double-precision solver gets it to
-    # about 1e-8 (see the long-double check below)
-    # (3e-7 for the free weathervane: see there)
+    # the same frequencies to rounding: in light wind the weathervane mode's omega^2 is 1e-10 or
+    # less of the sum of its quotient's terms, so both solvers evaluate that quotient in long
+    # double (modes.sharpen_quotients; see the check below)
     np.testing.assert_allclose(low.omega_rad_s, full.omega_rad_s[:r], rtol=rtol, atol=1e-12)
     # the same mass-normalised shapes up to sign, the same damping and descriptions
     for i in range(r):
@@ -38,14 +37,14 @@ def _compare(structure, k, c, omega_max=200.0, rtol=3e-8):
 def test_subspace_modes_equal_the_dense_solvers(default_structure, speed):
     s = default_structure
     _, k = static_solution(s, speed)
-    # at 0.3 m/s the weathervane mode's omega^2 (9e-4 rad^2/s^2) is 1.2e-10 of the sum of the
-    # terms of its quotient phi^T K phi (the rigid-mode test's measure), and the subspace gives its
-    # frequency to 5e-8 of long double's (the dense solver after its refinement to 9e-9); the
-    # calibration before session 10 had 2.5e-10 there and the subspace within 3e-8
-    rtol = 1e-7 if speed < 1.0 else 3e-8
-    low, chol = _compare(s, k, damping_at(s, speed), rtol=rtol)
+    # at 0.3 m/s the weathervane mode's omega^2 is 1e-10 or less of the sum of the terms of its
+    # quotient phi^T K phi (the rigid-mode test's measure): evaluated in double, the subspace's
+    # frequency and the dense solver's differed by 7.5e-8 (1.8e-7 on session 13's candidate
+    # calibration, f = 3e-11: 0.006 to 0.12 eps / f from 0.3 to 45 m/s); with the quotients that
+    # cancel evaluated in long double, every mode at every speed here agrees within 4e-10
+    low, chol = _compare(s, k, damping_at(s, speed), rtol=1e-8)
     assert chol is not None  # K is positive definite with the weathercock spring on
-    _lowest_to_long_double(s, k, low, 0.0, rel=rtol)
+    _lowest_to_long_double(s, k, low, 0.0, rel=1e-8)
 
 
 def _lowest_to_long_double(s, k, low, shift, iterations=8, rel=3e-8):
@@ -75,12 +74,12 @@ def test_a_free_weathervane_is_found_with_a_shift(default_dict):
     d["aero"]["weathercock_spring"] = False
     s = prepare(parse_model_dict(d))
     _, k = static_solution(s, 20.0)
-    low, _ = _compare(s, k, damping_at(s, 20.0), rtol=3e-7)
+    low, _ = _compare(s, k, damping_at(s, 20.0), rtol=1e-8)
     assert low.descriptions[0] == "Weathervane"
-    # omega^2 = 7e-4 rad^2/s^2 against K's norm of 1e12: evaluating x^T K x in two orders in
-    # double differs by 1e-7, so that is the floor here (for a mode that is the lines' spurious
-    # stiffness, not physics)
-    _lowest_to_long_double(s, k, low, 1.0, iterations=60, rel=3e-7)
+    # omega^2 about 1e-3 rad^2/s^2, 1e-10 or less of its quotient's terms: evaluated in double,
+    # x^T K x in two orders differed by 1e-7 and the solvers by up to 4.9e-7; in long double,
+    # within 3e-10 (for a mode that is the lines' spurious stiffness, not physics)
+    _lowest_to_long_double(s, k, low, 1.0, iterations=60, rel=1e-8)
 
 
 def test_sylvester_count_equals_the_eigenvalue_count(default_structure):

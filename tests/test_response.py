@@ -103,15 +103,59 @@ def test_default_method_is_within_half_a_percent_of_direct(default_structure):
         assert b.rms == pytest.approx(a.rms, rel=5e-3)
 
 
-def test_rms_converges_with_the_frequency_grid(default_structure):
-    base = analyze(default_structure, WIND, describe_modes=0)
-    # four times the points over the same band (the band's upper end is a model choice: the
+@pytest.mark.parametrize("speed", [5.0, 20.0, 27.0])
+def test_rms_converges_with_the_frequency_grid(default_structure, speed):
+    """At 27 m/s the grid that sat at the undamped modes was 0.95 % off the boom torque's RMS:
+    the response peaked at a pole between two heavily damped modes (docs/model.md, step 7)."""
+    wind = WindState(speed, 0.075 * speed)
+    base = analyze(default_structure, wind, describe_modes=0)
+    # six times the points over the same band (the band's upper end is a model choice: the
     # force spectra fall as omega^-2, so m2 of a quasi-static load grows with it, docs/model.md)
-    fine = analyze(default_structure, WIND, describe_modes=0, grid_points=960, peak_points=121,
+    fine = analyze(default_structure, wind, describe_modes=0, grid_points=960, peak_points=150,
                    omega_min_rad_s=1e-4, n_modes=base.n_modes_used)
     for a, b in zip(fine.loads, base.loads, strict=True):
         assert b.rms == pytest.approx(a.rms, rel=1e-3)
         assert b.upcrossing_rate_hz == pytest.approx(a.upcrossing_rate_hz, rel=1e-2)
+
+
+def test_the_grid_spacing_changes_smoothly_and_simpsons_weights_stay_positive():
+    """Peaks light and heavy, two nearly coincident, one at the band's edge: neighbouring
+    intervals within a factor 2 (where Simpson's pair weights stay positive), the ends exact, and
+    at each light peak a spacing of at most b_i / (k_i (1 - b_i / R_i)) (its half-width over the
+    points per unit of asinh, the density's own value there, R_i its reach) within 15 % (N(w) is
+    integrated by trapezoids on auxiliary points about one spacing apart: 9 % coarser at a peak
+    of the density) and not below half that."""
+    from moorwatch.model.moments import quadrature_weights
+
+    w = np.array([0.03, 0.6, 1.1, 28.4, 28.9, 150.0, 199.0, 500.0])
+    z = np.array([0.9, 0.5, 2.0, 5e-5, 0.003, 0.02, 1e-4, 0.01])
+    lo, hi, n_base, n_peak, span = 1e-3, 200.0, 160, 25, 12.0
+    g = rsp.frequency_grid(w, z, lo, hi, n_base, n_peak, span)
+    h = np.diff(g)
+    assert g[0] == lo and g[-1] == hi and np.all(h > 0)
+    assert np.max(np.maximum(h[1:] / h[:-1], h[:-1] / h[1:])) < 2.0
+    assert np.all(quadrature_weights(g) > 0)
+    for wi, zi in zip(w[3:5], z[3:5], strict=True):  # the light peaks: their own density rules there
+        b = zi * wi
+        reach = max(span * b, 0.05 * wi)
+        own = b / ((n_peak - 1) / (2 * math.asinh(reach / b)) * (1 - b / reach))
+        near = np.searchsorted(g, wi)
+        assert 0.5 * own < h[near - 1] <= own * 1.15
+    # no peaks: the log base alone, n_base points
+    base = rsp.frequency_grid(np.array([]), np.array([]), lo, hi, n_base, n_peak)
+    np.testing.assert_allclose(base, np.geomspace(lo, hi, n_base), rtol=1e-12)
+
+
+def test_pole_peaks_of_single_dof_systems_are_their_damped_frequencies():
+    """m = 1, c = 2 zeta w_n: poles -zeta w_n +- i w_n sqrt(1 - zeta^2); a peak at the damped
+    frequency of half-width zeta w_n; an overdamped mode (zeta > 1) none."""
+    wn = np.array([2.0, 5.0, 9.0])
+    zeta = np.array([0.05, 0.6, 1.5])
+    mu, _ = rsp.complex_modes(wn, np.diag(2 * zeta * wn))
+    w, z = rsp.pole_peaks(mu)
+    order = np.argsort(w)
+    np.testing.assert_allclose(w[order], wn[:2] * np.sqrt(1 - zeta[:2] ** 2), rtol=1e-12)
+    np.testing.assert_allclose((z * w)[order], zeta[:2] * wn[:2], rtol=1e-12)
 
 
 def test_friction_by_sherman_morrison_equals_damping_in_the_matrix(system):

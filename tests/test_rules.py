@@ -237,12 +237,14 @@ def test_the_band_follows_its_formula_through_an_independent_response():
     sd_z = math.sqrt(sum((ndtri(p) - ndtri(p0)) ** 2 for p in moved))
     c = next(c for c in ld.components if c.component == "nose_lateral")
     assert 1e-4 < c.p_overload < 0.999  # a probability the band can show
-    # the table against the exact analysis: within 1e-4 (docs/model.md); the band's ends within
-    # 2 %: the pipeline moves the states to first order (the gust inputs' shares for the sigmas,
-    # (U'/U)^2 for the mean speed: site._responses) where this test reruns the analysis at each
+    # the table against the exact analysis: within 1e-4 on the moments (docs/model.md), 1e-3 on a
+    # probability this far in the tail; the band's ends the same: the pipeline reads the moved
+    # mean speed from the table too, and the moved sigmas through the gust inputs' shares
+    # (exact but for the bearing friction's damper, site._responses) where this test reruns the
+    # analysis at each. (With U moved to first order, (U'/U)^2, the ends were 2.2 % off.)
     assert c.p_overload == pytest.approx(p0, rel=1e-3)
-    assert c.p_overload_band[0] == pytest.approx(ndtr(ndtri(p0) - 1.6448536269514722 * sd_z), rel=0.02)
-    assert c.p_overload_band[1] == pytest.approx(ndtr(ndtri(p0) + 1.6448536269514722 * sd_z), rel=0.02)
+    assert c.p_overload_band[0] == pytest.approx(ndtr(ndtri(p0) - 1.6448536269514722 * sd_z), rel=1e-3)
+    assert c.p_overload_band[1] == pytest.approx(ndtr(ndtri(p0) + 1.6448536269514722 * sd_z), rel=1e-3)
 
 
 @pytest.mark.parametrize("old, new, match", [

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from scipy.special import ndtr, ndtri
 
 from moorwatch.model.alerts import AlertBank, AlertRule, Transition
-from moorwatch.model.analysis import Method, analyze, load_columns, static_solution, zero_by_symmetry
+from moorwatch.model.analysis import Method, analyze, load_columns, zero_by_symmetry
 from moorwatch.model.assembly import Structure
 from moorwatch.model.errors import AnalysisInputError
 from moorwatch.model.exceedance import (
@@ -57,9 +57,12 @@ class SiteSettings:
     the response through :class:`moorwatch.model.table.ResponseTable` (within about 1e-4 of an exact
     rerun; it runs the exact analysis wherever the table does not apply), 'exact' reruns
     :func:`moorwatch.model.analysis.analyze` at every update. ``grid_points``, ``peak_points``: the
-    frequency grid of both (four times analyze's default: with twice it, line_2's RMS of the
-    recalibrated model near 29.8 m/s moved by 8e-4 from one speed to the next, and a 4-sigma
-    probability by 1.3 %; with four times, 2e-5)."""
+    frequency grid of both, twice analyze's default (about 1,100 points): from 5 to 40 m/s every
+    RMS within 2.5e-5 and every crossing rate within 1.3e-4 of a grid eight times finer (analyze's
+    default: 4e-4 and 2e-3), and from 29 to 30.6 m/s in 0.02 m/s steps the RMS's logarithm
+    smooth to 1.2e-6 in its second difference. (Before the grid was made smooth and put on the
+    poles, 640 + 100 points per mode were needed for 4.7e-5: twice analyze's default then let
+    line_2's RMS jump by 8e-4 from one speed to the next near 29.8 m/s.)"""
 
     site: str
     structure: Structure
@@ -73,8 +76,8 @@ class SiteSettings:
     method: Method = "complex"
     scales: Scales = "paper"
     response: ResponseMode = "table"
-    grid_points: int = 640
-    peak_points: int = 100
+    grid_points: int = 320
+    peak_points: int = 50
     rules: tuple[ConditionRule, ...] = ()
     quality: QualityConfig = field(default_factory=QualityConfig)
     #: the band's z: 1.645 for 5 to 95 %
@@ -177,7 +180,6 @@ class SitePipeline:
         self._has_list, self._tension_list = self.has_limit.tolist(), self.tension.tolist()
         self._limit_list = self.limits.tolist()
         self.bank = AlertBank(rules)
-        self._calm: NDArray[np.float64] | None = None
         #: silences and acknowledgements in force, by id (:meth:`apply_silence`)
         self.silences: dict[str, SilenceMessage] = {}
         self.alerts_version = 0  # counts the updates that changed an alert state (for status caches)
@@ -336,13 +338,6 @@ class SitePipeline:
         """The silences and acknowledgements in force (for status)."""
         return [m.model_dump() for m in self.silences.values()]
 
-    def calm_static(self) -> NDArray[np.float64]:
-        """The outputs' static values in still air (o,), N or N m: buoyancy, weight, pretension
-        (computed once)."""
-        if self._calm is None:
-            self._calm = static_solution(self.settings.structure, 0.0)[0].outputs
-        return self._calm
-
     def rules_status(self) -> dict:
         """What status shows of the site's monitoring: each component's limit (None: not monitored
         for overload, said explicitly), and each condition's rule (enabled or not, and why)."""
@@ -387,42 +382,21 @@ def _responses(pipes: list[SitePipeline], winds: list[WindState], moved: Moved |
     """Static (k, n, o) and moments (k, n, 4, o) m0, m1, m2, m4 of each pipe's structure at its
     wind (k = 0) and at each of its moved states (``moved``, k = 1.., from :func:`_moved`).
 
-    The response at the wind comes from the pipe's response table where it applies, else the
-    exact analysis; the moved states from it, to first order: a moved sigma_j adds
-    ((sigma_j'/sigma_j)^2 - 1) times gust input j's share of the moments (each share goes as
-    sigma_j^2, Eq. 9); a moved U scales the aerodynamic part of the static (the static less the
-    calm one) and the moments by (U'/U)^2 (the steady forces go as q ~ U^2, Eq. 1, and the gust
-    forces' spectra as (rho U S)^2 sigma^2; the change of the spectra's shape and of the
-    aerodynamic stiffness and damping with U is left out: 1e-4 on the statics for a 1.5 % move
-    at 20 m/s). Moved scales (``scales = 'estimated'``) rerun the analysis."""
-    structure = pipes[0].settings.structure
-    n, o = len(pipes), len(structure.output_names)
+    The response at the wind and at the moved mean speed (k = 1) comes from the pipe's response
+    table where it applies, else the exact analysis. The moved sigmas (k = 2..4) from the
+    response at the wind, exactly: a moved sigma_j adds ((sigma_j'/sigma_j)^2 - 1) times gust
+    input j's share of the moments (each share goes as sigma_j^2, Eq. 9; the share carries the
+    bearing friction's damper at the wind, to first order). Moved scales (``scales =
+    'estimated'``) rerun the analysis."""
+    n, o = len(pipes), len(pipes[0].settings.structure.output_names)
     k = 1 + (moved.count if moved is not None else 0)
     static, mom = np.zeros((k, n, o)), np.zeros((k, n, 4, o))
     shares = np.zeros((n, 4, 3, o))
-    done = np.zeros(n, bool)
-    tables: dict[int, list[int]] = {}
-    for j, p in enumerate(pipes):
-        if p.table is not None:
-            tables.setdefault(id(p.table), []).append(j)
-    for js in tables.values():
-        got = pipes[js[0]].table.evaluate_many([winds[j] for j in js])  # type: ignore[union-attr]
-        static[0, js], mom[0, js], shares[js], done[js] = got.static, got.moments, got.shares, got.ok
-    for j in np.flatnonzero(~done):  # no table, or outside it: the exact analysis
-        s = pipes[j].settings
-        res = analyze(s.structure, winds[j], s.method, k_design=s.k_design, describe_modes=0,
-                      grid_points=s.grid_points, peak_points=s.peak_points, input_moments=moved is not None)
-        m = res.moments
-        static[0, j], mom[0, j] = res.static.outputs, (m.m0, m.m1, m.m2, m.m4)
-        if moved is not None:
-            shares[j] = res.input_moments.m[:, :, :o]
+    static[0], mom[0] = _response_at(pipes, winds, shares if moved is not None else None)
     if moved is None:
         return static, mom
-    u0 = np.array([w.mean_speed_m_s for w in winds])[:, None]
-    f2 = (moved.speed_m_s[:, None] / u0) ** 2
-    calm = np.stack([p.calm_static() for p in pipes])
-    static[1] = calm + (static[0] - calm) * f2
-    mom[1] = mom[0] * f2[:, :, None]
+    at_speed = [w.with_speed(float(u)) for u, w in zip(moved.speed_m_s, winds, strict=True)]
+    static[1], mom[1] = _response_at(pipes, at_speed, None)
     s0 = np.array([w.sigmas_m_s for w in winds])
     for i in range(3):
         si = moved.sigmas_m_s[i]
@@ -438,6 +412,33 @@ def _responses(pipes: list[SitePipeline], winds: list[WindState], moved: Moved |
             r = analyze(s.structure, moved.scales[j], s.method, k_design=s.k_design, describe_modes=0,
                         grid_points=s.grid_points, peak_points=s.peak_points)
             static[5, j], mom[5, j] = r.static.outputs, (r.moments.m0, r.moments.m1, r.moments.m2, r.moments.m4)
+    return static, mom
+
+
+def _response_at(pipes: list[SitePipeline], winds: list[WindState], shares: NDArray | None) -> tuple[NDArray, NDArray]:
+    """Static (n, o) and moments (n, 4, o) of each pipe at its wind: its response table where it
+    applies, else the exact analysis; ``shares`` (n, 4, 3, o), when given, filled with each gust
+    input's share of the moments."""
+    n, o = len(pipes), len(pipes[0].settings.structure.output_names)
+    static, mom = np.zeros((n, o)), np.zeros((n, 4, o))
+    done = np.zeros(n, bool)
+    tables: dict[int, list[int]] = {}
+    for j, p in enumerate(pipes):
+        if p.table is not None:
+            tables.setdefault(id(p.table), []).append(j)
+    for js in tables.values():
+        got = pipes[js[0]].table.evaluate_many([winds[j] for j in js])  # type: ignore[union-attr]
+        static[js], mom[js], done[js] = got.static, got.moments, got.ok
+        if shares is not None:
+            shares[js] = got.shares
+    for j in np.flatnonzero(~done):  # no table, or outside it: the exact analysis
+        s = pipes[j].settings
+        res = analyze(s.structure, winds[j], s.method, k_design=s.k_design, describe_modes=0,
+                      grid_points=s.grid_points, peak_points=s.peak_points, input_moments=shares is not None)
+        m = res.moments
+        static[j], mom[j] = res.static.outputs, (m.m0, m.m1, m.m2, m.m4)
+        if shares is not None:
+            shares[j] = res.input_moments.m[:, :, :o]
     return static, mom
 
 
