@@ -7,7 +7,8 @@ against this code's grid eight times finer (the reference); then, from 29 to 30.
 difference of its logarithm: a grid whose points jump as the modes move shows there). Prints
 the points, the largest relative errors and the smoothness. ``--baseline DIR`` runs the same
 measurements with another checkout's code (its own .venv) and prints them beside this code's,
-against the same reference.
+against the same reference; that checkout must hold the same default model (it says so when not:
+its errors would be against another model's reference).
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_grid.py [--baseline DIR]
 """
@@ -15,6 +16,7 @@ against the same reference.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import subprocess
@@ -33,13 +35,14 @@ def measure(reference: bool) -> dict:
     ``reference`` only the grid eight times finer than analyze's default."""
     from moorwatch.model.analysis import analyze, prepare
     from moorwatch.model.turbulence import WindState
-    from moorwatch.service.pipeline.modelfile import load_model
+    from moorwatch.service.pipeline.modelfile import default_model_text, load_model
     from moorwatch.service.pipeline.site import SiteSettings
 
     structure = prepare(load_model(None))
     grids = {"reference": (1280, 200)} if reference else {
         "default": (160, 25), "live": (SiteSettings.grid_points, SiteSettings.peak_points)}
-    out: dict = {"names": list(structure.output_names), "grids": {}}
+    out: dict = {"names": list(structure.output_names), "grids": {},
+                 "model": hashlib.sha256(default_model_text().encode()).hexdigest()}
     for name, (gp, pp) in grids.items():
         rows = {}
         for u in SPEEDS:
@@ -105,7 +108,12 @@ def main() -> None:
           "worst RMS")
     report("this", run_code(None), ref)
     if args.baseline:
-        report("baseline", run_code(args.baseline), ref)
+        got = run_code(args.baseline)
+        if got["model"] != ref["model"]:
+            print("baseline: its default model differs from this code's; its errors against this reference "
+                  "would measure the models' difference, not the grid (check out a commit with this model)")
+        else:
+            report("baseline", got, ref)
 
 
 if __name__ == "__main__":

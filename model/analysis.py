@@ -315,7 +315,7 @@ def _grid_peaks(method: str, modes: Modes, keep: Array, c: Array) -> tuple[Array
     of the damped modal system (:func:`moorwatch.model.response.pole_peaks`), where the response
     peaks; for 'uncoupled', whose modes are uncoupled by construction, at each mode with its
     diagonal damping. With strongly non-proportional damping the two differ: a pole of
-    half-width 0.05 rad/s can sit between two modes of damping ratios 0.25 and 0.63 (the default
+    half-width 0.05 rad/s can sit between two modes of damping ratios 0.23 and 0.65 (the default
     model at 30 m/s, docs/model.md step 7). Also returns the complex modes when found."""
     om = modes.omega_rad_s[keep]
     if method == "uncoupled" or om.size == 0:

@@ -125,15 +125,22 @@ UNKNOWNS = [
     # where the hull's structural mass sits along the axis (fins aft, payload and ballonets): assumed 23.5 m
     ("x_cg_m", 23.5, 20.0, 28.0, False),
 ]
+# The mast's and boom's stiffness-proportional damping, zeta = beta w / 2: the paper's two purely
+# structural modes, 9 (boom twist, 0.002 at 18 rad/s) and 10 (tower bend, 0.003 at 31 rad/s),
+# give 2 zeta / w = 2.2e-4 and 1.9e-4 s (0.2 to 0.3 % of critical: a welded steel frame). Table 2's
+# damping bands (0.02 absolute) do not pin it, so without this prior the fit left it anywhere.
+STRUCTURAL_BETA_ESTIMATE = 2e-4
 _GAS = ADDED_AXIAL - K1 * RHO * VOLUME  # enclosed gas = axial added mass less Lamb's apparent axial
 _I_VOL = VOLUME * ((L_HULL / 2) ** 2 + (D_HULL / 2) ** 2) / 5.0  # spheroid's volume inertia, m^5
 ADDED_TURN_ESTIMATE = _GAS / VOLUME * _I_VOL + KR * RHO * _I_VOL  # gas + Lamb's apparent rotary
 ESTIMATES = {"added_turn_inertia_kg_m2": ADDED_TURN_ESTIMATE, "y_beta": AERO.side_slope,
              "z_alpha": AERO.side_slope, "yaw_damping": AERO.turn_damping, "pitch_damping": AERO.turn_damping,
-             "roll_damping": AERO.roll_damping, "cx0": AERO.cx0, "x_cp_m": AERO.x_center_of_pressure_m, "x_cg_m": X_CG}
+             "roll_damping": AERO.roll_damping, "cx0": AERO.cx0, "x_cp_m": AERO.x_center_of_pressure_m, "x_cg_m": X_CG,
+             "structural_beta_s": STRUCTURAL_BETA_ESTIMATE}
 #: the priors on the estimated values: relative (natural-log) widths, or metres for x_cp
 PRIOR_SIGMA = {"added_turn_inertia_kg_m2": 1.0, "y_beta": 1.0, "z_alpha": 0.5, "yaw_damping": 1.0,
-               "pitch_damping": 1.0, "roll_damping": 1.0, "cx0": 0.5, "x_cp_m": 6.0, "x_cg_m": 2.0}
+               "pitch_damping": 1.0, "roll_damping": 1.0, "cx0": 0.5, "x_cp_m": 6.0, "x_cg_m": 2.0,
+               "structural_beta_s": 1.0}
 
 
 def parameters(start: dict[str, float]) -> tuple[Parameter, ...]:

@@ -116,8 +116,8 @@ def _wait(pred, timeout_s: float = 20.0):
     return pred()
 
 
-# calm at 6 m/s, where every line of the default model is beyond 4.5 RMS of slack (at 8 m/s the
-# forward lines' margin is 2.7, under the slack warning's 3: see tests/test_rules.py)
+# calm at 6 m/s, where every line of the default model is beyond 4.1 RMS of slack (at 8 m/s the
+# forward lines' margin is 2.4, under the slack warning's 3: see tests/test_rules.py)
 STORM = Scenario(name="am-storm", description="calm, a storm, calm",
                  segments=(Segment(120.0, 6.0, None, 0.10), Segment(180.0, 30.0, None, 0.20),
                            Segment(300.0, 6.0, None, 0.10)))

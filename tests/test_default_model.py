@@ -22,16 +22,6 @@ RMS = {"nose_axial": 1488.0, "nose_vertical": 1262.0, "nose_lateral": 7479.0, "l
        "line_3": 1287.0, "spring_line": 2581.0}
 
 
-# Where the recalibration to the six RMS values (issue 10) still misses Table 2 or the static
-# column (docs/model.md, "Result against the paper"): known gaps, strict so that each fails
-# loudly once a recalibration closes it.
-_GAP = "issue 10: the calibration that meets Table 3's RMS values misses this band (docs/model.md)"
-
-
-def _gaps(ids, known):
-    return [pytest.param(i, marks=pytest.mark.xfail(strict=True, reason=_GAP)) if i in known else i for i in ids]
-
-
 @pytest.fixture(scope="module")
 def result(default_structure):
     return analyze(default_structure, WindState(20.0, 1.5))
@@ -54,7 +44,7 @@ DESCRIPTIONS = [d for d, _, _ in TABLE2]
 DESCRIPTIONS[2], DESCRIPTIONS[3] = "Axial & pitch", "Pitch & axial"
 
 
-@pytest.mark.parametrize("i", _gaps(range(10), {7, 9}))  # modes 8 and 10
+@pytest.mark.parametrize("i", range(10))
 def test_mode_descriptions_follow_the_papers_order(result, i):
     assert result.modes.descriptions[i] == DESCRIPTIONS[i]
 

@@ -189,20 +189,24 @@ def test_quadrature_weights_equal_scipy_simpson():
 
 
 def test_direct_solve_against_a_30_digit_solve(system):
-    """The default model's dynamic stiffness has a condition number of about 2e7 near the
-    lateral modes: a double solve is off by about 6e-9 there. The refined direct solve must
-    agree with a solve in 30-digit arithmetic (mpmath) to 1e-11 of each input's largest output.
-    (An elimination in numpy's 18-digit extended precision was the reference before; on the
-    recalibrated model it is itself off by 1.2e-11 at 0.85 rad/s, where the refined solve is
-    off by 4e-12: 40-digit check, session 3.)"""
+    """Near the lateral modes the default model's dynamic stiffness, diagonally scaled as the
+    direct solve scales it, has a condition number kappa of about 5e8: a double solve is off by
+    2.5e-8 there. Refined with residuals in numpy's long double (unit roundoff u = 1.1e-19), the
+    solve must agree with one in 30-digit arithmetic (mpmath) to kappa u of each input's largest
+    output (the limiting accuracy of refinement with residuals in that precision; 5.6e-11 at
+    0.85 rad/s, where it is 1.3e-11 off; the calibration before session 14 had kappa 2.4e8 and
+    the refined solve within 1e-11), and do at least 100 times better than the unrefined one.
+    (An elimination in long double was the reference before; on an earlier calibration it was
+    itself off by 1.2e-11 at 0.85 rad/s, where the refined solve was off by 4e-12: 40-digit
+    check, session 3.)"""
     import mpmath
 
     s, k, c, modes, p, _ = system
     q = s.output_rows
     mpmath.mp.dps = 30
-    worst = 0.0
+    d = np.diag(k)
+    sc = np.where(d > 0, np.exp2(np.round(-0.5 * np.log2(np.where(d > 0, d, 1.0)))), 1.0)
     for w in (0.85, 1.11, 14.3):
-        h = rsp.direct_frf(k, s.m, c, p, q, np.array([w]))[0]
         wm = mpmath.mpf(w)
         a = mpmath.matrix([[mpmath.mpc(mpmath.mpf(float(k[i, j])) - wm**2 * mpmath.mpf(float(s.m[i, j])),
                                        wm * mpmath.mpf(float(c[i, j]))) for j in range(k.shape[1])]
@@ -210,5 +214,11 @@ def test_direct_solve_against_a_30_digit_solve(system):
         qm = mpmath.matrix(q.tolist())
         ref = np.array([[complex(v) for v in qm * mpmath.lu_solve(a, mpmath.matrix(p[:, i].tolist()))]
                         for i in range(p.shape[1])]).T  # (outputs, inputs)
-        worst = max(worst, float(np.max(np.abs(h - ref) / np.abs(ref).max(axis=0, keepdims=True))))
-    assert worst < 1e-11
+
+        def err(h):
+            return float(np.max(np.abs(h - ref) / np.abs(ref).max(axis=0, keepdims=True)))  # noqa: B023
+
+        kappa = np.linalg.cond(sc[:, None] * (k - w**2 * s.m + 1j * w * c) * sc[None, :])
+        refined = err(rsp.direct_frf(k, s.m, c, p, q, np.array([w]))[0])
+        assert refined < max(kappa * np.finfo(np.longdouble).eps, 1e-14)
+        assert refined * 100 < err(rsp.direct_frf(k, s.m, c, p, q, np.array([w]), refine=0)[0])

@@ -14,8 +14,8 @@ from moorwatch.service.pipeline.modelfile import default_model_text
 from moorwatch.service.pipeline.site import SitePipeline
 from moorwatch.service.pipeline.sites import site_settings
 
-# the calm at 6 m/s: there every line of the default model is beyond 4.5 RMS of slack (at 8 m/s and
-# 10 % the forward lines' margin static/RMS is 2.7 on the session-10 calibration, the slack
+# the calm at 6 m/s: there every line of the default model is beyond 4.1 RMS of slack (at 8 m/s and
+# 10 % the forward lines' margin static/RMS is 2.4 on the session-14 calibration, under the slack
 # warning's own threshold 3: not calm for them)
 STORM = Scenario(name="s", description="calm, storm, calm",
                  segments=(Segment(90.0, 6.0, None, 0.10), Segment(150.0, 30.0, None, 0.20),

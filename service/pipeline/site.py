@@ -57,12 +57,13 @@ class SiteSettings:
     the response through :class:`moorwatch.model.table.ResponseTable` (within about 1e-4 of an exact
     rerun; it runs the exact analysis wherever the table does not apply), 'exact' reruns
     :func:`moorwatch.model.analysis.analyze` at every update. ``grid_points``, ``peak_points``: the
-    frequency grid of both, twice analyze's default (about 1,100 points): from 5 to 40 m/s every
-    RMS within 2.5e-5 and every crossing rate within 1.3e-4 of a grid eight times finer (analyze's
-    default: 4e-4 and 2e-3), and from 29 to 30.6 m/s in 0.02 m/s steps the RMS's logarithm
-    smooth to 1.2e-6 in its second difference. (Before the grid was made smooth and put on the
-    poles, 640 + 100 points per mode were needed for 4.7e-5: twice analyze's default then let
-    line_2's RMS jump by 8e-4 from one speed to the next near 29.8 m/s.)"""
+    frequency grid of both, twice analyze's default (about 1,050 points): from 5 to 40 m/s every
+    RMS within 3.3e-5 and every crossing rate within 1.2e-4 of a grid eight times finer (analyze's
+    default: 5.1e-4 and 1.9e-3), and from 29 to 30.6 m/s in 0.02 m/s steps the RMS's logarithm
+    smooth to 1.5e-6 in its second difference (benchmarks/bench_grid.py). (Before the grid was
+    made smooth and put on the poles, 640 + 100 points per mode were needed for 4.7e-5: twice
+    analyze's default then let line_2's RMS jump by 8e-4 from one speed to the next near 29.8
+    m/s.)"""
 
     site: str
     structure: Structure
