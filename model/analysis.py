@@ -338,7 +338,8 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
     ``method``: 'complex' (default; coupled modal by complex modes), 'coupled', 'uncoupled'
     (the paper's) or 'direct'. ``n_modes``: modes kept by the modal methods, default those below
     ``omega_max_rad_s``; 'all' keeps every mode. The frequency grid spans [omega_min, omega_max]
-    rad/s with ``grid_points`` log-spaced points plus ``peak_points`` around each mode.
+    rad/s with the density of ``grid_points`` log-spaced points plus that of ``peak_points``
+    around each pole of the damped modes (:func:`moorwatch.model.response.frequency_grid`).
     ``k_design``: the design factor (3 in the paper). ``spectrum``: a kind of
     :data:`moorwatch.model.turbulence.SPECTRUM_KINDS`, default the model's ``aero.spectrum``.
     ``coulomb``: linearise the bearing's Coulomb friction (else it is ignored). ``residual_correction``: add the static
