@@ -19,12 +19,13 @@ import argparse
 import hashlib
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench_model import run_worker  # the same fresh-process worker as the model benchmark
 
 SPEEDS = (5.0, 10.0, 20.0, 27.0, 30.0, 40.0)
 SWEEP = [29.0 + 0.02 * i for i in range(81)]
@@ -59,11 +60,7 @@ def measure(reference: bool) -> dict:
 
 def run_code(root: Path | None, reference: bool = False) -> dict:
     """:func:`measure` in a fresh process of ``root``'s interpreter (this checkout's when None)."""
-    py = (root / ".venv" / "bin" / "python") if root else Path(sys.executable)
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
-    cmd = [str(py), str(Path(__file__).resolve()), "--worker"] + (["--reference"] if reference else [])
-    got = subprocess.run(cmd, capture_output=True, text=True, env=env, check=True, cwd=root or Path.cwd())
-    return json.loads(got.stdout.strip().splitlines()[-1])
+    return run_worker(__file__, root, ["--reference"] if reference else [])
 
 
 def report(name: str, got: dict, ref: dict) -> None:

@@ -82,13 +82,19 @@ def service_grid(structure, speeds: list[float]) -> dict:
     return {"grid": f"{gp} + {pp} per mode", "exact": exact, "node": node, "query": query}
 
 
-def run_code(root: Path | None, repeats: int) -> dict:
-    """:func:`measure` in a fresh process of ``root``'s interpreter (this checkout's when None)."""
+def run_worker(script: str | Path, root: Path | None, args: list[str]) -> dict:
+    """``script --worker args`` in a fresh process of ``root``'s interpreter (its .venv; this
+    checkout's when None), in ``root``: the JSON of its last line of output."""
     py = (root / ".venv" / "bin" / "python") if root else Path(sys.executable)
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
-    got = subprocess.run([str(py), str(Path(__file__).resolve()), "--worker", "--repeats", str(repeats)],
+    got = subprocess.run([str(py), str(Path(script).resolve()), "--worker", *args],
                          capture_output=True, text=True, env=env, check=True, cwd=root or Path.cwd())
     return json.loads(got.stdout.strip().splitlines()[-1])
+
+
+def run_code(root: Path | None, repeats: int) -> dict:
+    """:func:`measure` in a fresh process of ``root``'s interpreter (this checkout's when None)."""
+    return run_worker(__file__, root, ["--repeats", str(repeats)])
 
 
 def merge(runs: list[dict]) -> dict:

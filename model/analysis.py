@@ -298,11 +298,14 @@ def equivalent_coulomb_damping(torque_n_m: float, rate_rms_rad_s: float) -> floa
 
 
 def _frf(method: str, k: Array, m: Array, c: Array, modes: Modes, keep: Array, p: Array, q: Array,
-         w: Array, residual: Array | None, complex_modes: tuple | None = None) -> Array:
+         w: Array, residual: Array | None, complex_modes: tuple | None = None,
+         modal_damping: Array | None = None) -> Array:
+    """The response H (n_w, n_out, n_in) by ``method``; ``complex_modes`` and ``modal_damping``
+    (Phi^T C Phi of the kept modes) when the caller has them for this ``c``."""
     if method == "direct":
         return rsp.direct_frf(k, m, c, p, q, w)
     phi = modes.shapes[:, keep]
-    cm = phi.T @ c @ phi
+    cm = modal_damping if modal_damping is not None else phi.T @ c @ phi
     om = modes.omega_rad_s[keep]
     if method == "complex":
         return rsp.complex_modal_frf(om, cm, phi, p, q, w, residual, complex_modes)
@@ -310,21 +313,22 @@ def _frf(method: str, k: Array, m: Array, c: Array, modes: Modes, keep: Array, p
     return fn(om, cm, phi, p, q, w, residual)
 
 
-def _grid_peaks(method: str, modes: Modes, keep: Array, c: Array) -> tuple[Array, Array, tuple | None]:
+def _grid_peaks(method: str, modes: Modes, keep: Array, c: Array) -> tuple[Array, Array, tuple | None, Array | None]:
     """Where the frequency grid resolves peaks (rad/s, and relative half-widths): at the poles
     of the damped modal system (:func:`moorwatch.model.response.pole_peaks`), where the response
     peaks; for 'uncoupled', whose modes are uncoupled by construction, at each mode with its
     diagonal damping. With strongly non-proportional damping the two differ: a pole of
     half-width 0.05 rad/s can sit between two modes of damping ratios 0.23 and 0.65 (the default
-    model at 30 m/s, docs/model.md step 7). Also returns the complex modes when found."""
+    model at 30 m/s, docs/model.md step 7). Also returns the complex modes and the modal damping
+    Phi^T C Phi of the kept modes when found (None for 'uncoupled'), for :func:`_frf`."""
     om = modes.omega_rad_s[keep]
     if method == "uncoupled" or om.size == 0:
-        return om, modes.damping_ratio[keep], None
+        return om, modes.damping_ratio[keep], None, None
     phi = modes.shapes[:, keep]
     cm = phi.T @ c @ phi
     eig = rsp.complex_modes(om, cm)
     w, z = rsp.pole_peaks(eig[0])
-    return w, z, eig
+    return w, z, eig, cm
 
 
 def analyze(structure: Structure, wind: WindState, method: Method = "complex", *,
@@ -380,7 +384,7 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
         if not (isinstance(n_modes, int) and 1 <= n_modes):
             raise AnalysisInputError(f"n_modes = {n_modes!r}: expected a positive integer, 'all' or None")
         keep = np.arange(min(n_modes, modes0.omega_rad_s.size))
-    peak_w, peak_z, cmodes = _grid_peaks(method, modes0, keep, c0)
+    peak_w, peak_z, cmodes, cm0 = _grid_peaks(method, modes0, keep, c0)
     w = rsp.frequency_grid(peak_w, peak_z, omega_min_rad_s, omega_max_rad_s, grid_points, peak_points)
     ae = spec.aero
     gains = gust_force_gains(u0, ae.air_density_kg_m3, ae.reference_area_m2, ae.cx0, ae.y_beta, ae.z_alpha)
@@ -406,7 +410,7 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
             return _frf(method, k, structure.m, damping_at(structure, u0, c_eq), modes0, keep, p, q, w, None)
         h0 = response(0.0)
     else:
-        h0 = _frf(method, k, structure.m, c0, modes0, keep, p, q, w, residual, cmodes)
+        h0 = _frf(method, k, structure.m, c0, modes0, keep, p, q, w, residual, cmodes, cm0)
 
         def response(c_eq: float) -> Array:
             return rsp.with_bearing_friction(h0, w, c_eq, out_b, in_b)

@@ -283,7 +283,7 @@ def sharpen_quotients(k: Array, m: Array, lam: Array, phi: Array, sizes: Array |
     of its terms' sizes) recomputed with numpy's long double. The quotient's error is second
     order in the shape's but first order in the rounding of its sum: in light wind the
     weathervane mode's omega^2 is 3e-11 of the sum, and double evaluation left 1.6e-7 on its
-    frequency (tests/test_modes.py checks 1e-9 against inverse iteration in long double).
+    frequency (tests/test_modes.py checks it to 1e-8 against inverse iteration in long double).
     ``sizes``: :func:`term_sizes` of ``phi`` when the caller has them."""
     if sizes is None:
         sizes = term_sizes(k, phi)

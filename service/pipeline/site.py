@@ -389,13 +389,13 @@ def _responses(pipes: list[SitePipeline], winds: list[WindState], moved: Moved |
     input j's share of the moments (each share goes as sigma_j^2, Eq. 9; the share carries the
     bearing friction's damper at the wind, to first order). Moved scales (``scales =
     'estimated'``) rerun the analysis."""
-    n, o = len(pipes), len(pipes[0].settings.structure.output_names)
-    k = 1 + (moved.count if moved is not None else 0)
-    static, mom = np.zeros((k, n, o)), np.zeros((k, n, 4, o))
-    shares = np.zeros((n, 4, 3, o))
-    static[0], mom[0] = _response_at(pipes, winds, shares if moved is not None else None)
     if moved is None:
-        return static, mom
+        static0, mom0 = _response_at(pipes, winds, None)
+        return static0[None], mom0[None]
+    n, o = len(pipes), len(pipes[0].settings.structure.output_names)
+    static, mom = np.zeros((1 + moved.count, n, o)), np.zeros((1 + moved.count, n, 4, o))
+    shares = np.zeros((n, 4, 3, o))
+    static[0], mom[0] = _response_at(pipes, winds, shares)
     at_speed = [w.with_speed(float(u)) for u, w in zip(moved.speed_m_s, winds, strict=True)]
     static[1], mom[1] = _response_at(pipes, at_speed, None)
     s0 = np.array([w.sigmas_m_s for w in winds])
@@ -405,14 +405,10 @@ def _responses(pipes: list[SitePipeline], winds: list[WindState], moved: Moved |
         static[2 + i] = static[0]
         mom[2 + i] = mom[0] + g[:, None, None] * shares[:, :, i]
     if moved.scales is not None:
-        for j, p in enumerate(pipes):
-            s = p.settings
-            if s.scales != "estimated":  # its scales are the paper's: nothing moves
-                static[5, j], mom[5, j] = static[0, j], mom[0, j]
-                continue
-            r = analyze(s.structure, moved.scales[j], s.method, k_design=s.k_design, describe_modes=0,
-                        grid_points=s.grid_points, peak_points=s.peak_points)
-            static[5, j], mom[5, j] = r.static.outputs, (r.moments.m0, r.moments.m1, r.moments.m2, r.moments.m4)
+        static[5], mom[5] = static[0], mom[0]  # a site whose scales are the paper's: nothing moves
+        est = [j for j, p in enumerate(pipes) if p.settings.scales == "estimated"]
+        if est:  # the table holds the paper's scales only: the exact analysis answers these
+            static[5, est], mom[5, est] = _response_at([pipes[j] for j in est], [moved.scales[j] for j in est], None)
     return static, mom
 
 
