@@ -177,26 +177,24 @@ def load_results(structure: Structure, static_outputs: Array, mom: SpectralMomen
                  k_design: float) -> tuple[LoadResult, ...]:
     """Each output's :class:`LoadResult` from its static value (o,) and moments (o,) each."""
     cols = load_columns(structure, static_outputs, mom, k_design)
-    eps, vq = mom.bandwidth_epsilon, mom.vanmarcke_q
-    return tuple(LoadResult(
-        component=name, unit=structure.output_units[i], static=float(cols.static[i]), rms=float(cols.rms[i]),
-        design=float(cols.design[i]), m0=float(mom.m0[i]), m1=float(mom.m1[i]), m2=float(mom.m2[i]),
-        m4=float(mom.m4[i]), upcrossing_rate_hz=float(cols.upcrossing_rate_hz[i]),
-        bandwidth_epsilon=float(eps[i]), vanmarcke_q=float(vq[i]),
-        tension_only=bool(structure.output_tension_only[i]), static_over_rms=float(cols.static_over_rms[i]),
-        linear_valid=bool(cols.linear_valid[i]))
-        for i, name in enumerate(structure.output_names))
+    rows = zip(structure.output_names, structure.output_units, cols.static.tolist(), cols.rms.tolist(),
+               cols.design.tolist(), mom.m0.tolist(), mom.m1.tolist(), mom.m2.tolist(), mom.m4.tolist(),
+               cols.upcrossing_rate_hz.tolist(), mom.bandwidth_epsilon.tolist(), mom.vanmarcke_q.tolist(),
+               structure.output_tension_only.tolist(), cols.static_over_rms.tolist(), cols.linear_valid.tolist(),
+               strict=True)
+    return tuple(LoadResult(*row) for row in rows)
 
 
 def stiffness_at(structure: Structure, speed_m_s: float, tensions_n: Array) -> Array:
-    """K(U) = K_s + sum_i T_i G_i + U^2 W (N/m ...), shape (n, n)."""
-    if tensions_n.size:  # sum_i T_i G_i as one product over the flattened G_i
-        n = structure.k_struct.shape[0]
-        k = (tensions_n @ structure.geometric.reshape(tensions_n.size, n * n)).reshape(n, n)
-        k += structure.k_struct
-    else:
-        k = structure.k_struct.copy()
-    k += speed_m_s**2 * structure.weathercock
+    """K(U) = K_s + sum_i T_i G_i + U^2 W (N/m ...), shape (n, n), over the G_i's and W's
+    nonzeros (:attr:`Structure.geometric_pattern`)."""
+    k = structure.k_struct.copy()
+    flat = k.reshape(-1)
+    if tensions_n.size:
+        idx, _, _, vals = structure.geometric_pattern
+        flat[idx] += tensions_n @ vals
+    wi, wv = structure.weathercock_pattern
+    flat[wi] += speed_m_s**2 * wv
     return k
 
 
@@ -209,13 +207,16 @@ def damping_at(structure: Structure, speed_m_s: float, bearing_c_eq: float = 0.0
     return c
 
 
-def _refine_static(chol, k0: Array, d_tension: Array, geometric: Array, f: Array, u: Array) -> Array | None:
+def _refine_static(chol, k0: Array, d_tension: Array, structure: Structure, f: Array, u: Array) -> Array | None:
     """One modified-Newton step for K(T) u = f with the factor ``chol`` of K0 = K(T0), the
-    first of the static iteration, and K(T) u = K0 u + sum_i (T_i - T0_i) G_i u formed by
-    products with u (``geometric``: the G_i, (n_t, n, n)), not as a matrix. With the tension
+    first of the static iteration, and K(T) u = K0 u + sum_i (T_i - T0_i) G_i u formed over the
+    G_i's nonzeros (:attr:`Structure.geometric_pattern`), not as a matrix. With the tension
     update it contracts like the tension update alone (T/L against EA/L). None when the step
     is not finite."""
-    ku = k0 @ u + d_tension @ (geometric @ u) if d_tension.size else k0 @ u
+    ku = k0 @ u
+    if d_tension.size:
+        _, rows, cols, vals = structure.geometric_pattern
+        ku += np.bincount(rows, weights=(d_tension @ vals) * u[cols], minlength=u.size)
     du = dense.cho_solve(chol, f - ku)
     return u + du if np.all(np.isfinite(du)) else None
 
@@ -271,7 +272,7 @@ def static_solution(structure: Structure, speed_m_s: float, max_iter: int = 50) 
         if done:
             break
         # modified Newton while it contracts as it should (a few iterations), else exact solves
-        u = _refine_static(chol, k0, tensions - structure.pretension_n, structure.geometric, f, u) \
+        u = _refine_static(chol, k0, tensions - structure.pretension_n, structure, f, u) \
             if chol is not None and it <= 10 else None
         if u is None:  # no first factor, or it is too far from K(T): solve afresh
             u = _solve_static(stiffness_at(structure, speed_m_s, tensions), f, structure)
@@ -313,19 +314,19 @@ def _frf(method: str, k: Array, m: Array, c: Array, modes: Modes, keep: Array, p
     return fn(om, cm, phi, p, q, w, residual)
 
 
-def _grid_peaks(method: str, modes: Modes, keep: Array, c: Array) -> tuple[Array, Array, tuple | None, Array | None]:
+def _grid_peaks(method: str, modes: Modes, keep: Array) -> tuple[Array, Array, tuple | None, Array | None]:
     """Where the frequency grid resolves peaks (rad/s, and relative half-widths): at the poles
     of the damped modal system (:func:`moorwatch.model.response.pole_peaks`), where the response
     peaks; for 'uncoupled', whose modes are uncoupled by construction, at each mode with its
     diagonal damping. With strongly non-proportional damping the two differ: a pole of
     half-width 0.05 rad/s can sit between two modes of damping ratios 0.23 and 0.65 (the default
     model at 30 m/s, docs/model.md step 7). Also returns the complex modes and the modal damping
-    Phi^T C Phi of the kept modes when found (None for 'uncoupled'), for :func:`_frf`."""
+    Phi^T C Phi of the kept modes (from ``modes.modal_damping``, every mode's) when found (None
+    for 'uncoupled'), for :func:`_frf`."""
     om = modes.omega_rad_s[keep]
     if method == "uncoupled" or om.size == 0:
         return om, modes.damping_ratio[keep], None, None
-    phi = modes.shapes[:, keep]
-    cm = phi.T @ c @ phi
+    cm = modes.modal_damping[np.ix_(keep, keep)]
     eig = rsp.complex_modes(om, cm)
     w, z = rsp.pole_peaks(eig[0])
     return w, z, eig, cm
@@ -384,7 +385,7 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
         if not (isinstance(n_modes, int) and 1 <= n_modes):
             raise AnalysisInputError(f"n_modes = {n_modes!r}: expected a positive integer, 'all' or None")
         keep = np.arange(min(n_modes, modes0.omega_rad_s.size))
-    peak_w, peak_z, cmodes, cm0 = _grid_peaks(method, modes0, keep, c0)
+    peak_w, peak_z, cmodes, cm0 = _grid_peaks(method, modes0, keep)
     w = rsp.frequency_grid(peak_w, peak_z, omega_min_rad_s, omega_max_rad_s, grid_points, peak_points)
     ae = spec.aero
     gains = gust_force_gains(u0, ae.air_density_kg_m3, ae.reference_area_m2, ae.cx0, ae.y_beta, ae.z_alpha)
@@ -415,13 +416,15 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
         def response(c_eq: float) -> Array:
             return rsp.with_bearing_friction(h0, w, c_eq, out_b, in_b)
 
-    if method != "uncoupled":
+    friction = torque > 0.0 and has_bearing
+    fused = method != "uncoupled" and not input_moments  # Eq. (5) from the damper's sums, no H formed
+    if method != "uncoupled" and (fused or friction):
         # the bearing row of with_bearing_friction is H0[b, i] / (1 + i w c H0[b, b]): one
         # denominator for every input, so the rate's variance (Eq. 5, 6 with w^2) is
         # sum_w (w^2 dw sum_i |H0[b, i]|^2 S_i) / |1 + i w c H0[b, b]|^2, its numerator fixed
-        hb0 = h0[:, out_b, :3]
-        rate_num = np.einsum("wi,iw->w", hb0.real**2 + hb0.imag**2, phi_in) * rate_weights
-        iw_hbb = 1j * w * h0[:, out_b, in_b]
+        parts = rsp.damper_spectra(h0, w, phi_in, out_b, in_b)
+        rate_num = parts.damper * rate_weights
+        iw_hbb = 1j * w * parts.damper_load
 
     def rate_rms(c_eq: float) -> float:
         """RMS of the bearing's angular velocity (rad/s) with friction damper c_eq."""
@@ -433,7 +436,7 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
         return float(math.sqrt(max(float(rate_num @ (1.0 / (z.real**2 + z.imag**2))), 0.0)))
 
     c_eq = 0.0
-    if torque > 0.0 and has_bearing:
+    if friction:
         sigma0 = rate_rms(0.0)
         if sigma0 > 0.0:
             a = coulomb_gain(torque)  # c_eq = a / sigma(c_eq)
@@ -448,8 +451,11 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
                 if hi > lo + 60:
                     raise ModelError("the bearing friction linearisation did not converge")
             c_eq = math.exp(scipy.optimize.brentq(g, lo, hi, xtol=1e-11))
-    h = response(c_eq) if c_eq else h0
-    spectra = rsp.output_spectra(h[:, :, :3], phi_in)  # Eq. (5)
+    if fused:  # Eq. (5) with the damper, from sums over H0 taken once
+        spectra = parts.spectra(c_eq)
+    else:
+        h = response(c_eq) if c_eq else h0
+        spectra = rsp.output_spectra(h[:, :, :3], phi_in)  # Eq. (5)
     mom = spectral_moments(spectra, w, quad)  # Eq. (6): rms = sqrt(m0)
     rate = float(math.sqrt(max(mom.m2[out_b], 0.0)))
     modes = with_added_damper(modes0, c_eq, structure.bearing_vector) if c_eq else modes0  # C(U) + c_eq b b^T
@@ -474,15 +480,27 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
 
 def _input_moments(h: NDArray[np.complex128], w: Array, c_eq: float, phi_in: Array, quad: Array, out_b: int,
                    in_b: int) -> InputMoments:
-    """Per-input moments of the outputs and the bearing row (see :class:`InputMoments`)."""
+    """Per-input moments of the outputs and the bearing row (see :class:`InputMoments`).
+
+    Each moment is linear in its spectrum (Eq. 6 on the grid, as :func:`spectral_moments`): m_k
+    = sum_w P_wk s(w), P_wk = w^k q_w on the grid plus the flat part below it at w_0. So the
+    per-input moments are m[k, i, y] = sum_w |H_yi(w)|^2 S_i(w) P_wk (Eq. 5 term by term) and
+    their derivatives 2 Re sum_w conj(H_yi) dH_yi/dc S_i P_wk, with dH_yi/dc = -i w H_yb H_bi /
+    (1 + i w c H_bb)^2 (the derivative of Sherman-Morrison): one product over the grid per
+    input, no per-input spectra formed."""
     rows = slice(0, out_b + 1)  # the outputs, then the bearing rotation
-    hh = h[:, rows, :3]  # (n_w, o + 1, 3)
-    # d H / d c = -i w H[:, b] H[b, :] / (1 + i w c H[b, b])^2, the derivative of Sherman-Morrison
+    q_grid = quad.copy()
+    q_grid[0] -= w[0]  # the flat part below the grid, with its exact power of w_0 (as spectral_moments)
+    powers = np.column_stack([w**k * q_grid for k in (0, 1, 2, 4)])  # (n_w, 4)
+    powers[0] += [w[0] ** (k + 1) / (k + 1) for k in (0, 1, 2, 4)]
+    weights = phi_in[:, :, None] * powers[None]  # (3, n_w, 4): S_i P_wk
     denom = 1.0 + 1j * w * c_eq * h[:, out_b, in_b]
-    dh = -(1j * w / denom**2)[:, None, None] * h[:, rows, in_b][:, :, None] * h[:, out_b, :3][:, None, :]
-    s_i = (hh.real**2 + hh.imag**2) * phi_in.T[:, None, :]  # (n_w, o + 1, 3): Eq. (5) term by term
-    ds_i = 2.0 * (hh.real * dh.real + hh.imag * dh.imag) * phi_in.T[:, None, :]
-    m = spectral_moments(np.moveaxis(s_i, 0, -1), w, quad)  # fields (o + 1, 3)
-    dm = spectral_moments(np.moveaxis(ds_i, 0, -1), w, quad)
-    stack = lambda sm: np.stack([sm.m0.T, sm.m1.T, sm.m2.T, sm.m4.T])  # noqa: E731 - (4, 3, o + 1)
-    return InputMoments(stack(m), stack(dm))
+    a = (-1j * w / denom**2)[:, None] * h[:, rows, in_b]  # (n_w, o + 1): dH_yi/dc = a_y H_bi
+    n_rows = out_b + 1
+    m = np.empty((4, 3, n_rows))
+    dm = np.empty_like(m)
+    for i in range(3):
+        x = h[:, rows, i]  # (n_w, o + 1)
+        m[:, i, :] = ((x.real**2 + x.imag**2).T @ weights[i]).T
+        dm[:, i, :] = 2.0 * ((x.conj() * a).T @ (h[:, out_b, i][:, None] * weights[i])).real.T
+    return InputMoments(m, dm)

@@ -107,6 +107,24 @@ class Structure:
         return np.ascontiguousarray(phi[:, :q])
 
     @cached_property
+    def geometric_pattern(self) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp], Array]:
+        """The union of the G_i's nonzeros, computed once per structure: (flat indices (e,) into
+        an (n, n) matrix, their rows (e,), columns (e,), the values (t, e) per newton of each
+        truss's tension). A line's geometric stiffness touches its two ends' translations only
+        (365 of 5 x 11,881 entries on the default model): K(T) and K(T) u from it read a few
+        kilobytes where the dense (t, n, n) array is half a megabyte."""
+        flat = self.geometric.reshape(self.geometric.shape[0], -1)
+        idx = np.flatnonzero(np.any(flat != 0, axis=0))
+        rows, cols = np.divmod(idx, self.n)
+        return idx, rows, cols, np.ascontiguousarray(flat[:, idx])
+
+    @cached_property
+    def weathercock_pattern(self) -> tuple[NDArray[np.intp], Array]:
+        """The weathercock matrix's nonzeros: (flat indices (e,), values (e,) per (m/s)^2)."""
+        idx = np.flatnonzero(self.weathercock)
+        return idx, self.weathercock.ravel()[idx]
+
+    @cached_property
     def beam_energy_blocks(self) -> tuple[tuple[str, Array, tuple[tuple[str, NDArray[np.intp], Array], ...]], ...]:
         """Per beam of :attr:`beam_groups`: its group (its id where it has none), its
         ``tte`` (12, n) and, per kind of local deformation (``axial``: DOFs 0, 6; ``twist``: 3,

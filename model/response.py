@@ -17,6 +17,10 @@ omitted modes (static correction), so that the response at w -> 0 is the static 
 
 from __future__ import annotations
 
+import functools
+import math
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
@@ -62,21 +66,35 @@ def frequency_grid(omega_modes_rad_s: Array, zeta_modes: Array, omega_min_rad_s:
     k = (n_peak - 1) / (2.0 * a)
     # the auxiliary points on which N(w) is integrated: a log grid and a sinh cluster per peak
     # (each feature of rho resolved), merged where closer than a relative 1e-9
-    base = np.exp(np.linspace(np.log(omega_min_rad_s), np.log(omega_max_rad_s), n_base))
-    pts = w[:, None] + b[:, None] * np.sinh(np.linspace(-a, a, n_peak, axis=1))  # (modes, n_peak)
+    base = _log_grid(omega_min_rad_s, omega_max_rad_s, n_base)
+    pts = w[:, None] + b[:, None] * np.sinh(a[:, None] * np.linspace(-1.0, 1.0, n_peak))  # (peaks, n_peak)
     x = np.sort(np.concatenate([base, pts[(pts > omega_min_rad_s) & (pts < omega_max_rad_s)],
                                 [omega_min_rad_s, omega_max_rad_s]]))
     x = x[np.concatenate([[True], np.diff(x) > 1e-9 * x[1:]])]
     # N(x): the base's part exactly, the peaks' by trapezoids on the auxiliary points
     n_of_x = (n_base - 1) * np.log(x / omega_min_rad_s) / np.log(omega_max_rad_s / omega_min_rad_s)
     if w.size:
-        d2 = (x[:, None] - w[None, :]) ** 2  # (n_aux, peaks)
-        rho = (k / np.sqrt(d2 + b * b) - k / np.sqrt(d2 + reach * reach)).sum(axis=1)
+        d2 = np.subtract.outer(x, w)  # (n_aux, peaks), then each density term in place
+        np.square(d2, out=d2)
+        near = d2 + b * b
+        d2 += reach * reach
+        for t in (near, d2):
+            np.sqrt(t, out=t)
+            np.reciprocal(t, out=t)
+        rho = near @ k - d2 @ k
         n_of_x[1:] += np.cumsum(0.5 * (rho[1:] + rho[:-1]) * np.diff(x))
     n = max(int(np.ceil(n_of_x[-1] - 1e-9)), 2)
     grid = np.interp(np.linspace(0.0, n_of_x[-1], n + 1), n_of_x, x)
     grid[[0, -1]] = omega_min_rad_s, omega_max_rad_s  # the ends exact
     return grid
+
+
+@functools.lru_cache(maxsize=16)
+def _log_grid(lo: float, hi: float, n: int) -> Array:
+    """``n`` log-spaced points from ``lo`` to ``hi`` (read-only: shared between calls)."""
+    g = np.exp(np.linspace(math.log(lo), math.log(hi), n))
+    g.flags.writeable = False
+    return g
 
 
 def direct_frf(k: Array, m: Array, c: Array, p: Array, q: Array, omega_rad_s: Array,
@@ -166,7 +184,14 @@ def complex_modes(omega_n: Array, modal_damping: Array) -> tuple[CArray, CArray]
     a[:nm, nm:] = np.eye(nm)
     a[nm:, :nm] = -np.diag(omega_n**2)
     a[nm:, nm:] = -modal_damping
-    mu, v = np.linalg.eig(a)  # LAPACK's dgeev, as scipy.linalg.eig, with less wrapping
+    wr, wi, _, vr, info = scipy.linalg.lapack.dgeev(a, compute_vl=0)  # what numpy.linalg.eig calls, unwrapped
+    if info != 0:
+        raise np.linalg.LinAlgError(f"dgeev: info = {info} (the QR algorithm did not converge)")
+    mu = wr + 1j * wi
+    v = vr.astype(complex)
+    up = np.flatnonzero(wi > 0)  # a conjugate pair: columns j, j + 1 hold Re v and Im v
+    v[:, up] += 1j * vr[:, up + 1]
+    v[:, up + 1] = v[:, up].conj()
     return mu, v
 
 
@@ -182,23 +207,35 @@ def complex_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array
                       omega_rad_s: Array, residual: Array | None = None,
                       modes: tuple[CArray, CArray] | None = None) -> CArray:
     """Coupled modal method by complex modes: the first-order form x' = A x + B f of the modal
-    system, A = [[0, I], [-Lambda, -Phi^T C Phi]], is diagonalised once (A = V diag(mu) V^-1,
-    :func:`complex_modes`, or ``modes`` when the caller has them); then H(w) = sum_k
-    (Q Phi V_k^top) (V^-1 B)_k / (i w - mu_k) (+ residual). Equal to
-    :func:`coupled_modal_frf` to rounding while the eigenvectors are well conditioned."""
+    system, A = [[0, I], [-Lambda, -Phi^T C Phi]], is diagonalised once (A V = V diag(mu),
+    :func:`complex_modes`, or ``modes`` when the caller has them); then
+
+        H(w) = sum_k (Q Phi psi_k) (psi_k^T Phi^T P) / (a_k (i w - mu_k))  (+ residual),
+
+    psi_k the displacement half of V's column k and a_k = psi_k^T (2 mu_k I + Phi^T C Phi)
+    psi_k. Lambda and Phi^T C Phi are symmetric, so the left eigenvector of mu_k is
+    [(mu_k I + Phi^T C Phi) psi_k; psi_k] and a_k its product with V's column: V^-1 B without
+    a solve (Tisseur and Meerbergen, 'The quadratic eigenvalue problem', SIAM Review 2001,
+    3.4). Equal to :func:`coupled_modal_frf` to rounding while no two poles nearly coincide.
+
+    The result has the module's shape (n_w, n_out, n_in), with frequency the fastest-varying
+    axis in memory (a transposed view): element-wise work over frequency, as the analysis
+    does, then runs along contiguous memory."""
     qo, pi = _modal_io(phi, p, q)
     nm = omega_n.size
     mu, v = modes if modes is not None else complex_modes(omega_n, modal_damping)
-    vin = np.linalg.solve(v, np.vstack([np.zeros_like(pi), pi]).astype(complex))  # (2m, n_in)
-    vout = qo @ v[:nm]  # (n_out, 2m): displacement part of each complex mode
+    psi = v[:nm]  # (m, 2m)
+    a = 2.0 * mu * np.einsum("ij,ij->j", psi, psi) + np.einsum("ij,ij->j", psi, modal_damping @ psi)
+    vin = (psi.T @ pi) / a[:, None]  # (2m, n_in): V^-1 B by the left eigenvectors
+    vout = qo @ psi  # (n_out, 2m)
     w = np.asarray(omega_rad_s, float)
-    poles = np.subtract(1j * w[:, None], mu[None, :])  # (n_w, 2m): 1 / (i w - mu_k), in place
+    poles = np.subtract(1j * w[None, :], mu[:, None])  # (2m, n_w): 1 / (i w - mu_k), in place
     np.reciprocal(poles, out=poles)
-    g = (vout[:, :, None] * vin[None, :, :]).transpose(1, 0, 2).reshape(2 * nm, -1)
-    out = (poles @ g).reshape(w.size, qo.shape[0], pi.shape[1])
+    g = (vout[:, None, :] * vin.T[None, :, :]).reshape(-1, 2 * nm)  # (n_out n_in, 2m)
+    out = (g @ poles).reshape(qo.shape[0], pi.shape[1], w.size)
     if residual is not None:
-        out += residual  # in place: the product is a new array
-    return out
+        out += residual[:, :, None]  # in place: the product is a new array
+    return out.transpose(2, 0, 1)
 
 
 def static_residual(k: Array, phi: Array, omega_n: Array, p: Array, q: Array, k_chol: tuple | None = None) -> Array:
@@ -224,6 +261,53 @@ def with_bearing_friction(h0: CArray, omega_rad_s: Array, c_eq: float, out_b: in
     col = h0[:, :, in_b] * (iwc / (1.0 + iwc * h0[:, out_b, in_b]))[:, None]  # (n_w, n_out): one product
     out = np.multiply(col[:, :, None], h0[:, out_b, None, :])
     return np.subtract(h0, out, out=out)  # into the product's array: one large temporary, not two
+
+
+@dataclass(frozen=True)
+class DamperSpectra:
+    """The output spectra (Eq. 5) of H = H0 with a damper c on one DOF added
+    (:func:`with_bearing_friction`), for any c, without forming H: with H_yi = H0_yi - d_y
+    H0_bi, d_y = H0[y, in_b] i w c / (1 + i w c H0[b, in_b]),
+
+        S_y = sum_i |H_yi|^2 S_i = A_y - 2 Re(d_y B_y) + |d_y|^2 D,
+
+    A_y = sum_i |H0_yi|^2 S_i (the spectra without the damper), B_y = sum_i conj(H0_yi) H0_bi
+    S_i and D = sum_i |H0_bi|^2 S_i, taken once from H0 (:func:`damper_spectra`); i runs over
+    the inputs whose spectra are given, b is the damper's DOF as an output row. Each c then
+    costs arrays of (n_out, n_w), not (n_w, n_out, n_in). Arrays over ``omega_rad_s`` (n_w,)
+    rad/s; spectra in output units^2 per rad/s."""
+
+    omega_rad_s: Array
+    plain: Array  # A (n_out, n_w)
+    cross: CArray  # B (n_out, n_w)
+    damper: Array  # D (n_w,), the damper row's own spectrum without the damper
+    load_column: CArray  # H0[:, :, in_b].T (n_out, n_w): the response to a unit load on the damper's DOF
+    damper_load: CArray  # H0[b, in_b] (n_w,)
+
+    def spectra(self, c: float) -> Array:
+        """S (n_out, n_w) with damper ``c`` (N m s/rad, or N s/m for a translation)."""
+        if c == 0.0:
+            return self.plain
+        iwc = 1j * self.omega_rad_s * c
+        d = self.load_column * (iwc / (1.0 + iwc * self.damper_load))
+        dd = d.real**2 + d.imag**2
+        dd *= self.damper
+        x = d * self.cross
+        dd -= 2.0 * x.real
+        return np.add(self.plain, dd, out=dd)
+
+
+def damper_spectra(h0: CArray, omega_rad_s: Array, input_spectra: Array, out_b: int, in_b: int) -> DamperSpectra:
+    """:class:`DamperSpectra` of the response ``h0`` (n_w, n_out, n_in) to inputs of spectra
+    ``input_spectra`` (n_s, n_w), uncorrelated, the first n_s columns of ``h0``; the damper's
+    DOF is output row ``out_b`` and input column ``in_b`` (a unit load on it), as
+    :func:`with_bearing_friction` takes them."""
+    hi = h0[:, :, : input_spectra.shape[0]]
+    hb = h0[:, out_b, : input_spectra.shape[0]]  # (n_w, n_s)
+    plain = np.einsum("woi,iw->ow", hi.real**2 + hi.imag**2, input_spectra)
+    cross = np.einsum("woi,wi->ow", hi.conj(), hb * input_spectra.T)
+    damper = plain[out_b].copy()
+    return DamperSpectra(np.asarray(omega_rad_s, float), plain, cross, damper, h0[:, :, in_b].T, h0[:, out_b, in_b])
 
 
 def output_spectra(h: CArray, input_spectra: Array) -> Array:

@@ -14,14 +14,17 @@ from __future__ import annotations
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
 from typing import Any
 
 import pydantic_core
 import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, McapRecord, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.stream_reader import StreamReader, get_chunk_data_stream
 
 from moorwatch.replay.errors import LogError
 
@@ -29,6 +32,44 @@ from moorwatch.replay.errors import LogError
 MAX_RECORD_BYTES = 64 * 1024 * 1024
 #: the largest metadata record taken from a log (the configuration and model texts it recorded)
 MAX_METADATA_BYTES = 4 * 1024 * 1024
+
+
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, content length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time: 22 bytes
+
+
+def chunk_records(chunk: Chunk) -> list[McapRecord]:
+    """The Schema, Channel and Message records of ``chunk``, as mcap's ``breakup_chunk``
+    (validate_crc=True) gives them: decompressed and CRC-checked by mcap
+    (``get_chunk_data_stream``), the records' framing and each Message's fixed fields read with
+    one ``struct`` call each (MCAP spec: opcode u8, length u64; channel_id u16, sequence u32,
+    log_time u64, publish_time u64, data). mcap reads every field through a stream object, about
+    10 us a message, the cost of a log of one sample per message; this takes about 1.5 us.
+    Schema and Channel records (a few per file) are read by mcap. Raises EOFError for a record
+    that runs past the chunk's end (mcap would cut its data short) and struct.error for a
+    Message shorter than its fixed fields."""
+    stream, n = get_chunk_data_stream(chunk, validate_crc=True)
+    buf = stream.read(n)
+    head, mhead = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
+    out: list[McapRecord] = []
+    off = 0
+    while off < n:
+        opcode, length = head(buf, off)
+        start = off + 9
+        off = start + length
+        if off > n:
+            raise EOFError(f"a record of {length} bytes at byte {start - 9} runs past the chunk's {n}")
+        if opcode == Opcode.MESSAGE:
+            if length < 22:
+                raise struct.error(f"a message record of {length} bytes, shorter than its 22 bytes of fields")
+            ch, seq, log_time, pub_time = mhead(buf, start)
+            out.append(Message(channel_id=ch, log_time=log_time, data=buf[start + 22 : off], publish_time=pub_time,
+                               sequence=seq))
+        elif opcode == Opcode.CHANNEL:
+            out.append(Channel.read(ReadDataStream(BytesIO(buf[start:off]))))
+        elif opcode == Opcode.SCHEMA:
+            out.append(Schema.read(ReadDataStream(BytesIO(buf[start:off]))))
+    return out
 
 
 @dataclass(slots=True)
@@ -91,7 +132,7 @@ class Scan:
                     seen_any = True
                     if isinstance(outer, Chunk):
                         try:
-                            inner = breakup_chunk(outer, validate_crc=True)
+                            inner = chunk_records(outer)
                         except (McapError, zstandard.ZstdError, RuntimeError, ValueError, EOFError,
                                 struct.error) as exc:  # zstd, lz4 (RuntimeError), CRC, a record cut short
                             self.corrupt_chunks += 1

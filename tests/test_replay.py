@@ -365,6 +365,63 @@ def test_the_scan_reads_every_message_in_order():
     assert "configuration" in scan.metadata and "models" in scan.metadata
 
 
+def _chunks(path: Path) -> list:
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    with open(path, "rb") as f:
+        return [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
+
+
+@pytest.mark.parametrize("compression", ["zstd", "none"])
+def test_chunk_records_are_mcaps_own(tmp_path, compression):
+    """The scan's chunk parser gives every record mcap's breakup_chunk gives, field for field:
+    on the golden log, and on a file of each compression whose chunks hold schemas and channels
+    among messages, an empty message and one of 100 kB."""
+    from mcap.stream_reader import breakup_chunk
+
+    from moorwatch.replay.reader import chunk_records
+
+    path = tmp_path / "mixed.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=4096, compression=CompressionType.ZSTD if compression == "zstd"
+                   else CompressionType.NONE)
+        w.start()
+        sizes = [0, 1, 21, 22, 23, 100_000] + list(range(30, 400, 37))
+        for i, size in enumerate(sizes):
+            if i % 4 == 0:  # a new schema and channel in the middle of the messages
+                sid = w.register_schema(f"s{i}", "jsonschema", b"{}")
+                cid = w.register_channel(f"/t{i}", "json", sid, {"k": str(i)})
+            w.add_message(cid, log_time=10**18 + i, publish_time=10**18 - i, sequence=2**32 - 1 - i,
+                          data=bytes(range(256)) * (size // 256) + bytes(size % 256))
+        w.finish()
+    chunks = _chunks(GOLDEN) + _chunks(path)
+    assert len(chunks) > 3
+    for ch in chunks:
+        assert chunk_records(ch) == breakup_chunk(ch, validate_crc=True)
+
+
+def test_a_chunk_record_cut_short_is_refused():
+    """A chunk whose last record runs past its end (a chunk without CRC, cut): EOFError, which
+    the scan counts as a corrupt chunk (tests/test_sinks.py), where mcap would cut the message's
+    data short."""
+    import dataclasses
+    import struct
+
+    from moorwatch.replay.reader import chunk_records
+
+    ch = next(c for c in _chunks(GOLDEN) if c.compression == "zstd")
+    import zstandard
+
+    raw = zstandard.decompress(ch.data, ch.uncompressed_size)
+    cut = dataclasses.replace(ch, compression="", data=raw[:-5], uncompressed_size=len(raw) - 5, uncompressed_crc=0)
+    with pytest.raises(EOFError):
+        chunk_records(cut)
+    short = struct.pack("<BQ", 5, 10) + bytes(10)  # a message record of 10 bytes: no room for its fields
+    with pytest.raises(struct.error):
+        chunk_records(dataclasses.replace(cut, data=short, uncompressed_size=len(short)))
+
+
 def test_replay_to_rerun_with_a_time_range(tmp_path):
     """`replay --rerun save FILE --start --end`: the .rrd holds the dashboard's entities, and only
     the chosen stretch of event time was replayed."""
