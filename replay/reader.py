@@ -72,6 +72,18 @@ def chunk_records(chunk: Chunk) -> list[McapRecord]:
     return out
 
 
+class _LinearReader(StreamReader):
+    """mcap's StreamReader with the message indexes skipped unread: a linear scan never uses
+    them, and MCAP writes one per channel after each chunk, 16 bytes per message, which mcap
+    reads field by field (half a second of a 3-hour log of one sample per message)."""
+
+    def _read_record(self, opcode: int, length: int) -> McapRecord | None:
+        if opcode == Opcode.MESSAGE_INDEX:
+            self._stream.read(length)
+            return None
+        return super()._read_record(opcode, length)
+
+
 @dataclass(slots=True)
 class Record:
     """One message: its channel's ``topic`` and schema name, ``log_time`` and ``publish_time``
@@ -126,7 +138,7 @@ class Scan:
             raise LogError(f"log {str(self.path)!r} cannot be opened: {exc}") from exc
         try:
             try:
-                reader = StreamReader(self._fh, skip_magic=False, emit_chunks=True,
+                reader = _LinearReader(self._fh, skip_magic=False, emit_chunks=True,
                                       record_size_limit=MAX_RECORD_BYTES)
                 for outer in reader.records:
                     seen_any = True

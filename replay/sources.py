@@ -11,8 +11,10 @@ through a :class:`FieldMapping`.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
+import operator
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -261,6 +263,11 @@ def foreign_inputs(records: Iterable[Record], topic: str, site: str, mapping: Fi
     held_sec: int | None = None
     keys = ("u", "v", "w", "time") + (("temperature",) if mapping.temperature else ())
     paths = [(k, getattr(mapping, k), tuple(getattr(mapping, k).split("."))) for k in keys]  # split once
+    # each path's lookup in C (an itemgetter, or getitem folded over the parts): the value _get
+    # gives wherever it succeeds; any failure (a list index, a missing field) takes _get, which
+    # says which field
+    getters = [(k, operator.itemgetter(parts[0]) if len(parts) == 1 else
+                functools.partial(functools.reduce, operator.getitem, parts)) for k, _, parts in paths]
 
     def invalid(rec: Record, exc: Exception) -> RejectInput:
         return RejectInput(site, "invalid_sample", f"{topic}: {exc}".replace("\n", " ")[:500], None,
@@ -301,7 +308,10 @@ def foreign_inputs(records: Iterable[Record], topic: str, site: str, mapping: Fi
                               rec.log_time)
             continue
         try:
-            vals = {k: _get(data, path, parts) for k, path, parts in paths}
+            try:
+                vals = {k: get(data) for k, get in getters}
+            except (KeyError, TypeError, IndexError):
+                vals = {k: _get(data, path, parts) for k, path, parts in paths}
         except KeyError as exc:
             yield from release()
             yield RejectInput(site, "invalid_sample", f"{topic}: field {exc.args[0]!r} missing (mapping "

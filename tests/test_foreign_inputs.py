@@ -102,3 +102,23 @@ def test_a_seconds_samples_validated_together_give_what_validating_each_on_arriv
         want = [_key(x) for x in _on_arrival(records)]
         assert got == want
         assert any(k[0] == "reject" for k in got) and any(k[0] == "wind" for k in got)
+
+
+def test_field_paths_through_lists_and_missing_levels():
+    """A path through a list index (``wind.0``) and one whose middle level is missing or of
+    another type: the same values, and the same rejection naming the path, as field by field."""
+    mapping = FieldMapping.parse("u=wind.0,v=wind.1,w=wind.2,time=header.stamp")
+    msgs = [{"header": {"stamp": T0 // NS + k}, "wind": [10.0 + k, 1.0, 0.5]} for k in range(3)]
+    msgs.append({"header": "no stamp object", "wind": [1.0, 2.0, 3.0]})  # header.stamp on a string
+    msgs.append({"header": {"stamp": T0 // NS + 9}, "wind": [1.0, 2.0]})  # wind.2 past the list's end
+    msgs.append({"header": {"stamp": T0 // NS + 10}})  # no wind at all
+    recs = [Record(TOPIC, "acme/Sonic", T0 + k, T0 + k, json.dumps(m).encode()) for k, m in enumerate(msgs)]
+    got = list(foreign_inputs(recs, TOPIC, "s", mapping))
+    winds = [x for x in got if isinstance(x, WindInput)]
+    assert [s.u_m_s for w in winds for s in w.samples] == [10.0, 11.0, 12.0]
+    assert [s.time_ns for w in winds for s in w.samples] == [T0 + k * NS for k in range(3)]
+    rejects = [x for x in got if isinstance(x, RejectInput)]
+    assert [r.reason for r in rejects] == ["invalid_sample"] * 3
+    assert ["'header.stamp' missing" in r.detail for r in rejects] == [True, False, False]
+    assert ["'wind.2' missing" in r.detail for r in rejects] == [False, True, False]
+    assert "'wind.0' missing" in rejects[2].detail
