@@ -175,6 +175,42 @@ def test_friction_by_sherman_morrison_equals_damping_in_the_matrix(system):
     assert np.max(np.abs(h_sm - h_ref) / scale) < 1e-7
 
 
+def test_damper_spectra_from_sums_equal_the_spectra_of_h_formed(system, default_structure):
+    """Eq. (5) with the bearing damper from three sums over H0 (DamperSpectra: A - 2 Re(d B) +
+    |d|^2 D) against the spectra of H formed by Sherman-Morrison, from no damper to one that
+    clamps the bearing: within the rounding of the three terms' sizes at every frequency (a few
+    eps: 9e-16 of them measured), and the moments within 1e-13 from no damper to a thousand
+    times the analysis's own (25 N m s/rad at 20 m/s). A clamping damper (1e12) cancels the
+    terms: 4e-9 on m0 there, which the bound on the terms' sizes still holds."""
+    from moorwatch.model.turbulence import force_spectra, gust_force_gains
+
+    s, k, c, modes, p, q = system
+    b = s.bearing_vector
+    qb = np.vstack([q, b])
+    keep = modes.omega_rad_s < 200.0
+    phi, om = modes.shapes[:, keep], modes.omega_rad_s[keep]
+    cm = phi.T @ c @ phi
+    w = rsp.frequency_grid(om, np.diag(cm) / (2 * om))
+    h0 = rsp.complex_modal_frf(om, cm, phi, p, qb, w, rsp.static_residual(k, phi, om, p, qb))
+    ae = s.spec.aero
+    gains = gust_force_gains(20.0, ae.air_density_kg_m3, ae.reference_area_m2, ae.cx0, ae.y_beta, ae.z_alpha)
+    sp = force_spectra(w, WIND, gains, ae.spectrum, np.asarray(ae.gust_inertia_kg, float), ae.gust_averaging_length_m)
+    ob = qb.shape[0] - 1
+    parts = rsp.damper_spectra(h0, w, sp, ob, 3)
+    c_live = analyze(default_structure, WIND, describe_modes=0).bearing_equivalent_damping_n_m_s_rad
+    assert c_live > 0
+    for c_eq in (0.0, 1e3, c_live, 10 * c_live, 1e9, 1e12):
+        ref = rsp.output_spectra(rsp.with_bearing_friction(h0, w, c_eq, ob, 3)[:, :, :3], sp)
+        got = parts.spectra(c_eq)
+        iwc = 1j * w * c_eq
+        d = h0[:, :, 3].T * (iwc / (1.0 + iwc * h0[:, ob, 3]))
+        size = parts.plain + 2 * np.abs(d * parts.cross) + np.abs(d) ** 2 * parts.damper
+        assert np.all(np.abs(got - ref) <= 5e-15 * size + 1e-300), c_eq
+        if c_eq <= 1e3 * c_live:
+            m_got, m_ref = spectral_moments(got, w).m0, spectral_moments(ref, w).m0
+            np.testing.assert_allclose(m_got, m_ref, rtol=1e-13, atol=1e-13 * m_ref.max())
+
+
 def test_quadrature_weights_equal_scipy_simpson():
     import scipy.integrate
 
@@ -222,3 +258,26 @@ def test_direct_solve_against_a_30_digit_solve(system):
         refined = err(rsp.direct_frf(k, s.m, c, p, q, np.array([w]))[0])
         assert refined < max(kappa * np.finfo(np.longdouble).eps, 1e-14)
         assert refined * 100 < err(rsp.direct_frf(k, s.m, c, p, q, np.array([w]), refine=0)[0])
+
+
+def test_stiffness_and_static_products_over_the_nonzeros_equal_the_dense_sums(default_structure):
+    """K(U) = K_s + sum_i T_i G_i + U^2 W and the static iteration's K(T) u, taken over the G_i's
+    and W's nonzeros (Structure.geometric_pattern), against the dense sums over every entry."""
+    from moorwatch.model import dense
+    from moorwatch.model.analysis import _refine_static, stiffness_at
+
+    s = default_structure
+    rng = np.random.default_rng(3)
+    t = s.pretension_n * (1.0 + 0.3 * rng.random(s.pretension_n.size))
+    dense_k = s.k_struct + np.tensordot(t, s.geometric, axes=1) + 17.0**2 * s.weathercock
+    np.testing.assert_allclose(stiffness_at(s, 17.0, t), dense_k, rtol=0, atol=1e-15 * np.abs(dense_k).max())
+    k0 = stiffness_at(s, 17.0, s.pretension_n)
+    chol = dense.cholesky(k0)
+    u, f = rng.normal(size=s.n), rng.normal(size=s.n)
+    dt = t - s.pretension_n
+    k_t = k0 + np.tensordot(dt, s.geometric, axes=1)
+    du = _refine_static(chol, k0, dt, s, f, u) - u
+    # the step solves K0 du = f - K(T) u: its residual against the dense K(T) u is rounding of
+    # the terms' sizes (K is ill-conditioned, 1e9: compare residuals, not the steps themselves)
+    size = np.abs(k0) @ np.abs(du) + np.abs(f) + np.abs(k_t) @ np.abs(u)
+    assert np.all(np.abs(k0 @ du - (f - k_t @ u)) <= 1e-14 * size)  # 7.6e-16 measured; 5.6e-5 without G
