@@ -26,7 +26,7 @@ from moorwatch.model import response as rsp
 from moorwatch.model.assembly import Structure, assemble
 from moorwatch.model.errors import AnalysisInputError, ModelError
 from moorwatch.model.modes import Modes, check_constrained, low_modes_of, modes_of, solve_modes, with_added_damper
-from moorwatch.model.moments import SpectralMoments, quadrature_weights, spectral_moments
+from moorwatch.model.moments import SpectralMoments, moment_powers, quadrature_weights, spectral_moments
 from moorwatch.model.spec import ModelSpec
 from moorwatch.model.turbulence import WindState, force_spectra, gust_force_gains
 
@@ -489,10 +489,8 @@ def _input_moments(h: NDArray[np.complex128], w: Array, c_eq: float, phi_in: Arr
     (1 + i w c H_bb)^2 (the derivative of Sherman-Morrison): one product over the grid per
     input, no per-input spectra formed."""
     rows = slice(0, out_b + 1)  # the outputs, then the bearing rotation
-    q_grid = quad.copy()
-    q_grid[0] -= w[0]  # the flat part below the grid, with its exact power of w_0 (as spectral_moments)
-    powers = np.column_stack([w**k * q_grid for k in (0, 1, 2, 4)])  # (n_w, 4)
-    powers[0] += [w[0] ** (k + 1) / (k + 1) for k in (0, 1, 2, 4)]
+    powers, low = moment_powers(w, quad)
+    powers[0] += low  # the flat part below the grid, on the first point's spectrum
     weights = phi_in[:, :, None] * powers[None]  # (3, n_w, 4): S_i P_wk
     denom = 1.0 + 1j * w * c_eq * h[:, out_b, in_b]
     a = (-1j * w / denom**2)[:, None] * h[:, rows, in_b]  # (n_w, o + 1): dH_yi/dc = a_y H_bi

@@ -117,12 +117,19 @@ def spectral_moments(spectra: Array, omega_rad_s: Array, weights: Array | None =
     """m0, m1, m2, m4 of one-sided ``spectra`` (..., n_w) per rad/s on ``omega_rad_s`` (n_w,).
     Below the first grid point the spectrum is taken flat: that part adds S(w_0) w_0^(k+1)/(k+1)."""
     s = np.asarray(spectra, float)
-    w = np.asarray(omega_rad_s, float)
-    q = quadrature_weights(w) if weights is None else weights
-    q_grid = q.copy()
-    q_grid[0] -= w[0]  # the flat part is added below with its exact power of w_0
-    powers = np.column_stack([w**k * q_grid for k in (0, 1, 2, 4)])  # (n_w, 4)
+    powers, low = moment_powers(np.asarray(omega_rad_s, float), weights)
     mom = s @ powers
-    low = s[..., :1] * np.array([w[0] ** (k + 1) / (k + 1) for k in (0, 1, 2, 4)])
-    mom = mom + low
+    mom = mom + s[..., :1] * low
     return SpectralMoments(mom[..., 0], mom[..., 1], mom[..., 2], mom[..., 3])
+
+
+def moment_powers(omega_rad_s: Array, weights: Array | None = None) -> tuple[Array, Array]:
+    """What makes m0, m1, m2, m4 linear in a spectrum S (n_w,) on ``omega_rad_s`` (n_w,) rad/s:
+    m_k = S @ powers[:, k] + S[0] low[k], ``powers`` (n_w, 4) = w^k times Simpson's weights on the
+    grid (``weights`` from :func:`quadrature_weights`, if already computed), ``low`` (4,) = w_0^(k+1)
+    / (k+1), the flat part below the grid's first point with its exact power of w_0."""
+    w = omega_rad_s
+    q_grid = (quadrature_weights(w) if weights is None else weights).copy()
+    q_grid[0] -= w[0]  # the flat part is ``low``'s, with its exact power of w_0
+    powers = np.column_stack([w**k * q_grid for k in (0, 1, 2, 4)])  # (n_w, 4)
+    return powers, np.array([w[0] ** (k + 1) / (k + 1) for k in (0, 1, 2, 4)])

@@ -280,9 +280,14 @@ class DamperSpectra:
     omega_rad_s: Array
     plain: Array  # A (n_out, n_w)
     cross: CArray  # B (n_out, n_w)
-    damper: Array  # D (n_w,), the damper row's own spectrum without the damper
+    damper_row: int  # b
     load_column: CArray  # H0[:, :, in_b].T (n_out, n_w): the response to a unit load on the damper's DOF
     damper_load: CArray  # H0[b, in_b] (n_w,)
+
+    @property
+    def damper(self) -> Array:
+        """D (n_w,): the damper row's own spectrum without the damper (A's row b)."""
+        return self.plain[self.damper_row]
 
     def spectra(self, c: float) -> Array:
         """S (n_out, n_w) with damper ``c`` (N m s/rad, or N s/m for a translation)."""
@@ -306,8 +311,7 @@ def damper_spectra(h0: CArray, omega_rad_s: Array, input_spectra: Array, out_b: 
     hb = h0[:, out_b, : input_spectra.shape[0]]  # (n_w, n_s)
     plain = np.einsum("woi,iw->ow", hi.real**2 + hi.imag**2, input_spectra)
     cross = np.einsum("woi,wi->ow", hi.conj(), hb * input_spectra.T)
-    damper = plain[out_b].copy()
-    return DamperSpectra(np.asarray(omega_rad_s, float), plain, cross, damper, h0[:, :, in_b].T, h0[:, out_b, in_b])
+    return DamperSpectra(np.asarray(omega_rad_s, float), plain, cross, out_b, h0[:, :, in_b].T, h0[:, out_b, in_b])
 
 
 def output_spectra(h: CArray, input_spectra: Array) -> Array:
