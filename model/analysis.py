@@ -18,7 +18,6 @@ from typing import Literal
 
 import numpy as np
 import scipy.linalg
-import scipy.optimize
 from numpy.typing import NDArray
 
 from moorwatch.model import dense
@@ -450,6 +449,8 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
                 hi += 2.0
                 if hi > lo + 60:
                     raise ModelError("the bearing friction linearisation did not converge")
+            import scipy.optimize  # here, not at the top: 0.15 s of imports a replay or serve seldom needs
+
             c_eq = math.exp(scipy.optimize.brentq(g, lo, hi, xtol=1e-11))
     if fused:  # Eq. (5) with the damper, from sums over H0 taken once
         spectra = parts.spectra(c_eq)

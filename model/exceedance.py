@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-import scipy.optimize
 import scipy.special
 from numpy.typing import NDArray
 
@@ -294,6 +293,8 @@ def design_level(p: Process, probability: float, exposure_s: float, upper: bool 
             raise AnalysisInputError("design_level: no level reaches that probability")
     if f(lo) < 0:
         return p.mean + sign * lo * p.sigma
+    import scipy.optimize  # here, not at the top: 0.15 s of imports the live path never needs
+
     r = scipy.optimize.brentq(f, lo, hi, xtol=1e-12)
     return p.mean + sign * r * p.sigma
 

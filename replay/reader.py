@@ -38,7 +38,7 @@ _RECORD_HEAD = struct.Struct("<BQ")  # opcode, content length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time: 22 bytes
 
 
-def chunk_records(chunk: Chunk) -> list[McapRecord]:
+def chunk_records(chunk: Chunk, raw: bool = False) -> list[McapRecord | tuple[int, int, int, bytes]]:
     """The Schema, Channel and Message records of ``chunk``, as mcap's ``breakup_chunk``
     (validate_crc=True) gives them: decompressed and CRC-checked by mcap
     (``get_chunk_data_stream``), the records' framing and each Message's fixed fields read with
@@ -47,7 +47,8 @@ def chunk_records(chunk: Chunk) -> list[McapRecord]:
     10 us a message, the cost of a log of one sample per message; this takes about 1.5 us.
     Schema and Channel records (a few per file) are read by mcap. Raises EOFError for a record
     that runs past the chunk's end (mcap would cut its data short) and struct.error for a
-    Message shorter than its fixed fields."""
+    Message shorter than its fixed fields. ``raw``: each Message as the tuple (channel id,
+    log time, publish time, data) instead (what a scan reads of it, without the object)."""
     stream, n = get_chunk_data_stream(chunk, validate_crc=True)
     buf = stream.read(n)
     head, mhead = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
@@ -63,8 +64,11 @@ def chunk_records(chunk: Chunk) -> list[McapRecord]:
             if length < 22:
                 raise struct.error(f"a message record of {length} bytes, shorter than its 22 bytes of fields")
             ch, seq, log_time, pub_time = mhead(buf, start)
-            out.append(Message(channel_id=ch, log_time=log_time, data=buf[start + 22 : off], publish_time=pub_time,
-                               sequence=seq))
+            if raw:
+                out.append((ch, log_time, pub_time, buf[start + 22 : off]))
+            else:
+                out.append(Message(channel_id=ch, log_time=log_time, data=buf[start + 22 : off],
+                                   publish_time=pub_time, sequence=seq))
         elif opcode == Opcode.CHANNEL:
             out.append(Channel.read(ReadDataStream(BytesIO(buf[start:off]))))
         elif opcode == Opcode.SCHEMA:
@@ -126,10 +130,11 @@ class Scan:
     def position(self) -> int:
         return self._fh.tell() if self._fh is not None and not self._fh.closed else self.size
 
-    def records(self) -> Iterator[McapRecord]:
+    def records(self, raw: bool = False) -> Iterator[McapRecord | tuple[int, int, int, bytes]]:
         """The file's Schema, Channel, Message and Metadata records in the order written (chunks
         opened one at a time; a corrupt chunk counted and skipped; a cut-off tail ends the scan
-        with :attr:`truncated` set). Raises :class:`LogError` for a file that is not MCAP or a
+        with :attr:`truncated` set). ``raw``: a chunk's Messages as tuples (see
+        :func:`chunk_records`). Raises :class:`LogError` for a file that is not MCAP or a
         metadata record over :data:`MAX_METADATA_BYTES`."""
         seen_any = False
         try:
@@ -144,7 +149,7 @@ class Scan:
                     seen_any = True
                     if isinstance(outer, Chunk):
                         try:
-                            inner = chunk_records(outer)
+                            inner = chunk_records(outer, raw)
                         except (McapError, zstandard.ZstdError, RuntimeError, ValueError, EOFError,
                                 struct.error) as exc:  # zstd, lz4 (RuntimeError), CRC, a record cut short
                             self.corrupt_chunks += 1
@@ -153,6 +158,9 @@ class Scan:
                             continue
                     else:
                         inner = [outer]
+                    if raw and isinstance(outer, Chunk):  # the chunk's records, with no check to make
+                        yield from inner
+                        continue
                     for rec in inner:
                         if isinstance(rec, Metadata):
                             size = sum(len(k) + len(v) for k, v in rec.metadata.items())
@@ -179,12 +187,21 @@ class Scan:
     def __iter__(self) -> Iterator[Record]:
         channels: dict[int, tuple[str, str]] = {}
         schemas: dict[int, str] = {}
-        for rec in self.records():
-            if isinstance(rec, Message):
+        topics = self.topics
+        for rec in self.records(raw=True):
+            if type(rec) is tuple:  # a chunk's message (the usual record): (channel, log time, publish time, data)
+                if self.metadata_only:
+                    return
+                ch = channels.get(rec[0])
+                if ch is None or (topics is not None and ch[0] not in topics):
+                    continue
+                self.messages += 1
+                yield Record(ch[0], ch[1], rec[1], rec[2], rec[3])
+            elif isinstance(rec, Message):  # outside a chunk
                 if self.metadata_only:
                     return
                 ch = channels.get(rec.channel_id)
-                if ch is None or (self.topics is not None and ch[0] not in self.topics):
+                if ch is None or (topics is not None and ch[0] not in topics):
                     continue
                 self.messages += 1
                 yield Record(ch[0], ch[1], rec.log_time, rec.publish_time, rec.data)

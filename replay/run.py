@@ -14,6 +14,7 @@ from __future__ import annotations
 import gc
 import json
 import math
+import operator
 import re
 import time
 from collections import Counter, deque
@@ -45,6 +46,8 @@ from moorwatch.service.pipeline.events import Events
 from moorwatch.service.pipeline.monitor import Monitor, SiteInput
 from moorwatch.service.pipeline.sinks import NullSink
 from moorwatch.service.pipeline.sites import build_pipelines
+
+_TIME_NS = operator.attrgetter("time_ns")
 
 
 def replay_metadata(cfg: ServiceConfig, models: dict[str, str], sources: list[str]) -> dict[str, dict[str, str]]:
@@ -424,11 +427,19 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
             if inp.site not in pipelines:
                 continue
             n_samples += len(inp.samples)
-            taken = [s.time_ns for s, v in zip(inp.samples, result.verdicts, strict=True) if not v] \
-                if result.verdicts else []  # no verdicts: an internal error, counted by the monitor
-            if taken:  # the event span of the accepted samples (a wrong clock's samples do not stretch it)
-                first = min(taken) if first is None else min(first, min(taken))
-                last = max(taken) if last is None else max(last, max(taken))
+            verdicts = result.verdicts
+            if not verdicts:  # no verdicts: an internal error, counted by the monitor
+                continue
+            # the event span of the accepted samples (a wrong clock's samples do not stretch it)
+            if any(verdicts):
+                taken = [s.time_ns for s, v in zip(inp.samples, verdicts, strict=True) if not v]
+                if not taken:
+                    continue
+            else:  # every sample accepted (the usual message)
+                taken = list(map(_TIME_NS, inp.samples))
+            lo, hi = min(taken), max(taken)
+            first = lo if first is None or lo < first else first
+            last = hi if last is None or hi > last else last
         batch.clear()
 
     collector = _quiet_collector()

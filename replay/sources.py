@@ -225,9 +225,10 @@ _UNITS = {"ns": 1, "us": 1_000, "ms": 1_000_000, "s": NS}
 
 def time_ns_of(value: Any, unit: str = "auto") -> int:
     """A time stamp (see :class:`FieldMapping`) in integer ns since the Unix epoch."""
-    if isinstance(value, dict):
-        sec = value.get("sec", value.get("secs"))
-        nsec = value.get("nsec", value.get("nsecs", value.get("nanosec", 0)))
+    if isinstance(value, dict):  # the first of the names present (each looked up only if needed)
+        sec = value["sec"] if "sec" in value else value.get("secs")
+        nsec = (value["nsec"] if "nsec" in value else value["nsecs"] if "nsecs" in value
+                else value.get("nanosec", 0))
         if not isinstance(sec, int) or not isinstance(nsec, int):
             raise ValueError(f"time stamp {value!r}: expected integer sec/secs and nsec/nsecs/nanosec")
         return sec * NS + nsec
@@ -297,6 +298,8 @@ def foreign_inputs(records: Iterable[Record], topic: str, site: str, mapping: Fi
         if good:
             yield WindInput(site, good, recv)
 
+    get_u, get_v, get_w, get_time = (g for _, g in getters[:4])
+    unit = mapping.time_unit
     for rec in records:
         if rec.topic != topic:
             continue
@@ -307,27 +310,37 @@ def foreign_inputs(records: Iterable[Record], topic: str, site: str, mapping: Fi
             yield RejectInput(site, "malformed_json", f"{topic}: not JSON: {exc}", None, rec.data[:2048],
                               rec.log_time)
             continue
-        try:
+        one = False  # one sample: u, v, w, tv (its time as given) and temp
+        if len(getters) == 4:  # the usual message: one sample, each field where mapped (looked up in C)
             try:
-                vals = {k: get(data) for k, get in getters}
+                u, v, w, tv = get_u(data), get_v(data), get_w(data), get_time(data)
+                temp, one = None, type(u) is not list
             except (KeyError, TypeError, IndexError):
-                vals = {k: _get(data, path, parts) for k, path, parts in paths}
-        except KeyError as exc:
-            yield from release()
-            yield RejectInput(site, "invalid_sample", f"{topic}: field {exc.args[0]!r} missing (mapping "
-                              f"u={mapping.u},v={mapping.v},w={mapping.w},time={mapping.time})", None,
-                              rec.data[:2048], rec.log_time)
-            continue
-        if isinstance(vals["u"], list):
-            n = len(vals["u"])
-            rows = ([{k: v[i] for k, v in vals.items()} for i in range(n)]
-                    if all(isinstance(v, list) and len(v) == n for v in vals.values()) else [vals])
-        else:  # one sample (the usual message of such a recorder)
-            rows = [vals]
-        if len(rows) == 1:  # held for its second, validated with it
-            row = rows[0]
+                pass
+        if not one:
             try:
-                t = time_ns_of(row["time"], mapping.time_unit)
+                try:
+                    vals = {k: get(data) for k, get in getters}
+                except (KeyError, TypeError, IndexError):
+                    vals = {k: _get(data, path, parts) for k, path, parts in paths}
+            except KeyError as exc:
+                yield from release()
+                yield RejectInput(site, "invalid_sample", f"{topic}: field {exc.args[0]!r} missing (mapping "
+                                  f"u={mapping.u},v={mapping.v},w={mapping.w},time={mapping.time})", None,
+                                  rec.data[:2048], rec.log_time)
+                continue
+            if isinstance(vals["u"], list):
+                n = len(vals["u"])
+                rows = ([{k: v[i] for k, v in vals.items()} for i in range(n)]
+                        if all(isinstance(v, list) and len(v) == n for v in vals.values()) else [vals])
+            else:  # one sample (the usual message of such a recorder)
+                rows = [vals]
+            if len(rows) == 1:
+                row = rows[0]
+                u, v, w, tv, temp, one = row["u"], row["v"], row["w"], row["time"], row.get("temperature"), True
+        if one:  # held for its second, validated with it
+            try:
+                t = time_ns_of(tv, unit)
             except (ValueError, TypeError) as exc:
                 yield from release()
                 yield invalid(rec, exc)
@@ -335,8 +348,7 @@ def foreign_inputs(records: Iterable[Record], topic: str, site: str, mapping: Fi
             sec = t // NS
             if held_sec is not None and sec != held_sec:
                 yield from release()
-            held.append(({"time_ns": t, "u_m_s": row["u"], "v_m_s": row["v"], "w_m_s": row["w"],
-                          "temperature_k": row.get("temperature")}, rec))
+            held.append(({"time_ns": t, "u_m_s": u, "v_m_s": v, "w_m_s": w, "temperature_k": temp}, rec))
             held_sec = sec
             continue
         good = []

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import zenoh
 from mcap.reader import make_reader
+from mcap.records import Message
 from mcap.writer import CompressionType, Writer
 from recent import RECENT_T0
 
@@ -398,7 +399,16 @@ def test_chunk_records_are_mcaps_own(tmp_path, compression):
     chunks = _chunks(GOLDEN) + _chunks(path)
     assert len(chunks) > 3
     for ch in chunks:
-        assert chunk_records(ch) == breakup_chunk(ch, validate_crc=True)
+        want = breakup_chunk(ch, validate_crc=True)
+        assert chunk_records(ch) == want
+        # the scan's form: each message as (channel, log time, publish time, data), the rest as they are
+        assert chunk_records(ch, raw=True) == [(r.channel_id, r.log_time, r.publish_time, r.data)
+                                               if isinstance(r, Message) else r for r in want]
+    # and the scan over the whole file: every message mcap's reader gives, in the order written
+    with open(path, "rb") as f:
+        ref = [(c.topic, sch.name, m.log_time, m.publish_time, m.data)
+               for sch, c, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert [(r.topic, r.schema, r.log_time, r.publish_time, r.data) for r in Scan(path)] == ref
 
 
 def test_a_chunk_record_cut_short_is_refused():

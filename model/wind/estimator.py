@@ -629,12 +629,18 @@ class WindEstimator:
         return self.flush(int(time_ns))
 
     def _window_raw(self, start_ns: int, end_ns: int) -> tuple[NDArray[np.int64], Array]:
+        """The raw samples held with start_ns <= t < end_ns (ns): times (m,) and velocities
+        (m, 3) m/s, in the order taken."""
         n = self._raw_len
         cap = self._raw_t.size
-        pos = (self._raw_head - n + np.arange(n)) % cap
-        t = self._raw_t[pos]
+        a = (self._raw_head - n) % cap  # the oldest sample held; the ring in the order taken
+        if a + n <= cap:  # not wrapped: one slice of each (views)
+            t, x = self._raw_t[a:a + n], self._raw_x[a:a + n]
+        else:
+            t = np.concatenate([self._raw_t[a:], self._raw_t[:a + n - cap]])
+            x = np.concatenate([self._raw_x[a:], self._raw_x[:a + n - cap]])
         sel = (t >= start_ns) & (t < end_ns)
-        return t[sel], self._raw_x[pos][sel]
+        return t[sel], x[sel]
 
     def _estimate(self, last_bin: int) -> WindEstimate:
         end_ns = (last_bin + 1) * self.cadence_ns

@@ -71,22 +71,24 @@ def to_blocks(messages: list[list[SonicSample]]) -> tuple[SampleBatch, list[int]
     message through :func:`to_batch`)."""
     flat = [s for msg in messages for s in msg]
     n = len(flat)
-    temps = [s.temperature_k for s in flat]
-    with_temp = sum(v is not None for v in temps)
-    if 0 < with_temp < n:
+    if n == 0:
         return None
-    t = np.fromiter([s.time_ns for s in flat], dtype=np.int64, count=n)
-    uvw = np.array([(s.u_m_s, s.v_m_s, s.w_m_s) for s in flat], dtype=float).reshape(n, 3)
-    temp = np.array(temps, dtype=float) if with_temp else None
+    # the seven fields of every sample in one pass (as to_batch), each column into its array
+    t, u, v, w, temps, diags, valids = zip(*map(_FIELDS, flat), strict=True)
+    no_temp = temps.count(None)
+    if 0 < n - no_temp < n:
+        return None
+    temp = np.array(temps, dtype=float) if no_temp == 0 else None
     diag = valid = None
-    if any(s.diagnostic is not None for s in flat):
-        diag = np.array([0 if s.diagnostic is None else s.diagnostic for s in flat], dtype=np.int64)
-    if any(s.valid is not None for s in flat):
-        valid = np.array([True if s.valid is None else s.valid for s in flat], dtype=bool)
+    if diags.count(None) != n:
+        diag = np.array([0 if x is None else x for x in diags], dtype=np.int64)
+    if valids.count(None) != n:
+        valid = np.array([True if x is None else x for x in valids], dtype=bool)
     bounds = [0]
     for msg in messages:
         bounds.append(bounds[-1] + len(msg))
-    return SampleBatch(t, uvw[:, 0], uvw[:, 1], uvw[:, 2], temp, diag, valid), bounds
+    return SampleBatch(np.array(t, dtype=np.int64), np.array(u, dtype=float), np.array(v, dtype=float),
+                       np.array(w, dtype=float), temp, diag, valid), bounds
 
 
 class ErrorPolicy(Enum):
