@@ -98,7 +98,7 @@ class MetricsSink:
             for axis, v in (("u", e.sigma_u_m_s), ("v", e.sigma_v_m_s), ("w", e.sigma_w_m_s)):
                 self.sigma.labels(site, axis).set(float("nan") if v is None else v)
         if ev.loads:
-            ld = ev.loads[-1]
+            ld = ev.loads[-1].message
             for c in ld.components:
                 n = c.component
                 self.rms.labels(site, n).set(c.rms)

@@ -194,7 +194,7 @@ class RerunSink:
         rules = self._rules.get(site, {})
         units = self._units.get(site, {})
         thresholds = self._lines.get(site, [])
-        for ld in ev.loads:
+        for ld in (r.message for r in ev.loads):
             for c in ld.components:
                 self._scalar(f"/{site}/rms/{_unit_dir(units.get(c.component, c.unit))}/{c.component}", ld.time_ns,
                              c.rms)

@@ -119,3 +119,38 @@ def test_hostile_messages_get_their_reason_not_an_internal_error(payload, reason
     with pytest.raises(RejectedInput) as exc:
         parse_wind(payload)
     assert exc.value.reason == reason
+
+
+def test_loads_records_are_their_messages_and_their_json_the_models():
+    """Every loads record of a replay of the golden log (624 updates, light air to storm,
+    lines slack and not): its JSON, encoded from the plain values, is the validated message's
+    model_dump_json byte for byte and validates back to the same message; the record compares
+    equal to its message and reads its fields; a value pydantic writes as null (NaN, inf) is
+    null in the record's JSON too."""
+    from pathlib import Path
+
+    from moorwatch.replay.run import replay
+    from moorwatch.service.pipeline.events import Events
+    from moorwatch.service.pipeline.protocol import LoadsMessage, LoadsRecord
+    from moorwatch.service.pipeline.sinks import NullSink
+
+    got: list[LoadsRecord] = []
+
+    class Keep(NullSink):
+        def events(self, site, ev, recv_ns):
+            got.extend(ev.loads)
+
+    replay([Path(__file__).parent / "data" / "golden.mcap"], [Keep()])
+    assert len(got) == 624
+    for rec in got:
+        assert type(rec) is LoadsRecord
+        msg = rec.message
+        assert rec.json() == msg.model_dump_json().encode() == Events().encoded(rec)
+        assert LoadsMessage.model_validate_json(rec.json()) == msg == rec
+        assert (rec.time_ns, rec.site, rec.components) == (msg.time_ns, msg.site, msg.components)
+    data = json.loads(got[0].json())
+    data["components"][0]["expected_max"] = math.inf
+    data["components"][0]["rms"] = math.nan
+    odd = LoadsRecord(data)
+    assert odd.json() == odd.message.model_dump_json().encode()
+    assert b'"rms":null' in odd.json() and b'"expected_max":null' in odd.json()

@@ -483,7 +483,7 @@ def live_rows(pipe, accepted: int, rejected: int) -> list[tuple[str, str]]:
     """What the demo's live view shows of a site's pipeline, as (label, value) rows: event time,
     wind, the highest probabilities with their components, the conditions firing (one per
     condition at its highest severity), the components outside the linear model, the counts."""
-    e, ld = pipe.last_estimate, pipe.last_loads
+    e, ld = pipe.last_estimate, pipe.last_loads.message if pipe.last_loads is not None else None
     when = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(e.time_ns / NS)) if e else "-"
     if e is not None and not e.sufficient:
         when += " (not enough data)"

@@ -12,7 +12,7 @@ from moorwatch.service.pipeline.protocol import (
     AlertMessage,
     ComponentLoad,
     EstimateMessage,
-    LoadsMessage,
+    LoadsRecord,
     SilenceMessage,
     none_if_nan,
 )
@@ -23,7 +23,7 @@ class Events:
     """What one call produced, in event-time order within each list."""
 
     estimates: list[EstimateMessage] = field(default_factory=list)
-    loads: list[LoadsMessage] = field(default_factory=list)
+    loads: list[LoadsRecord] = field(default_factory=list)
     alerts: list[AlertMessage] = field(default_factory=list)
     silences: list[SilenceMessage] = field(default_factory=list)
     _json: dict[int, bytes] = field(default_factory=dict, repr=False, compare=False)
@@ -34,8 +34,10 @@ class Events:
         self.alerts += other.alerts
         self.silences += other.silences
 
-    def encoded(self, msg: EstimateMessage | LoadsMessage | AlertMessage | SilenceMessage) -> bytes:
+    def encoded(self, msg: EstimateMessage | LoadsRecord | AlertMessage | SilenceMessage) -> bytes:
         """A message's JSON, encoded once for every sink that sends it (MCAP, Zenoh)."""
+        if type(msg) is LoadsRecord:
+            return msg.json()  # kept on the record
         key = id(msg)
         out = self._json.get(key)
         if out is None:

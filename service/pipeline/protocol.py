@@ -14,6 +14,7 @@ import json
 import math
 from typing import Annotated, Any, Literal
 
+import pydantic_core
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 from moorwatch.model.alerts import Kind, Severity, StateName
@@ -136,6 +137,64 @@ class LoadsMessage(_Msg):
     sigma_w_m_s: float
     method: Method
     components: list[ComponentLoad]
+
+
+class LoadsRecord:
+    """A loads message as the pipeline makes it, validated and encoded only where needed.
+
+    ``data``: the message's fields as plain Python values (floats, ints, bools, None, tuples),
+    keys in :class:`LoadsMessage`'s field order, from the pipeline's own arrays (trusted: no
+    other input reaches it). :attr:`message` is the :class:`LoadsMessage` validated from it,
+    built on first use; :meth:`json` its JSON, encoded from ``data`` on first use by pydantic's
+    serializer with the model's settings (NaN and infinities as null): the bytes of
+    ``message.model_dump_json()`` (tests/test_protocol.py checks both on every loads message of
+    the golden log). Any other field of LoadsMessage read on the record is read on
+    :attr:`message`, and records compare as their messages. An update then costs the dict
+    alone where nothing reads it whole (a replay counting its outputs): validating nine
+    components costs about 26 us, their JSON about 20 us."""
+
+    __slots__ = ("data", "_message", "_json")
+
+    def __init__(self, data: dict[str, Any]):
+        self.data = data
+        self._message: LoadsMessage | None = None
+        self._json: bytes | None = None
+
+    @property
+    def time_ns(self) -> int:
+        return self.data["time_ns"]
+
+    @property
+    def site(self) -> str:
+        return self.data["site"]
+
+    @property
+    def message(self) -> LoadsMessage:
+        """The validated message (built once)."""
+        if self._message is None:
+            self._message = LoadsMessage.model_validate(self.data)
+        return self._message
+
+    def json(self) -> bytes:
+        """The message's JSON (encoded once)."""
+        if self._json is None:
+            self._json = pydantic_core.to_json(self.data, inf_nan_mode="null")
+        return self._json
+
+    def __getattr__(self, name: str) -> Any:  # only for names not found on the record itself
+        if name.startswith("__") or name in LoadsRecord.__slots__:
+            raise AttributeError(name)
+        return getattr(self.message, name)
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, LoadsRecord):
+            return self.data == other.data
+        return self.message == other if isinstance(other, LoadsMessage) else NotImplemented
+
+    __hash__ = None  # type: ignore[assignment]  # as the message's dict, not hashable
+
+    def __repr__(self) -> str:
+        return f"LoadsRecord({self.data!r})"
 
 
 class AlertMessage(_Msg):

@@ -103,7 +103,7 @@ class SceneState:
             else:
                 self.firing.pop(a.identity, None)
         if ev.loads:
-            self.valid = {c.component: c.linear_valid for c in ev.loads[-1].components}
+            self.valid = {c["component"]: c["linear_valid"] for c in ev.loads[-1].data["components"]}
         changed = {}
         for el, comps in self.elements.items():
             st = max((self._component_state(c) for c in comps), key=_RANK.__getitem__)

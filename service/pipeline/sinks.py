@@ -247,7 +247,7 @@ class MemorySink:
 
     def events(self, site, ev, recv_ns) -> None:
         self.estimates += ev.estimates
-        self.loads += ev.loads
+        self.loads += [ld.message for ld in ev.loads]
         self.alerts += ev.alerts
         self.silences += ev.silences
 

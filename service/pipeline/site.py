@@ -35,7 +35,7 @@ from moorwatch.model.turbulence import PAPER_SCALES_M, WindState
 from moorwatch.model.wind import Fed, QualityConfig, SampleBatch, WindEstimate, WindEstimator
 from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.events import Events, alert_message, estimate_message
-from moorwatch.service.pipeline.protocol import AlertMessage, LoadsMessage, SilenceMessage
+from moorwatch.service.pipeline.protocol import AlertMessage, LoadsRecord, SilenceMessage
 
 #: 'table': the response through :class:`moorwatch.model.table.ResponseTable`; 'exact': a rerun
 ResponseMode = Literal["table", "exact"]
@@ -125,7 +125,7 @@ class SiteLoads(NamedTuple):
     overload now, slack now), each block per component in the model's order (0 without a
     limit, or where the component is not a line)."""
 
-    message: LoadsMessage
+    message: LoadsRecord
     probabilities: NDArray[np.float64]
 
 
@@ -184,7 +184,7 @@ class SitePipeline:
         #: silences and acknowledgements in force, by id (:meth:`apply_silence`)
         self.silences: dict[str, SilenceMessage] = {}
         self.alerts_version = 0  # counts the updates that changed an alert state (for status caches)
-        self.last_loads: LoadsMessage | None = None
+        self.last_loads: LoadsRecord | None = None
         self.last_estimate = None
 
     # ---- the steps -----------------------------------------------------------------------
@@ -250,17 +250,18 @@ class SitePipeline:
             lu, lv, lw = PAPER_SCALES_M
         return WindState(e.mean_speed_m_s, e.sigma_u_m_s, e.sigma_v_m_s, e.sigma_w_m_s, lu, lv, lw)
 
-    def loads_message(self, e: WindEstimate, wind: WindState, row: dict[str, list]) -> LoadsMessage:
+    def loads_message(self, e: WindEstimate, wind: WindState, row: dict[str, list]) -> LoadsRecord:
         """The loads message of one update from its row of :func:`compute_loads`'s arrays (as
-        lists)."""
+        lists): its fields as plain values, validated and encoded only where read
+        (:class:`~moorwatch.service.pipeline.protocol.LoadsRecord`)."""
         s = self.settings
         comps = []
         has, line = self._has_list, self._tension_list
         k = s.k_design
         lo, hi = row["lo"], row["hi"]
-        # the whole message validated in one call from plain dicts (pydantic's validator in Rust:
-        # 21 us for nine components, against 53 us building each ComponentLoad on its own and
-        # more for the Python model_construct)
+        # plain dicts in the models' field order (validated in one call, where read, by
+        # pydantic's validator in Rust: 26 us for nine components, against 53 us building each
+        # ComponentLoad on its own and more for the Python model_construct)
         for i, (name, unit, st, rms, des, ups, lim, po, ps, no, ns, em, ok) in enumerate(zip(
                 self.components, s.structure.output_units, row["static"], row["rms"], row["design"], row["ups"],
                 self._limit_list, row["p_over"], row["p_slack"], row["now_over"], row["now_slack"], row["emax"],
@@ -278,19 +279,19 @@ class SitePipeline:
                 "p_overload_now_band": (lo[2][i], hi[2][i]) if h else None,
                 "p_slack_now_band": (lo[3][i], hi[3][i]) if ln else None})
         sv = wind.sigmas_m_s
-        return LoadsMessage.model_validate({
-            "v": 1, "site": s.site, "time_ns": e.time_ns, "exposure_s": s.exposure_s,
-            "wind_m_s": wind.mean_speed_m_s, "sigma_u_m_s": sv[0], "sigma_v_m_s": sv[1], "sigma_w_m_s": sv[2],
-            "method": s.method, "components": comps})
+        return LoadsRecord({
+            "v": 1, "site": s.site, "time_ns": e.time_ns, "exposure_s": float(s.exposure_s),
+            "wind_m_s": float(wind.mean_speed_m_s), "sigma_u_m_s": float(sv[0]), "sigma_v_m_s": float(sv[1]),
+            "sigma_w_m_s": float(sv[2]), "method": s.method, "components": comps})
 
-    def _alert_messages(self, transitions: list[Transition], loads: LoadsMessage | None) -> list[AlertMessage]:
+    def _alert_messages(self, transitions: list[Transition], loads: LoadsRecord | None) -> list[AlertMessage]:
         """The messages of an update's transitions, each with the condition's inhibition (a
         warning whose critical is active), the component's validity and the band of the
         probability the rule reads (from ``loads``, None with no data)."""
         if not transitions:
             return []
         site = self.settings.site
-        comps = {c.component: c for c in loads.components} if loads is not None else {}
+        comps = {c.component: c for c in loads.message.components} if loads is not None else {}
         states = self.bank.states
         out = []
         # criticals first: where a condition's warning and critical change in the same update, a
@@ -367,7 +368,7 @@ class SitePipeline:
     def current_alerts(self) -> list[AlertMessage]:
         """The present state of every rule, for late joiners."""
         out = []
-        comps = {c.component: c for c in self.last_loads.components} if self.last_loads is not None else {}
+        comps = {c.component: c for c in self.last_loads.message.components} if self.last_loads is not None else {}
         states = self.bank.states
         for rule, st in zip(self.bank.rules, states, strict=True):
             tr = Transition(rule.identity, rule, st.state, st.state, st.since_ns or 0, None, st.peak_probability,
