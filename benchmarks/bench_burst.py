@@ -84,7 +84,10 @@ def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: boo
     clock.wrap(monitor_mod, "to_batch", "to_batch")
     clock.wrap(site_mod.SitePipeline, "estimate", "estimator")
     clock.wrap(monitor_mod, "compute_loads", "loads")
-    clock.wrap(site_mod.SitePipeline, "loads_message", "loads messages")
+    if hasattr(site_mod, "loads_records"):  # the messages of a call's updates together
+        clock.wrap(site_mod, "loads_records", "loads messages")
+    else:  # a baseline's, one update at a time
+        clock.wrap(site_mod.SitePipeline, "loads_message", "loads messages")
     clock.wrap(site_mod.SitePipeline, "complete", "complete")
     clock.wrap(AlertBank, "update", "alerts")
     try:  # as serve writes it (mcap.background = true: a child process writes the file)
@@ -131,7 +134,7 @@ def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: boo
     rows = [("parse and validate", t["parse"]), ("samples to arrays (to_batch)", t["to_batch"]),
             ("estimator", t["estimator"]),
             ("loads (response, exceedance)", t["loads"] - t["loads messages"]),
-            ("loads messages (pydantic)", t["loads messages"]), ("alert state machines", t["alerts"]),
+            ("loads messages", t["loads messages"]), ("alert state machines", t["alerts"]),
             ("estimate and alert messages", t["complete"] - t["alerts"]), ("encode (JSON)", t["encode"]),
             ("MCAP log", t["MCAP"] + t["MCAP "])]
     inside = sum(t[k] for k in ("parse", "to_batch", "estimator", "loads", "complete", "encode", "MCAP", "MCAP "))

@@ -226,12 +226,9 @@ class ResponseTable:
             dtot = w0 * dm[:, :, 0] + w1 * dm[:, :, 1] + w2 * dm[:, :, 2]
             cr = np.zeros(rows.size)
             if self.torque_n_m > 0.0:
-                for k in range(rows.size):
-                    ck = self._friction_damper(float(tot[k, 2, -1]), float(dtot[k, 2, -1]))
-                    if ck is None:
-                        ok[rows[k]] = False
-                    else:
-                        cr[k] = ck
+                ck, found = friction_dampers(coulomb_gain(self.torque_n_m) ** 2, tot[:, 2, -1], dtot[:, 2, -1])
+                ok[rows[~found]] = False
+                cr = np.where(found, ck, 0.0)
                 # every moment, not m0 alone: the crossing rates and bandwidths come from m1, m2, m4
                 corr = cr[:, None, None] * dtot[:, :, :-1]
                 scale = np.abs(tot[:, :, :-1])
@@ -246,24 +243,36 @@ class ResponseTable:
         self.fallbacks += int(n - ok.sum())
         return TableBatch(static, mk, c, ok, nodes, sh)
 
-    def _friction_damper(self, r0: float, r1: float) -> float | None:
-        """c with c = sqrt(2/pi) T_c / sigma(c) and sigma(c)^2 = r0 + c r1 (first order in c),
-        i.e. the root of c^2 (r0 + c r1) = a^2: Newton from the friction-free estimate."""
-        if not (r0 > 0.0):
-            return None
-        a2 = coulomb_gain(self.torque_n_m) ** 2
-        c = math.sqrt(a2 / r0)
+
+def friction_dampers(a2: float, r0: NDArray[np.float64], r1: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
+    """The bearing friction's equivalent damper c (N m s/rad) of each of m rows, and whether
+    it was found: the root of c^2 (r0 + c r1) = a2, i.e. c = sqrt(2/pi) T_c / sigma(c) with
+    sigma(c)^2 = r0 + c r1 (first order in c; ``a2`` = (sqrt(2/pi) T_c)^2 in (N m)^2, ``r0``
+    (m,) the rate variance without friction in (rad/s)^2, ``r1`` (m,) its derivative in c).
+    Newton from the friction-free estimate sqrt(a2 / r0), each row stopping where its step is
+    within 1e-13 of c (at most 50 steps): row by row the arithmetic of the scalar iteration,
+    so each c is the same to the bit however many rows share the call. Not found (False, c
+    undefined) where r0 <= 0, a step's slope is not positive, c leaves c > 0, or friction
+    halves the rate variance (r0 + c r1 <= r0 / 2: outside first order)."""
+    r0 = np.asarray(r0, float)
+    r1 = np.asarray(r1, float)
+    found = r0 > 0.0
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        c = np.sqrt(a2 / np.where(found, r0, 1.0))
+        active = found.copy()
         for _ in range(50):
+            if not active.any():
+                break
             f = c * c * (r0 + c * r1) - a2
             df = 2.0 * c * r0 + 3.0 * c * c * r1
-            if df <= 0.0:
-                return None
+            flat = active & (df <= 0.0)
+            found &= ~flat
+            active &= ~flat
             step = f / df
-            c -= step
-            if c <= 0.0:
-                return None
-            if abs(step) <= 1e-13 * c:
-                break
-        if r0 + c * r1 <= 0.5 * r0:  # friction halves the rate variance: outside first order
-            return None
-        return c
+            c = np.where(active, c - step, c)
+            gone = active & (c <= 0.0)
+            found &= ~gone
+            active &= ~gone
+            active &= ~(np.abs(step) <= 1e-13 * c)
+        found &= ~(r0 + c * r1 <= 0.5 * r0)
+    return c, found

@@ -98,16 +98,15 @@ class MetricsSink:
             for axis, v in (("u", e.sigma_u_m_s), ("v", e.sigma_v_m_s), ("w", e.sigma_w_m_s)):
                 self.sigma.labels(site, axis).set(float("nan") if v is None else v)
         if ev.loads:
-            ld = ev.loads[-1].message
-            for c in ld.components:
-                n = c.component
-                self.rms.labels(site, n).set(c.rms)
-                self.static.labels(site, n).set(c.static)
-                self.valid.labels(site, n).set(1.0 if c.linear_valid else 0.0)
-                for kind, basis, p, band in (("overload", "exposure", c.p_overload, c.p_overload_band),
-                                             ("slack", "exposure", c.p_slack, c.p_slack_band),
-                                             ("overload", "now", c.p_overload_now, c.p_overload_now_band),
-                                             ("slack", "now", c.p_slack_now, c.p_slack_now_band)):
+            for c in ev.loads[-1].data["components"]:  # the plain values (no validation needed to read them)
+                n = c["component"]
+                self.rms.labels(site, n).set(c["rms"])
+                self.static.labels(site, n).set(c["static"])
+                self.valid.labels(site, n).set(1.0 if c["linear_valid"] else 0.0)
+                for kind, basis, p, band in (("overload", "exposure", c["p_overload"], c["p_overload_band"]),
+                                             ("slack", "exposure", c["p_slack"], c["p_slack_band"]),
+                                             ("overload", "now", c["p_overload_now"], c["p_overload_now_band"]),
+                                             ("slack", "now", c["p_slack_now"], c["p_slack_now_band"])):
                     if p is not None:
                         self.p.labels(site, n, kind, basis).set(p)
                         if band is not None:

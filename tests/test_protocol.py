@@ -154,3 +154,24 @@ def test_loads_records_are_their_messages_and_their_json_the_models():
     odd = LoadsRecord(data)
     assert odd.json() == odd.message.model_dump_json().encode()
     assert b'"rms":null' in odd.json() and b'"expected_max":null' in odd.json()
+
+
+def test_a_loads_records_data_is_made_once_and_only_when_read():
+    """A record from a source: its site and time without the source; its data, message and
+    JSON from one call of it, the same as a record given that data."""
+    from moorwatch.service.pipeline.protocol import LoadsRecord
+
+    data = {"v": 1, "site": "a", "time_ns": 5, "exposure_s": 600.0, "wind_m_s": 10.0, "sigma_u_m_s": 1.0,
+            "sigma_v_m_s": 0.8, "sigma_w_m_s": 0.5, "method": "complex", "components": []}
+    calls = []
+
+    def source():
+        calls.append(1)
+        return dict(data)
+
+    rec = LoadsRecord(site="a", time_ns=5, source=source)
+    assert (rec.site, rec.time_ns, calls) == ("a", 5, [])
+    assert rec.json() == LoadsRecord(data).json() and rec.message.wind_m_s == 10.0 and rec == LoadsRecord(data)
+    assert rec.components == [] and calls == [1]
+    with pytest.raises(ValueError, match="site, time_ns and source"):
+        LoadsRecord(site="a")

@@ -135,3 +135,52 @@ def test_warming_fills_the_neighbourhood_of_the_speeds_in_use_and_changes_nothin
         a, b = warm.evaluate(WindState(u, 1.1)), cold.evaluate(WindState(u, 1.1))
         assert a.static.tobytes() == b.static.tobytes() and a.moments.m0.tobytes() == b.moments.m0.tobytes()
     assert warm.nodes_computed == before
+
+
+def _friction_damper_scalar(a2: float, r0: float, r1: float) -> float | None:
+    """The reference: the scalar Newton iteration row by row (what the table ran per row)."""
+    import math
+
+    if not (r0 > 0.0):
+        return None
+    c = math.sqrt(a2 / r0)
+    for _ in range(50):
+        f = c * c * (r0 + c * r1) - a2
+        df = 2.0 * c * r0 + 3.0 * c * c * r1
+        if df <= 0.0:
+            return None
+        step = f / df
+        c -= step
+        if c <= 0.0:
+            return None
+        if abs(step) <= 1e-13 * c:
+            break
+    if r0 + c * r1 <= 0.5 * r0:
+        return None
+    return c
+
+
+def test_friction_dampers_are_the_scalar_iteration_to_the_bit():
+    """Every row of the vectorised Newton iteration against the scalar one: the same c to the
+    bit, or not found where the scalar gives none: rows that converge in a few steps, whose
+    friction halves the variance, whose slope turns negative, with r0 zero, negative or NaN,
+    and however many rows share the call (one, or all)."""
+    from moorwatch.model.table import friction_dampers
+
+    rng = np.random.default_rng(7)
+    m = 4000
+    r0 = 10.0 ** rng.uniform(-6, 2, m) * rng.choice([1.0, 1.0, 1.0, 0.0, -1.0], m)
+    r1 = r0 * rng.uniform(-3, 3, m) * 10.0 ** rng.uniform(-3, 1, m)
+    r0[:5] = [np.nan, 0.0, -1.0, 1e-300, 1.0]
+    r1[4] = np.nan
+    a2 = 0.37
+    c, found = friction_dampers(a2, r0, r1)
+    for i in range(m):
+        want = _friction_damper_scalar(a2, float(r0[i]), float(r1[i]))
+        assert found[i] == (want is not None), i
+        if want is not None:
+            assert c[i] == want or (np.isnan(want) and np.isnan(c[i])), i
+            one, ok1 = friction_dampers(a2, r0[i:i + 1], r1[i:i + 1])
+            assert ok1[0] and (one[0] == c[i] or np.isnan(c[i]))
+    kinds = {"found": found.sum(), "none": (~found).sum()}
+    assert kinds["found"] > 1000 and kinds["none"] > 500

@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
 import pydantic_core
@@ -140,33 +141,43 @@ class LoadsMessage(_Msg):
 
 
 class LoadsRecord:
-    """A loads message as the pipeline makes it, validated and encoded only where needed.
+    """A loads message as the pipeline makes it, built, validated and encoded only where read.
 
-    ``data``: the message's fields as plain Python values (floats, ints, bools, None, tuples),
-    keys in :class:`LoadsMessage`'s field order, from the pipeline's own arrays (trusted: no
-    other input reaches it). :attr:`message` is the :class:`LoadsMessage` validated from it,
-    built on first use; :meth:`json` its JSON, encoded from ``data`` on first use by pydantic's
-    serializer with the model's settings (NaN and infinities as null): the bytes of
-    ``message.model_dump_json()`` (tests/test_protocol.py checks both on every loads message of
-    the golden log). Any other field of LoadsMessage read on the record is read on
-    :attr:`message`, and records compare as their messages. An update then costs the dict
-    alone where nothing reads it whole (a replay counting its outputs): validating nine
-    components costs about 26 us, their JSON about 20 us."""
+    :attr:`data`: the message's fields as plain Python values (floats, ints, bools, None,
+    tuples), keys in :class:`LoadsMessage`'s field order, from the pipeline's own arrays
+    (trusted: no other input reaches it); given, or made on first use by ``source()``.
+    :attr:`message` is the :class:`LoadsMessage` validated from it, built on first use;
+    :meth:`json` its JSON, encoded from :attr:`data` on first use by pydantic's serializer with
+    the model's settings (NaN and infinities as null): the bytes of
+    ``message.model_dump_json()`` (tests/test_protocol.py checks both on every loads message
+    of the golden log). ``site`` and ``time_ns`` are kept on the record; any other field of
+    LoadsMessage read on it is read on :attr:`message`, and records compare as their data.
+    An update whose message nobody reads (a replay counting its outputs) costs none of it: the
+    nine components' dicts cost about 25 us, their validation 26 us and their JSON 20 us."""
 
-    __slots__ = ("data", "_message", "_json")
+    __slots__ = ("site", "time_ns", "_data", "_source", "_message", "_json")
 
-    def __init__(self, data: dict[str, Any]):
-        self.data = data
+    def __init__(self, data: dict[str, Any] | None = None, *, site: str | None = None, time_ns: int | None = None,
+                 source: Callable[[], dict[str, Any]] | None = None):
+        """``data``, or ``site``, ``time_ns`` and the ``source`` that makes the data."""
+        if data is not None:
+            site, time_ns = data["site"], data["time_ns"]
+        elif source is None or site is None or time_ns is None:
+            raise ValueError("a LoadsRecord takes its data, or its site, time_ns and source")
+        self.site: str = site  # type: ignore[assignment]
+        self.time_ns: int = time_ns  # type: ignore[assignment]
+        self._data = data
+        self._source = source
         self._message: LoadsMessage | None = None
         self._json: bytes | None = None
 
     @property
-    def time_ns(self) -> int:
-        return self.data["time_ns"]
-
-    @property
-    def site(self) -> str:
-        return self.data["site"]
+    def data(self) -> dict[str, Any]:
+        """The plain values (made once)."""
+        if self._data is None:
+            self._data = self._source()  # type: ignore[misc]
+            self._source = None
+        return self._data
 
     @property
     def message(self) -> LoadsMessage:

@@ -10,6 +10,7 @@ for replay alike, and hands its events to the sinks.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
@@ -19,7 +20,7 @@ from numpy.typing import NDArray
 from scipy.special import ndtr, ndtri
 
 from moorwatch.model.alerts import AlertBank, AlertRule, Transition
-from moorwatch.model.analysis import Method, analyze, load_columns, zero_by_symmetry
+from moorwatch.model.analysis import LoadColumns, Method, analyze, load_columns, zero_by_symmetry
 from moorwatch.model.assembly import Structure
 from moorwatch.model.errors import AnalysisInputError
 from moorwatch.model.exceedance import (
@@ -177,9 +178,6 @@ class SitePipeline:
         self.limits = np.array([math.nan if s.limits.get(n) is None else s.limits[n] for n in names])
         self.has_limit = np.isfinite(self.limits)
         self.tension = np.array([tension[n] for n in names])
-        # the same as lists, for the messages' per-component loop
-        self._has_list, self._tension_list = self.has_limit.tolist(), self.tension.tolist()
-        self._limit_list = self.limits.tolist()
         self.bank = AlertBank(rules)
         #: silences and acknowledgements in force, by id (:meth:`apply_silence`)
         self.silences: dict[str, SilenceMessage] = {}
@@ -249,40 +247,6 @@ class SitePipeline:
         else:
             lu, lv, lw = PAPER_SCALES_M
         return WindState(e.mean_speed_m_s, e.sigma_u_m_s, e.sigma_v_m_s, e.sigma_w_m_s, lu, lv, lw)
-
-    def loads_message(self, e: WindEstimate, wind: WindState, row: dict[str, list]) -> LoadsRecord:
-        """The loads message of one update from its row of :func:`compute_loads`'s arrays (as
-        lists): its fields as plain values, validated and encoded only where read
-        (:class:`~moorwatch.service.pipeline.protocol.LoadsRecord`)."""
-        s = self.settings
-        comps = []
-        has, line = self._has_list, self._tension_list
-        k = s.k_design
-        lo, hi = row["lo"], row["hi"]
-        # plain dicts in the models' field order (validated in one call, where read, by
-        # pydantic's validator in Rust: 26 us for nine components, against 53 us building each
-        # ComponentLoad on its own and more for the Python model_construct)
-        for i, (name, unit, st, rms, des, ups, lim, po, ps, no, ns, em, ok) in enumerate(zip(
-                self.components, s.structure.output_units, row["static"], row["rms"], row["design"], row["ups"],
-                self._limit_list, row["p_over"], row["p_slack"], row["now_over"], row["now_slack"], row["emax"],
-                row["valid"], strict=True)):
-            why = None if ok else (f"static tension {st:.0f} {unit} is below {k:g} RMS ({k * rms:.0f} {unit}): the "
-                                   "line may go slack, where the linear model does not hold")
-            h, ln = has[i], line[i]
-            comps.append({
-                "component": name, "unit": unit, "static": st, "rms": rms, "design": des, "upcrossing_rate_hz": ups,
-                "limit": lim if h else None, "p_overload": po if h else None, "p_slack": ps if ln else None,
-                "p_overload_now": no if h else None, "p_slack_now": ns if ln else None, "expected_max": em,
-                "linear_valid": ok, "validity": why,
-                "p_overload_band": (lo[0][i], hi[0][i]) if h else None,
-                "p_slack_band": (lo[1][i], hi[1][i]) if ln else None,
-                "p_overload_now_band": (lo[2][i], hi[2][i]) if h else None,
-                "p_slack_now_band": (lo[3][i], hi[3][i]) if ln else None})
-        sv = wind.sigmas_m_s
-        return LoadsRecord({
-            "v": 1, "site": s.site, "time_ns": e.time_ns, "exposure_s": float(s.exposure_s),
-            "wind_m_s": float(wind.mean_speed_m_s), "sigma_u_m_s": float(sv[0]), "sigma_v_m_s": float(sv[1]),
-            "sigma_w_m_s": float(sv[2]), "method": s.method, "components": comps})
 
     def _alert_messages(self, transitions: list[Transition], loads: LoadsRecord | None) -> list[AlertMessage]:
         """The messages of an update's transitions, each with the condition's inhibition (a
@@ -551,7 +515,9 @@ def _bands(pipes: list[SitePipeline], every: tuple, n: int, spare: tuple) -> tup
     # the four probabilities stacked (4, states, o): each operation once, element-wise
     x, c_x = np.stack(every), np.stack(spare)
     with np.errstate(invalid="ignore"):
-        z = np.where(x > 0.5, -ndtri(np.clip(c_x, _P_FLOOR, 1.0)), ndtri(np.clip(x, _P_FLOOR, 1.0)))
+        upper = x > 0.5  # each element's probit once, from the side that keeps its digits
+        z = ndtri(np.clip(np.where(upper, c_x, x), _P_FLOOR, 1.0))
+        z = np.where(upper, -z, z)
     z = np.clip(z, -_Z_CAP, _Z_CAP).reshape(len(every), -1, n, x.shape[2])
     d = z[:, 1:] - z[:, :1]
     sd = np.sqrt((d * d).sum(axis=1))
@@ -614,16 +580,89 @@ def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
         central = tuple(x[:n] for x in every)
         band_lo, band_hi = _bands(pipes, every, n, spare)
         emax = expected_maxima(static, moments.m0, moments.m2, exposure)
-        lists = {"static": static.tolist(), "rms": cols.rms.tolist(), "design": cols.design.tolist(),
-                 "ups": cols.upcrossing_rate_hz.tolist(), "valid": cols.linear_valid.tolist(),
-                 "p_over": central[0].tolist(), "p_slack": central[1].tolist(), "now_over": central[2].tolist(),
-                 "now_slack": central[3].tolist(), "emax": emax.tolist(),
-                 "lo": [b.tolist() for b in band_lo], "hi": [b.tolist() for b in band_hi]}
         # what the alert rules read (SiteLoads.probabilities): the central values, then the upper ends
         probs = np.nan_to_num(np.concatenate([*central, *band_hi], axis=1), nan=0.0)
-        for k, (p, i) in enumerate(zip(pipes, idx, strict=True)):
-            row = {key: val[k] for key, val in lists.items() if key not in ("lo", "hi")}
-            row["lo"] = [b[k] for b in lists["lo"]]
-            row["hi"] = [b[k] for b in lists["hi"]]
-            out[i] = SiteLoads(p.loads_message(jobs[i].estimate, winds[k], row), probs[k])
+        records = loads_records(pipes, estimates, winds, static, cols, central, band_lo, band_hi, emax, has)
+        for k, i in enumerate(idx):
+            out[i] = SiteLoads(records[k], probs[k])
     return out
+
+
+#: a loads message's component fields, in ComponentLoad's order
+_COMPONENT_KEYS = ("component", "unit", "static", "rms", "design", "upcrossing_rate_hz", "limit", "p_overload",
+                   "p_slack", "p_overload_now", "p_slack_now", "expected_max", "linear_valid", "validity",
+                   "p_overload_band", "p_slack_band", "p_overload_now_band", "p_slack_now_band")
+
+
+def loads_records(pipes: list[SitePipeline], estimates: list[WindEstimate], winds: list[WindState], static: NDArray,
+                  cols: LoadColumns, central: tuple, band_lo: list, band_hi: list, emax: NDArray,
+                  has: NDArray[np.bool_]) -> list[LoadsRecord]:
+    """The loads message of each of ``n`` updates of one model (:func:`compute_loads`'s
+    arrays, each (n, o): ``static`` N or N m, ``cols`` the RMS, design values, up-crossing
+    rates and validity, ``central`` the four probabilities, ``band_lo``/``band_hi`` their
+    bands, ``emax`` the expected maxima, ``has`` where a limit is set), as records whose plain
+    values are made when first read (:class:`LoadsBatch`)."""
+    batch = LoadsBatch(pipes, estimates, winds, static, cols, central, band_lo, band_hi, emax, has)
+    return [LoadsRecord(site=p.settings.site, time_ns=e.time_ns, source=functools.partial(batch.data, k))
+            for k, (p, e) in enumerate(zip(pipes, estimates, strict=True))]
+
+
+class LoadsBatch:
+    """The arrays of one :func:`compute_loads` call's updates (see :func:`loads_records`) and
+    each update's message as plain values, :meth:`data`: a component's overload fields None
+    without a limit, its slack fields None where it is no line, its validity the reason where
+    the linear model does not hold. The masks and conversions are made over the whole batch at
+    once, when the first update's data is asked for; then one dict per component."""
+
+    def __init__(self, pipes: list[SitePipeline], estimates: list[WindEstimate], winds: list[WindState],
+                 static: NDArray, cols: LoadColumns, central: tuple, band_lo: list, band_hi: list, emax: NDArray,
+                 has: NDArray[np.bool_]):
+        self.pipes, self.estimates, self.winds = pipes, estimates, winds
+        self._arrays = (static, cols, central, band_lo, band_hi, emax, has)
+        self._lists: tuple | None = None
+
+    def _columns(self) -> tuple:
+        static, cols, central, band_lo, band_hi, emax, has = self._arrays
+        n, o = static.shape
+        over_mask, line_mask = has, np.broadcast_to(self.pipes[0].tension, (n, o))
+
+        def masked(x: NDArray, mask: NDArray[np.bool_]) -> list[list]:  # (n, o) floats, None where not mask
+            return np.where(mask, x, None).tolist()
+
+        def pairs(lo: NDArray, hi: NDArray, mask: NDArray[np.bool_]) -> list[list]:  # (lo, hi), None where not mask
+            out = []
+            for a, b, m in zip(lo.tolist(), hi.tolist(), mask.tolist(), strict=True):
+                row = list(zip(a, b, strict=True))
+                out.append(row if all(m) else [p if k else None for p, k in zip(row, m, strict=True)])
+            return out
+
+        limit = masked(np.stack([p.limits for p in self.pipes]), over_mask)
+        p_over, now_over = masked(central[0], over_mask), masked(central[2], over_mask)
+        p_slack, now_slack = masked(central[1], line_mask), masked(central[3], line_mask)
+        bands = [pairs(band_lo[j], band_hi[j], over_mask if j % 2 == 0 else line_mask) for j in range(4)]
+        return (static.tolist(), cols.rms.tolist(), cols.design.tolist(), cols.upcrossing_rate_hz.tolist(), limit,
+                p_over, p_slack, now_over, now_slack, emax.tolist(), cols.linear_valid.tolist(), *bands)
+
+    def data(self, k: int) -> dict:
+        """Update k's loads message as plain values, in LoadsMessage's field order."""
+        if self._lists is None:
+            self._lists = self._columns()
+            self._arrays = ()  # converted: the arrays are no longer needed
+        st, rms, des, ups, limit, p_over, p_slack, now_over, now_slack, emax, valid, b0, b1, b2, b3 = self._lists
+        p, e, wind = self.pipes[k], self.estimates[k], self.winds[k]
+        s = p.settings
+        units = s.structure.output_units
+        why: list[str | None] = [None] * len(units)
+        if not all(valid[k]):
+            kd = s.k_design
+            for i, (ok, st_i, rms_i, unit) in enumerate(zip(valid[k], st[k], rms[k], units, strict=True)):
+                if not ok:
+                    why[i] = (f"static tension {st_i:.0f} {unit} is below {kd:g} RMS ({kd * rms_i:.0f} {unit}): the "
+                              "line may go slack, where the linear model does not hold")
+        comps = [dict(zip(_COMPONENT_KEYS, vals, strict=True)) for vals in zip(
+            p.components, units, st[k], rms[k], des[k], ups[k], limit[k], p_over[k], p_slack[k], now_over[k],
+            now_slack[k], emax[k], valid[k], why, b0[k], b1[k], b2[k], b3[k], strict=True)]
+        sv = wind.sigmas_m_s
+        return {"v": 1, "site": s.site, "time_ns": e.time_ns, "exposure_s": float(s.exposure_s),
+                "wind_m_s": float(wind.mean_speed_m_s), "sigma_u_m_s": float(sv[0]), "sigma_v_m_s": float(sv[1]),
+                "sigma_w_m_s": float(sv[2]), "method": s.method, "components": comps}
