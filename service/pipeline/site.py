@@ -588,12 +588,6 @@ def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
     return out
 
 
-#: a loads message's component fields, in ComponentLoad's order
-_COMPONENT_KEYS = ("component", "unit", "static", "rms", "design", "upcrossing_rate_hz", "limit", "p_overload",
-                   "p_slack", "p_overload_now", "p_slack_now", "expected_max", "linear_valid", "validity",
-                   "p_overload_band", "p_slack_band", "p_overload_now_band", "p_slack_now_band")
-
-
 def loads_records(pipes: list[SitePipeline], estimates: list[WindEstimate], winds: list[WindState], static: NDArray,
                   cols: LoadColumns, central: tuple, band_lo: list, band_hi: list, emax: NDArray,
                   has: NDArray[np.bool_]) -> list[LoadsRecord]:
@@ -659,9 +653,14 @@ class LoadsBatch:
                 if not ok:
                     why[i] = (f"static tension {st_i:.0f} {unit} is below {kd:g} RMS ({kd * rms_i:.0f} {unit}): the "
                               "line may go slack, where the linear model does not hold")
-        comps = [dict(zip(_COMPONENT_KEYS, vals, strict=True)) for vals in zip(
-            p.components, units, st[k], rms[k], des[k], ups[k], limit[k], p_over[k], p_slack[k], now_over[k],
-            now_slack[k], emax[k], valid[k], why, b0[k], b1[k], b2[k], b3[k], strict=True)]
+        # a dict display per component (twice as fast as dict(zip(keys, values)))
+        comps = [{"component": name, "unit": unit, "static": st_i, "rms": rms_i, "design": des_i,
+                  "upcrossing_rate_hz": ups_i, "limit": lim, "p_overload": po, "p_slack": ps, "p_overload_now": no,
+                  "p_slack_now": ns, "expected_max": em, "linear_valid": ok, "validity": wy, "p_overload_band": c0,
+                  "p_slack_band": c1, "p_overload_now_band": c2, "p_slack_now_band": c3}
+                 for name, unit, st_i, rms_i, des_i, ups_i, lim, po, ps, no, ns, em, ok, wy, c0, c1, c2, c3 in zip(
+                     p.components, units, st[k], rms[k], des[k], ups[k], limit[k], p_over[k], p_slack[k], now_over[k],
+                     now_slack[k], emax[k], valid[k], why, b0[k], b1[k], b2[k], b3[k], strict=True)]
         sv = wind.sigmas_m_s
         return {"v": 1, "site": s.site, "time_ns": e.time_ns, "exposure_s": float(s.exposure_s),
                 "wind_m_s": float(wind.mean_speed_m_s), "sigma_u_m_s": float(sv[0]), "sigma_v_m_s": float(sv[1]),
