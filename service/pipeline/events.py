@@ -10,7 +10,6 @@ from moorwatch.model.rules import summary_text
 from moorwatch.model.wind import WindEstimate
 from moorwatch.service.pipeline.protocol import (
     AlertMessage,
-    ComponentLoad,
     EstimateMessage,
     LoadsRecord,
     SilenceMessage,
@@ -45,22 +44,23 @@ class Events:
         return out
 
 
-def alert_message(site: str, tr: Transition, load: ComponentLoad | None = None, exposure_s: float = 0.0,
+def alert_message(site: str, tr: Transition, load: dict | None = None, exposure_s: float = 0.0,
                   current: bool = False, inhibited: bool = False) -> AlertMessage:
-    """A transition's message. ``load``: its component's loads at the update (None: no data),
-    for the band of the probability the rule reads and the model's validity."""
+    """A transition's message. ``load``: its component's loads at the update as plain values
+    (a component of :attr:`LoadsRecord.data`, the fields of ComponentLoad; None: no
+    data), for the band of the probability the rule reads and the model's validity."""
     r = tr.rule
     c = r.condition
     band = None
     valid = why = None
     basis, bound = (c.basis, c.bound) if c is not None else ("exposure", "central")
     if load is not None:
-        band = getattr(load, _BAND[(r.kind, basis)])
-        valid, why = load.linear_valid, load.validity
+        band = load[_BAND[(r.kind, basis)]]
+        valid, why = load["linear_valid"], load["validity"]
     summary = ""
     if c is not None:
-        summary = summary_text(c, r.severity, tr.probability, band, exposure_s, load.limit if load else None,
-                               load.unit if load else "")
+        summary = summary_text(c, r.severity, tr.probability, band, exposure_s, load["limit"] if load else None,
+                               load["unit"] if load else "")
         if valid is False:
             summary += " (outside the linear model: " + (why or "the line may go slack") + ")"
     return AlertMessage(site=site, identity=tr.identity, component=r.component, kind=r.kind, severity=r.severity,

@@ -255,7 +255,7 @@ class SitePipeline:
         if not transitions:
             return []
         site = self.settings.site
-        comps = {c.component: c for c in loads.message.components} if loads is not None else {}
+        comps = {c["component"]: c for c in loads.data["components"]} if loads is not None else {}
         states = self.bank.states
         out = []
         # criticals first: where a condition's warning and critical change in the same update, a
@@ -332,7 +332,7 @@ class SitePipeline:
     def current_alerts(self) -> list[AlertMessage]:
         """The present state of every rule, for late joiners."""
         out = []
-        comps = {c.component: c for c in self.last_loads.message.components} if self.last_loads is not None else {}
+        comps = {c["component"]: c for c in self.last_loads.data["components"]} if self.last_loads is not None else {}
         states = self.bank.states
         for rule, st in zip(self.bank.rules, states, strict=True):
             tr = Transition(rule.identity, rule, st.state, st.state, st.since_ns or 0, None, st.peak_probability,
