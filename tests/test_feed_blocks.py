@@ -41,7 +41,10 @@ def _concat(parts: list[SampleBatch]) -> tuple[SampleBatch, list[int]]:
 def _state(est: WindEstimator) -> tuple:
     return (dict(est.rejections), est.accepted, est.gaps, est.stuck_seen, est.clock_resets, list(est.outages),
             est._published_upto, est._last_time, est._last_value, est._same_run, est._outlier_run, est._late_run,
-            est._main.acc.tolist(), est._spike_win.acc.tolist(), est._bins.sums.tobytes())
+            est._main.acc.tolist(), est._spike_win.acc.tolist(), est._bins.sums.tobytes(), est._bins.index.tolist(),
+            est._bins.max_index, est._main.first, est._main._queries, est._spike_win.first, est._spike_win._queries,
+            est._seen.tolist(), est._seen_head, est._raw_t.tolist(), est._raw_x.tobytes(), est._raw_head, est._raw_len,
+            est._scale, est._scale_at, est._spike_ref is None or est._spike_ref[0])
 
 
 def _stream(seed: int, faults: bool, optional: bool, aligned: bool) -> list[SampleBatch]:

@@ -28,7 +28,7 @@ from moorwatch.model.wind.quality import (
 )
 from moorwatch.model.wind.samples import Array, SampleBatch, rotation_to_mean_wind
 from moorwatch.model.wind.scales import integral_scale
-from moorwatch.model.wind.window import IntervalBins, RunningWindow
+from moorwatch.model.wind.window import WIDTH, IntervalBins, RunningWindow
 
 
 def _part(batch: SampleBatch, a: int, b: int) -> SampleBatch:
@@ -447,21 +447,17 @@ class WindEstimator:
         lo_l, hi_l, bins_first = lo.tolist(), hi.tolist(), bins[first].tolist()
         k = 0
         while k < m:
-            a, b = lo_l[k], hi_l[k]
+            a = lo_l[k]
             if clean_l[k] and self._may_start(int(t[a]), x[a], bins_first[k]):
-                while True:  # a run of clean messages from k
-                    fed = self._take_clean(t[a:b], x[a:b], bins_first[k], gap_free[k])
-                    if fed is None:  # a spike candidate: message k goes the long way
-                        break
-                    out.append(fed)
-                    k += 1
-                    if k >= m or not (clean_l[k] and linked_l[k]):
-                        break
-                    a, b = lo_l[k], hi_l[k]
+                r = k + 1  # a run of clean messages, k .. r - 1
+                while r < m and clean_l[r] and linked_l[r]:
+                    r += 1
+                k = self._take_clean_run(t, x, lo_l, hi_l, bins_first, gap_free, k, r, out)
                 if k >= m:
                     break
-                if fed is not None:  # the run ended before message k: test it afresh
+                if k == r:  # the run ended before message k: test it afresh
                     continue
+                # else message k is a spike candidate: the long way
             out.append(self._feed_full(_part(batch, lo_l[k], hi_l[k]), rec[k]))
             k += 1
         return out
@@ -499,6 +495,165 @@ class WindEstimator:
         self._late_run = 0
         out.extend(self._publish_until(int(t[-1])))
         return Fed(out, np.zeros(len(t), dtype=np.int8))
+
+    def _take_clean_run(self, t: NDArray[np.int64], x: Array, lo: list[int], hi: list[int], bins: list[int],
+                        gap_free: list[bool], k: int, r: int, out: list[Fed]) -> int:
+        """Messages k .. r - 1 of a block (samples lo[j]:hi[j] of ``t``, ``x``; interval bins[j]),
+        a run that none of the checks but the spike test can reject, taken as :meth:`_take_clean`
+        takes them one by one (their Feds appended to ``out``): the messages of one spike
+        reference together (:meth:`_take_clean_segment`) where they can be, else one by one.
+        Returns the first message not taken: a spike candidate, or r."""
+        while k < r:
+            key = bins[k] - bins[k] % SPIKE_REFRESH
+            e = k + 1
+            while e < r and bins[e] - bins[e] % SPIKE_REFRESH == key:
+                e += 1
+            done = self._take_clean_segment(t, x, lo, hi, bins, gap_free, k, e, out) if e - k > 1 else None
+            if done is None:  # one by one
+                for j in range(k, e):
+                    fed = self._take_clean(t[lo[j]:hi[j]], x[lo[j]:hi[j]], bins[j], gap_free[j])
+                    if fed is None:
+                        return j
+                    out.append(fed)
+            elif done < e:
+                return done
+            k = e
+        return r
+
+    def _take_clean_segment(self, t: NDArray[np.int64], x: Array, lo: list[int], hi: list[int], bins: list[int],
+                            gap_free: list[bool], k: int, e: int, out: list[Fed]) -> int | None:
+        """Messages k .. e - 1 of a clean run (see :meth:`_take_clean_run`) whose intervals share
+        one spike reference, all at once, with the same results to the bit and the same state
+        after as :meth:`_take_clean` on each in turn: the spike test of all their samples in
+        one call; the window's sums as the sequence of additions and subtractions the messages
+        and their updates make, in the same order (a cumulative sum: each partial sum the same
+        floating-point addition as the one at a time), every query of the updates read from it;
+        the rings written once. Returns the first message not taken (a spike candidate), e when
+        all were; None, with nothing changed, where the run is not the usual one (the
+        estimator's first samples, a gap, a window recomputed exactly, rings too small): then
+        one at a time."""
+        bins_, main, spike = self._bins, self._main, self._spike_win
+        if (self._first_bin is None or self._published_upto is None or self._last_time is None or bins_.ref is None
+                or main.first is None):
+            return None
+        ref = self._spike_reference(bins[k])  # what _take_clean asks first (the same for the segment)
+        a0 = lo[k]
+        if ref is not None:
+            bad = np.flatnonzero(self._is_outlier(x[a0:hi[e - 1]], ref))
+            if bad.size:  # the messages before the first spike candidate
+                first_bad = a0 + int(bad[0])
+                j = k
+                while hi[j] <= first_bad:
+                    j += 1
+                if j == k:
+                    return k
+                e = j
+        a1 = hi[e - 1]
+        total = a1 - a0
+        limit = 2.0 * NS / self.rate_hz
+        prev = self._last_time
+        for j in range(k, e):  # each message continues its predecessor without a gap (the quick case)
+            if not gap_free[j] or int(t[lo[j]]) - prev > limit:
+                return None
+            prev = int(t[hi[j] - 1])
+        if total >= self._raw_t.size - self.window_ns / NS * self.rate_hz:
+            return None  # the raw ring must keep every window's samples while the segment is stored at once
+        # ---- the sequence, simulated: nothing changes until every step is known --------------
+        lateness, cad, nb, size = round(self.quality.lateness_s * NS), self.cadence_ns, self.n_bins, bins_.size
+        pub, first, queries, max_index = self._published_upto, main.first, main._queries, bins_.max_index
+        deltas: list[Array] = []  # what the main window's sums add, in order (rows, and minus the intervals leaving)
+        spike_rows: list[Array] = []
+        queried: list[tuple[int, int, int, list[Array]]] = []  # (message, interval, deltas before, extras)
+        touched: dict[int, tuple[int, Array]] = {}  # slot -> (interval, sums) as the segment leaves them
+
+        def index_of(slot: int) -> int:
+            got = touched.get(slot)
+            return int(bins_.index[slot]) if got is None else got[0]
+
+        def sums_of(slot: int) -> Array:
+            got = touched.get(slot)
+            return bins_.sums[slot] if got is None else got[1]
+
+        def publish(j: int, tq: int) -> bool:  # _publish_until(tq), its queries recorded; False: exact needed
+            nonlocal pub, first, queries
+            last_closed = (tq - lateness) // cad - 1
+            if last_closed <= pub:
+                return True
+            for b in range(max(pub + 1, last_closed - nb + 1), last_closed + 1):
+                qf = b - nb + 1
+                queries += 1
+                if qf < first or qf - first > 8 or queries % main.exact_every == 0:
+                    return False
+                while first < qf:
+                    slot = first % size
+                    if index_of(slot) == first:
+                        deltas.append(-sums_of(slot))
+                    first += 1
+                extras = [sums_of(ex % size) for ex in range(b + 1, max_index + 1) if index_of(ex % size) == ex]
+                queried.append((j, b, len(deltas), extras))
+            pub = last_closed
+            return True
+
+        for j in range(k, e):
+            if not publish(j, int(t[lo[j]])):
+                return None
+            b = bins[j]
+            row = bins_.row(x[lo[j]:hi[j]])
+            slot = b % size
+            base = sums_of(slot) if index_of(slot) == b else np.zeros(WIDTH)
+            touched[slot] = (b, base + row)  # IntervalBins.add: sums[slot] += row
+            max_index = max(max_index, b)
+            if b >= first:
+                deltas.append(row)
+            if spike.first is not None and b >= spike.first:
+                spike_rows.append(row)
+            if not publish(j, int(t[hi[j] - 1])):
+                return None
+        # ---- the queries' values, all at once ---------------------------------------------------
+        acc = np.cumsum(np.vstack([main.acc, *deltas]), axis=0)  # acc[i]: the sums after i steps
+        results: list[tuple[int, Array, Array]] = []
+        if queried:
+            q_acc = acc[[p for _, _, p, _ in queried]]
+            for depth in range(max(len(ex) for *_, ex in queried)):  # the newer intervals, subtracted in order
+                q_acc = q_acc - np.array([ex[depth] if len(ex) > depth else np.zeros(WIDTH) for *_, ex in queried])
+            n = q_acc[:, 0]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                dm = q_acc[:, 1:4] / n[:, None]
+                mean = bins_.ref + dm
+                scatter = q_acc[:, 4:].reshape(-1, 3, 3) - n[:, None, None] * (dm[:, :, None] * dm[:, None, :])
+            for i, ni in enumerate(n.tolist()):
+                # as RunningWindow.query: nothing where the count is not positive (NaN passes, as there)
+                results.append((0, np.zeros(3), np.zeros((3, 3))) if ni <= 0 else (int(round(ni)), mean[i], scatter[i]))
+        # ---- the state after, as one at a time leaves it -----------------------------------------
+        main.acc, main.first, main._queries = acc[-1].copy(), first, queries
+        if spike_rows:
+            spike.acc = np.cumsum(np.vstack([spike.acc, *spike_rows]), axis=0)[-1].copy()
+        for slot, (b, sums) in touched.items():
+            bins_.index[slot] = b
+            bins_.sums[slot] = sums
+        bins_.max_index = max_index
+        ts, xs = t[a0:a1], x[a0:a1]
+        if total <= self._seen.size:
+            self._remember(ts)
+        else:
+            for j in range(k, e):
+                self._remember(t[lo[j]:hi[j]])
+        self._store_raw(ts, xs)
+        self._same_run = 0
+        self._last_value = (float(xs[-1, 0]), float(xs[-1, 1]), float(xs[-1, 2]))
+        if ref is not None:
+            self._outlier_run = 0
+        self._late_run = 0
+        self._last_time = int(ts[-1])
+        self.accepted += total
+        self._published_upto = pub
+        # ---- the updates, in order, and each message's Fed --------------------------------------
+        per_message: list[list[WindEstimate]] = [[] for _ in range(k, e)]
+        for (j, b, _, _), (cnt, mu, sc) in zip(queried, results, strict=True):
+            per_message[j - k].append(self._estimate_from(b, cnt, mu, sc))
+        for j in range(k, e):
+            out.append(Fed(per_message[j - k], np.zeros(hi[j] - lo[j], dtype=np.int8)))
+        return e
 
     def _watch_clock(self, bad: NDArray[np.int8]) -> None:
         """After ``resync_s`` of samples all late (none accepted) the sensor's clock has jumped
@@ -643,9 +798,15 @@ class WindEstimator:
         return t[sel], x[sel]
 
     def _estimate(self, last_bin: int) -> WindEstimate:
+        """The update at the end of interval ``last_bin``: the window's sums queried, then
+        :meth:`_estimate_from`."""
+        return self._estimate_from(last_bin, *self._main.query(last_bin - self.n_bins + 1, last_bin))
+
+    def _estimate_from(self, last_bin: int, n: int, mean: Array, scatter: Array) -> WindEstimate:
+        """The update at the end of interval ``last_bin`` from its window's count ``n``, mean
+        (3,) m/s and scatter about the mean (3, 3) (m/s)^2 (:meth:`RunningWindow.query`)."""
         end_ns = (last_bin + 1) * self.cadence_ns
         start_ns = end_ns - self.window_ns
-        n, mean, scatter = self._main.query(last_bin - self.n_bins + 1, last_bin)
         expected = self.window_ns / NS * self.rate_hz
         availability = n / expected
         flags = []

@@ -128,7 +128,11 @@ def mahalanobis_outliers(x: Array, mean: Array, icov: Array, sigmas: float) -> N
     reference (mean (3,), inverse covariance ``icov`` (3, 3)) exceeds ``sigmas``: the spike
     test of Vickers and Mahrt (1997) made independent of the sensor's orientation."""
     d = np.atleast_2d(x) - mean
-    return ((d @ icov) * d).sum(axis=1) > sigmas**2
+    # d C^-1 row by row in a fixed order of operations (no BLAS call, whose order of summation
+    # may depend on how many rows it is given): each sample's verdict is the same whether it is
+    # tested alone, in its message or in a run of messages
+    e = d[:, :1] * icov[0] + d[:, 1:2] * icov[1] + d[:, 2:3] * icov[2]
+    return (e * d).sum(axis=1) > sigmas**2
 
 
 def inverse_3x3(a: Array) -> Array:

@@ -27,6 +27,16 @@ class IntervalBins:
         self.max_index = -(2**62)
         self.windows: list[RunningWindow] = []
 
+    def row(self, xs: Array) -> Array:
+        """The sums (WIDTH,) of samples xs (m, 3) m/s about :attr:`ref` (set): count, sum of
+        x - ref, sum of (x - ref)(x - ref)^T row-major."""
+        d = xs - self.ref
+        row = np.empty(WIDTH)
+        row[0] = xs.shape[0]
+        row[1:4] = d.sum(axis=0)
+        row[4:] = (d.T @ d).ravel()
+        return row
+
     def _slot(self, b: int) -> int:
         k = b % self.size
         if self.index[k] != b:
@@ -39,11 +49,7 @@ class IntervalBins:
         if self.ref is None:
             self.ref = xs[0].copy()
         k = self._slot(b)
-        d = xs - self.ref
-        row = np.empty(WIDTH)
-        row[0] = xs.shape[0]
-        row[1:4] = d.sum(axis=0)
-        row[4:] = (d.T @ d).ravel()
+        row = self.row(xs)
         self.sums[k] += row
         if b > self.max_index:
             self.max_index = b
