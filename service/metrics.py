@@ -89,13 +89,13 @@ class MetricsSink:
 
     def events(self, site, ev, recv_ns) -> None:
         if ev.estimates:
-            e = ev.estimates[-1]
+            e = ev.estimates[-1].data  # the plain values (no validation needed to read them)
             self.last_estimate[site] = self.clock()
-            for g, v in ((self.wind, e.mean_speed_m_s), (self.ti, e.turbulence_intensity),
-                         (self.availability, e.availability)):
+            for g, v in ((self.wind, e["mean_speed_m_s"]), (self.ti, e["turbulence_intensity"]),
+                         (self.availability, e["availability"])):
                 g.labels(site).set(float("nan") if v is None else v)
-            self.sufficient.labels(site).set(1.0 if e.sufficient else 0.0)
-            for axis, v in (("u", e.sigma_u_m_s), ("v", e.sigma_v_m_s), ("w", e.sigma_w_m_s)):
+            self.sufficient.labels(site).set(1.0 if e["sufficient"] else 0.0)
+            for axis, v in (("u", e["sigma_u_m_s"]), ("v", e["sigma_v_m_s"]), ("w", e["sigma_w_m_s"])):
                 self.sigma.labels(site, axis).set(float("nan") if v is None else v)
         if ev.loads:
             for c in ev.loads[-1].data["components"]:  # the plain values (no validation needed to read them)

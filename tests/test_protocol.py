@@ -121,27 +121,48 @@ def test_hostile_messages_get_their_reason_not_an_internal_error(payload, reason
     assert exc.value.reason == reason
 
 
-def test_loads_records_are_their_messages_and_their_json_the_models():
+def test_message_records_are_their_messages_and_their_json_the_models():
     """Every loads record of a replay of the golden log (624 updates, light air to storm,
-    lines slack and not): its JSON, encoded from the plain values, is the validated message's
-    model_dump_json byte for byte and validates back to the same message; the record compares
+    lines slack and not), and every estimate record (719, and one of a window without data):
+    its JSON, encoded from the plain values, is the validated message's model_dump_json byte
+    for byte and validates back to the same message; the record compares
     equal to its message and reads its fields; a value pydantic writes as null (NaN, inf) is
     null in the record's JSON too."""
     from pathlib import Path
 
     from moorwatch.replay.run import replay
     from moorwatch.service.pipeline.events import Events
-    from moorwatch.service.pipeline.protocol import LoadsMessage, LoadsRecord
+    from moorwatch.service.pipeline.protocol import EstimateMessage, EstimateRecord, LoadsMessage, LoadsRecord
     from moorwatch.service.pipeline.sinks import NullSink
 
     got: list[LoadsRecord] = []
+    estimates: list = []
 
     class Keep(NullSink):
         def events(self, site, ev, recv_ns):
             got.extend(ev.loads)
+            estimates.extend(ev.estimates)
 
     replay([Path(__file__).parent / "data" / "golden.mcap"], [Keep()])
-    assert len(got) == 624
+    assert len(got) == 624 and len(estimates) == 719
+    for rec in estimates:  # the estimates' records likewise (insufficient windows, NaN speeds as null among them)
+        msg = rec.message
+        assert type(rec) is EstimateRecord and type(msg) is EstimateMessage
+        assert rec.json() == msg.model_dump_json().encode() == Events().encoded(rec)
+        assert EstimateMessage.model_validate_json(rec.json()) == msg == rec
+        assert (rec.time_ns, rec.site, rec.flags) == (msg.time_ns, msg.site, msg.flags)
+    assert any(not r.sufficient for r in estimates)
+    from moorwatch.model.wind import WindEstimate
+    from moorwatch.service.pipeline.events import estimate_message
+
+    empty = WindEstimate(  # a window without data, as the estimator publishes it: NaN where it has no value
+        site="s", time_ns=10, start_ns=0, mean_speed_m_s=math.nan, direction_deg=math.nan, sigma_u_m_s=math.nan,
+        sigma_v_m_s=math.nan, sigma_w_m_s=None, turbulence_intensity=math.nan, count=0, availability=0.0,
+        integral_time_s=None, length_scale_u_m=None, length_scale_rel_uncertainty=None,
+        sigma_u_rel_uncertainty=None, sufficient=False, flags=("no_data",), mean_sensor_m_s=(math.nan,) * 3,
+        tilt_deg=math.nan)
+    rec = estimate_message(empty)
+    assert rec.json() == rec.message.model_dump_json().encode() and rec.mean_speed_m_s is None
     for rec in got:
         assert type(rec) is LoadsRecord
         msg = rec.message

@@ -3,6 +3,7 @@ transitions) and the builders of the estimate and alert messages."""
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 from moorwatch.model.alerts import Transition
@@ -10,8 +11,9 @@ from moorwatch.model.rules import summary_text
 from moorwatch.model.wind import WindEstimate
 from moorwatch.service.pipeline.protocol import (
     AlertMessage,
-    EstimateMessage,
+    EstimateRecord,
     LoadsRecord,
+    MessageRecord,
     SilenceMessage,
     none_if_nan,
 )
@@ -21,7 +23,7 @@ from moorwatch.service.pipeline.protocol import (
 class Events:
     """What one call produced, in event-time order within each list."""
 
-    estimates: list[EstimateMessage] = field(default_factory=list)
+    estimates: list[EstimateRecord] = field(default_factory=list)
     loads: list[LoadsRecord] = field(default_factory=list)
     alerts: list[AlertMessage] = field(default_factory=list)
     silences: list[SilenceMessage] = field(default_factory=list)
@@ -33,9 +35,9 @@ class Events:
         self.alerts += other.alerts
         self.silences += other.silences
 
-    def encoded(self, msg: EstimateMessage | LoadsRecord | AlertMessage | SilenceMessage) -> bytes:
+    def encoded(self, msg: EstimateRecord | LoadsRecord | AlertMessage | SilenceMessage) -> bytes:
         """A message's JSON, encoded once for every sink that sends it (MCAP, Zenoh)."""
-        if type(msg) is LoadsRecord:
+        if isinstance(msg, MessageRecord):
             return msg.json()  # kept on the record
         key = id(msg)
         out = self._json.get(key)
@@ -76,12 +78,18 @@ _BAND = {("overload", "exposure"): "p_overload_band", ("slack", "exposure"): "p_
          ("overload", "now"): "p_overload_now_band", ("slack", "now"): "p_slack_now_band"}
 
 
-def estimate_message(e: WindEstimate) -> EstimateMessage:
-    return EstimateMessage(
-        site=e.site, time_ns=e.time_ns, window_start_ns=e.start_ns, mean_speed_m_s=none_if_nan(e.mean_speed_m_s),
-        direction_deg=none_if_nan(e.direction_deg), sigma_u_m_s=none_if_nan(e.sigma_u_m_s),
-        sigma_v_m_s=none_if_nan(e.sigma_v_m_s), sigma_w_m_s=none_if_nan(e.sigma_w_m_s),
-        turbulence_intensity=none_if_nan(e.turbulence_intensity), count=e.count, availability=e.availability,
-        integral_time_s=e.integral_time_s, length_scale_u_m=e.length_scale_u_m,
-        length_scale_rel_uncertainty=e.length_scale_rel_uncertainty,
-        sigma_u_rel_uncertainty=e.sigma_u_rel_uncertainty, sufficient=e.sufficient, flags=list(e.flags))
+def estimate_message(e: WindEstimate) -> EstimateRecord:
+    """The estimate's message, made where read (:class:`EstimateRecord`)."""
+    return EstimateRecord(site=e.site, time_ns=e.time_ns, source=functools.partial(estimate_data, e))
+
+
+def estimate_data(e: WindEstimate) -> dict:
+    """The estimate's message as plain values, in :class:`EstimateMessage`'s field order (NaN as
+    None where the message allows it)."""
+    return {"v": 1, "site": e.site, "time_ns": e.time_ns, "window_start_ns": e.start_ns,
+            "mean_speed_m_s": none_if_nan(e.mean_speed_m_s), "direction_deg": none_if_nan(e.direction_deg),
+            "sigma_u_m_s": none_if_nan(e.sigma_u_m_s), "sigma_v_m_s": none_if_nan(e.sigma_v_m_s),
+            "sigma_w_m_s": none_if_nan(e.sigma_w_m_s), "turbulence_intensity": none_if_nan(e.turbulence_intensity),
+            "count": e.count, "availability": e.availability, "integral_time_s": e.integral_time_s,
+            "length_scale_u_m": e.length_scale_u_m, "length_scale_rel_uncertainty": e.length_scale_rel_uncertainty,
+            "sigma_u_rel_uncertainty": e.sigma_u_rel_uncertainty, "sufficient": e.sufficient, "flags": list(e.flags)}

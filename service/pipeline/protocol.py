@@ -13,7 +13,7 @@ import functools
 import json
 import math
 from collections.abc import Callable
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import pydantic_core
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
@@ -140,22 +140,24 @@ class LoadsMessage(_Msg):
     components: list[ComponentLoad]
 
 
-class LoadsRecord:
-    """A loads message as the pipeline makes it, built, validated and encoded only where read.
+class MessageRecord:
+    """An output message as the pipeline makes it, built, validated and encoded only where read
+    (the base of :class:`LoadsRecord` and :class:`EstimateRecord`; :attr:`model` the message's
+    pydantic model).
 
     :attr:`data`: the message's fields as plain Python values (floats, ints, bools, None,
-    tuples), keys in :class:`LoadsMessage`'s field order, from the pipeline's own arrays
-    (trusted: no other input reaches it); given, or made on first use by ``source()``.
-    :attr:`message` is the :class:`LoadsMessage` validated from it, built on first use;
-    :meth:`json` its JSON, encoded from :attr:`data` on first use by pydantic's serializer with
-    the model's settings (NaN and infinities as null): the bytes of
-    ``message.model_dump_json()`` (tests/test_protocol.py checks both on every loads message
-    of the golden log). ``site`` and ``time_ns`` are kept on the record; any other field of
-    LoadsMessage read on it is read on :attr:`message`, and records compare as their data.
-    An update whose message nobody reads (a replay counting its outputs) costs none of it: the
-    nine components' dicts cost about 25 us, their validation 26 us and their JSON 20 us."""
+    tuples, lists), keys in the model's field order, from the pipeline's own results (trusted:
+    no other input reaches it); given, or made on first use by ``source()``. :attr:`message` is
+    the model validated from it, built on first use; :meth:`json` its JSON, encoded from
+    :attr:`data` on first use by pydantic's serializer with the model's settings (NaN and
+    infinities as null): the bytes of ``message.model_dump_json()`` (tests/test_protocol.py
+    checks both on every message of the golden log). ``site`` and ``time_ns`` are kept on the
+    record; any other field of the model read on it is read on :attr:`message`, and records
+    compare as their data. An update whose messages nobody reads (a replay counting its
+    outputs) costs none of it."""
 
     __slots__ = ("site", "time_ns", "_data", "_source", "_message", "_json")
+    model: ClassVar[type[BaseModel]]
 
     def __init__(self, data: dict[str, Any] | None = None, *, site: str | None = None, time_ns: int | None = None,
                  source: Callable[[], dict[str, Any]] | None = None):
@@ -163,12 +165,12 @@ class LoadsRecord:
         if data is not None:
             site, time_ns = data["site"], data["time_ns"]
         elif source is None or site is None or time_ns is None:
-            raise ValueError("a LoadsRecord takes its data, or its site, time_ns and source")
+            raise ValueError(f"a {type(self).__name__} takes its data, or its site, time_ns and source")
         self.site: str = site  # type: ignore[assignment]
         self.time_ns: int = time_ns  # type: ignore[assignment]
         self._data = data
         self._source = source
-        self._message: LoadsMessage | None = None
+        self._message: BaseModel | None = None
         self._json: bytes | None = None
 
     @property
@@ -180,10 +182,10 @@ class LoadsRecord:
         return self._data
 
     @property
-    def message(self) -> LoadsMessage:
+    def message(self) -> Any:
         """The validated message (built once)."""
         if self._message is None:
-            self._message = LoadsMessage.model_validate(self.data)
+            self._message = self.model.model_validate(self.data)
         return self._message
 
     def json(self) -> bytes:
@@ -193,19 +195,44 @@ class LoadsRecord:
         return self._json
 
     def __getattr__(self, name: str) -> Any:  # only for names not found on the record itself
-        if name.startswith("__") or name in LoadsRecord.__slots__:
+        if name.startswith("__") or name in MessageRecord.__slots__:
             raise AttributeError(name)
         return getattr(self.message, name)
 
     def __eq__(self, other: object) -> bool:
-        if isinstance(other, LoadsRecord):
-            return self.data == other.data
-        return self.message == other if isinstance(other, LoadsMessage) else NotImplemented
+        if type(other) is type(self):
+            return self.data == other.data  # type: ignore[attr-defined]
+        return self.message == other if isinstance(other, self.model) else NotImplemented
 
     __hash__ = None  # type: ignore[assignment]  # as the message's dict, not hashable
 
     def __repr__(self) -> str:
-        return f"LoadsRecord({self.data!r})"
+        return f"{type(self).__name__}({self.data!r})"
+
+
+class LoadsRecord(MessageRecord):
+    """A :class:`LoadsMessage` as a :class:`MessageRecord` (nine components' dicts cost about 25
+    us, their validation 26 us, their JSON 20 us: none of it where nothing reads them)."""
+
+    __slots__ = ()
+    model = LoadsMessage
+
+    @property
+    def message(self) -> LoadsMessage:
+        """The validated message (built once)."""
+        return super().message
+
+
+class EstimateRecord(MessageRecord):
+    """An :class:`EstimateMessage` as a :class:`MessageRecord`."""
+
+    __slots__ = ()
+    model = EstimateMessage
+
+    @property
+    def message(self) -> EstimateMessage:
+        """The validated message (built once)."""
+        return super().message
 
 
 class AlertMessage(_Msg):

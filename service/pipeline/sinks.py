@@ -246,7 +246,7 @@ class MemorySink:
         self.rejections.append((site, reason, detail))
 
     def events(self, site, ev, recv_ns) -> None:
-        self.estimates += ev.estimates
+        self.estimates += [e.message for e in ev.estimates]
         self.loads += [ld.message for ld in ev.loads]
         self.alerts += ev.alerts
         self.silences += ev.silences

@@ -36,7 +36,7 @@ from moorwatch.model.turbulence import PAPER_SCALES_M, WindState
 from moorwatch.model.wind import Fed, QualityConfig, SampleBatch, WindEstimate, WindEstimator
 from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.events import Events, alert_message, estimate_message
-from moorwatch.service.pipeline.protocol import AlertMessage, LoadsRecord, SilenceMessage
+from moorwatch.service.pipeline.protocol import AlertMessage, EstimateRecord, LoadsRecord, SilenceMessage
 
 #: 'table': the response through :class:`moorwatch.model.table.ResponseTable`; 'exact': a rerun
 ResponseMode = Literal["table", "exact"]
@@ -183,7 +183,7 @@ class SitePipeline:
         self.silences: dict[str, SilenceMessage] = {}
         self.alerts_version = 0  # counts the updates that changed an alert state (for status caches)
         self.last_loads: LoadsRecord | None = None
-        self.last_estimate = None
+        self.last_estimate: EstimateRecord | None = None
 
     # ---- the steps -----------------------------------------------------------------------
     def estimate(self, batch: SampleBatch, received_ns: int | None = None) -> Fed:
