@@ -13,7 +13,7 @@ import functools
 import json
 import math
 from collections.abc import Callable
-from typing import Annotated, Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Generic, Literal, TypeVar
 
 import pydantic_core
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
@@ -140,7 +140,10 @@ class LoadsMessage(_Msg):
     components: list[ComponentLoad]
 
 
-class MessageRecord:
+M = TypeVar("M", bound=BaseModel)
+
+
+class MessageRecord(Generic[M]):
     """An output message as the pipeline makes it, built, validated and encoded only where read
     (the base of :class:`LoadsRecord` and :class:`EstimateRecord`; :attr:`model` the message's
     pydantic model).
@@ -170,7 +173,7 @@ class MessageRecord:
         self.time_ns: int = time_ns  # type: ignore[assignment]
         self._data = data
         self._source = source
-        self._message: BaseModel | None = None
+        self._message: M | None = None
         self._json: bytes | None = None
 
     @property
@@ -182,11 +185,11 @@ class MessageRecord:
         return self._data
 
     @property
-    def message(self) -> Any:
+    def message(self) -> M:
         """The validated message (built once)."""
         if self._message is None:
-            self._message = self.model.model_validate(self.data)
-        return self._message
+            self._message = self.model.model_validate(self.data)  # type: ignore[assignment]
+        return self._message  # type: ignore[return-value]
 
     def json(self) -> bytes:
         """The message's JSON (encoded once)."""
@@ -210,29 +213,19 @@ class MessageRecord:
         return f"{type(self).__name__}({self.data!r})"
 
 
-class LoadsRecord(MessageRecord):
+class LoadsRecord(MessageRecord[LoadsMessage]):
     """A :class:`LoadsMessage` as a :class:`MessageRecord` (nine components' dicts cost about 25
     us, their validation 26 us, their JSON 20 us: none of it where nothing reads them)."""
 
     __slots__ = ()
     model = LoadsMessage
 
-    @property
-    def message(self) -> LoadsMessage:
-        """The validated message (built once)."""
-        return super().message
 
-
-class EstimateRecord(MessageRecord):
+class EstimateRecord(MessageRecord[EstimateMessage]):
     """An :class:`EstimateMessage` as a :class:`MessageRecord`."""
 
     __slots__ = ()
     model = EstimateMessage
-
-    @property
-    def message(self) -> EstimateMessage:
-        """The validated message (built once)."""
-        return super().message
 
 
 class AlertMessage(_Msg):
