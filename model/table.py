@@ -188,23 +188,21 @@ class ResponseTable:
         o = len(self.structure.output_names)
         ok = np.ones(n, bool)
         nodes: list[tuple[int, int]] = []
-        a_list, b_list, lam = [], [], np.zeros(n)
+        js: list[int] = []  # each applicable row's lower node
+        speeds: list[float] = []
+        scales, u_ref, step = self.scales_m, self.u_ref, self._log_step
         for i, wind in enumerate(winds):
-            if (wind.length_u_m, wind.length_v_m, wind.length_w_m) != self.scales_m:
+            if (wind.length_u_m, wind.length_v_m, wind.length_w_m) != scales:
                 ok[i] = False
                 nodes.append((0, 0))
                 continue
             u = wind.mean_speed_m_s
-            x = math.log(u / self.u_ref) / self._log_step
+            x = math.log(u / u_ref) / step
             j = math.floor(x)
             if abs(x - round(x)) < 1e-9:  # on a node: no interpolation
                 j = round(x)
-            a, b = self._node(j), self._node(j + 1)
-            if j not in self._used:
-                self._use(j)
-            a_list.append(a)
-            b_list.append(b)
-            lam[i] = (u - a.speed_m_s) / (b.speed_m_s - a.speed_m_s)
+            js.append(j)
+            speeds.append(u)
             nodes.append((j, j + 1))
         static = np.zeros((n, o))
         mk = np.zeros((n, 4, o))
@@ -212,10 +210,21 @@ class ResponseTable:
         c = np.zeros(n)
         rows = np.flatnonzero(ok)
         if rows.size:
-            lr = lam[rows]
-            a_st, b_st = np.stack([x.static for x in a_list]), np.stack([x.static for x in b_list])
-            a_m, b_m = np.stack([x.m for x in a_list]), np.stack([x.m for x in b_list])
-            a_d, b_d = np.stack([x.dm_dc for x in a_list]), np.stack([x.dm_dc for x in b_list])
+            # each node the rows use once (in the order first used), then each row's pair by index
+            first_use = list(dict.fromkeys(js))
+            for j in first_use:
+                if j not in self._used:
+                    self._use(j)
+            need = list(dict.fromkeys([k for j in first_use for k in (j, j + 1)]))
+            where = {k: i for i, k in enumerate(need)}
+            got = [self._node(k) for k in need]
+            ia = np.array([where[j] for j in js])
+            ib = np.array([where[j + 1] for j in js])
+            at_speed = np.array([g.speed_m_s for g in got])
+            all_st, all_m, all_d = (np.stack([g.static for g in got]), np.stack([g.m for g in got]),
+                                    np.stack([g.dm_dc for g in got]))
+            a_st, b_st, a_m, b_m, a_d, b_d = all_st[ia], all_st[ib], all_m[ia], all_m[ib], all_d[ia], all_d[ib]
+            lr = (np.array(speeds) - at_speed[ia]) / (at_speed[ib] - at_speed[ia])
             st = a_st + lr[:, None] * (b_st - a_st)  # linear in U between the nodes
             m = a_m + lr[:, None, None, None] * (b_m - a_m)  # (r, 4, 3, o + 1)
             dm = a_d + lr[:, None, None, None] * (b_d - a_d)

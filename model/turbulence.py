@@ -9,7 +9,7 @@ tail), v lateral (+Y, port), w vertical (+Z, down); the three are uncorrelated.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Literal, get_args
 
 import numpy as np
@@ -82,8 +82,10 @@ class WindState:
         return (self.length_u_m, self.length_v_m, self.length_w_m)
 
     def with_speed(self, mean_speed_m_s: float, sigma_u_m_s: float | None = None) -> WindState:
-        return replace(self, mean_speed_m_s=mean_speed_m_s,
-                       sigma_u_m_s=self.sigma_u_m_s if sigma_u_m_s is None else sigma_u_m_s)
+        """This state at another mean speed (m/s) and, given, another sigma_u (m/s); the rest
+        kept (built directly: half the cost of dataclasses.replace)."""
+        return WindState(mean_speed_m_s, self.sigma_u_m_s if sigma_u_m_s is None else sigma_u_m_s, self.sigma_v_m_s,
+                         self.sigma_w_m_s, self.length_u_m, self.length_v_m, self.length_w_m)
 
     @classmethod
     def mil_f_8785c(cls, mean_speed_m_s: float, sigma_u_m_s: float, height_m: float) -> WindState:
