@@ -133,7 +133,7 @@ class Scan:
     def records(self, raw: bool = False) -> Iterator[McapRecord | tuple[int, int, int, bytes]]:
         """The file's Schema, Channel, Message and Metadata records in the order written (chunks
         opened one at a time; a corrupt chunk counted and skipped; a cut-off tail ends the scan
-        with :attr:`truncated` set). ``raw``: a chunk's Messages as tuples (see
+        with :attr:`truncated` set). ``raw``: every Message as a tuple (see
         :func:`chunk_records`). Raises :class:`LogError` for a file that is not MCAP or a
         metadata record over :data:`MAX_METADATA_BYTES`."""
         seen_any = False
@@ -160,6 +160,9 @@ class Scan:
                         inner = [outer]
                     if raw and isinstance(outer, Chunk):  # the chunk's records, with no check to make
                         yield from inner
+                        continue
+                    if raw and isinstance(outer, Message):  # a message outside a chunk, in the same form
+                        yield (outer.channel_id, outer.log_time, outer.publish_time, outer.data)
                         continue
                     for rec in inner:
                         if isinstance(rec, Metadata):
@@ -189,7 +192,7 @@ class Scan:
         schemas: dict[int, str] = {}
         topics = self.topics
         for rec in self.records(raw=True):
-            if type(rec) is tuple:  # a chunk's message (the usual record): (channel, log time, publish time, data)
+            if type(rec) is tuple:  # a message: (channel, log time, publish time, data)
                 if self.metadata_only:
                     return
                 ch = channels.get(rec[0])
@@ -197,14 +200,6 @@ class Scan:
                     continue
                 self.messages += 1
                 yield Record(ch[0], ch[1], rec[1], rec[2], rec[3])
-            elif isinstance(rec, Message):  # outside a chunk
-                if self.metadata_only:
-                    return
-                ch = channels.get(rec.channel_id)
-                if ch is None or (topics is not None and ch[0] not in topics):
-                    continue
-                self.messages += 1
-                yield Record(ch[0], ch[1], rec.log_time, rec.publish_time, rec.data)
             elif isinstance(rec, Channel):
                 channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
                 self.topics_seen.add(rec.topic)

@@ -44,12 +44,23 @@ _FIELDS = operator.attrgetter("time_ns", "u_m_s", "v_m_s", "w_m_s", "temperature
 
 def to_batch(samples: list[SonicSample]) -> SampleBatch:
     """Valid wire samples as the estimator's :class:`moorwatch.model.wind.SampleBatch`."""
-    n = len(samples)
-    if n == 0:
+    if not samples:
         return SampleBatch.of([], [], [], [])
-    # the seven fields of every sample in one pass (attrgetter and zip in C, no per-sample tuple
-    # built in Python), each column straight into its array: the same values as field by field
-    t, u, v, w, temp_l, diag_l, valid_l = zip(*map(_FIELDS, samples), strict=True)
+    return _batch_of(_columns(samples))
+
+
+def _columns(samples: list[SonicSample]) -> tuple[tuple, ...]:
+    """The seven fields of every sample (n > 0), a tuple per field, in one pass (attrgetter and
+    zip in C, no per-sample tuple built in Python)."""
+    return tuple(zip(*map(_FIELDS, samples), strict=True))
+
+
+def _batch_of(columns: tuple[tuple, ...]) -> SampleBatch:
+    """:func:`_columns` as a SampleBatch, each column straight into its array (the same values
+    as field by field): a missing temperature NaN, diagnostic word 0 and validity flag True
+    where some sample has the field, the array None where none has it."""
+    t, u, v, w, temp_l, diag_l, valid_l = columns
+    n = len(t)
     temp = diag = valid = None
     if temp_l.count(None) != n:  # a vendor's optional fields, where given
         temp = np.array([np.nan if x is None else x for x in temp_l], dtype=float)
@@ -70,25 +81,15 @@ def to_blocks(messages: list[list[SonicSample]]) -> tuple[SampleBatch, list[int]
     temperature check: where some samples have a temperature and some do not, None (each
     message through :func:`to_batch`)."""
     flat = [s for msg in messages for s in msg]
-    n = len(flat)
-    if n == 0:
+    if not flat:
         return None
-    # the seven fields of every sample in one pass (as to_batch), each column into its array
-    t, u, v, w, temps, diags, valids = zip(*map(_FIELDS, flat), strict=True)
-    no_temp = temps.count(None)
-    if 0 < n - no_temp < n:
+    columns = _columns(flat)
+    if 0 < columns[4].count(None) < len(flat):  # some samples with a temperature, some without
         return None
-    temp = np.array(temps, dtype=float) if no_temp == 0 else None
-    diag = valid = None
-    if diags.count(None) != n:
-        diag = np.array([0 if x is None else x for x in diags], dtype=np.int64)
-    if valids.count(None) != n:
-        valid = np.array([True if x is None else x for x in valids], dtype=bool)
     bounds = [0]
     for msg in messages:
         bounds.append(bounds[-1] + len(msg))
-    return SampleBatch(np.array(t, dtype=np.int64), np.array(u, dtype=float), np.array(v, dtype=float),
-                       np.array(w, dtype=float), temp, diag, valid), bounds
+    return _batch_of(columns), bounds
 
 
 class ErrorPolicy(Enum):
