@@ -74,6 +74,7 @@ def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: boo
     import zenoh
 
     from moorwatch.model.alerts import AlertBank
+    from moorwatch.model.wind import WindEstimator
     from moorwatch.service.live import zenoh_config
     from moorwatch.service.pipeline import monitor as monitor_mod
     from moorwatch.service.pipeline import site as site_mod
@@ -82,7 +83,7 @@ def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: boo
     clock = _Clock()
     clock.wrap(monitor_mod, "parse_wind", "parse")
     clock.wrap(monitor_mod, "to_batch", "to_batch")
-    clock.wrap(site_mod.SitePipeline, "estimate", "estimator")
+    clock.wrap(WindEstimator, "feed", "estimator")
     clock.wrap(monitor_mod, "compute_loads", "loads")
     if hasattr(site_mod, "loads_records"):  # the messages of a call's updates together
         clock.wrap(site_mod, "loads_records", "loads messages")

@@ -11,10 +11,8 @@ ones the log recorded (:class:`Comparison`).
 
 from __future__ import annotations
 
-import gc
 import json
 import math
-import operator
 import re
 import time
 from collections import Counter, deque
@@ -30,24 +28,23 @@ from moorwatch.model.analysis import prepare
 from moorwatch.model.spec import parse_model_toml
 from moorwatch.model.timebase import NS
 from moorwatch.replay.errors import LogError
-from moorwatch.replay.reader import Scan, read_metadata
-from moorwatch.replay.sources import (
-    FieldMapping,
-    Input,
-    RecordedOutput,
-    RejectInput,
-    SilenceInput,
-    foreign_inputs,
-    moorwatch_inputs,
+from moorwatch.replay.front import (
+    FRONT_MIN_BYTES,
+    Front,
+    _quiet_collector,
+    _restore_collector,
+    batched,
+    events,
+    position,
 )
+from moorwatch.replay.reader import Scan, read_metadata
+from moorwatch.replay.sources import FieldMapping, RecordedOutput
 from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig, explain
 from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.events import Events
 from moorwatch.service.pipeline.monitor import Monitor, SiteInput
 from moorwatch.service.pipeline.sinks import NullSink
 from moorwatch.service.pipeline.sites import build_pipelines
-
-_TIME_NS = operator.attrgetter("time_ns")
 
 
 def replay_metadata(cfg: ServiceConfig, models: dict[str, str], sources: list[str]) -> dict[str, dict[str, str]]:
@@ -286,24 +283,6 @@ class _Counter(NullSink):
         self.alerts += len(ev.alerts)
 
 
-def iter_inputs(paths: list[Path], scans: list[Scan], topic: str | None, site: str | None,
-                mapping: FieldMapping | None) -> Iterator[Input]:
-    for p in paths:
-        if topic is not None:
-            scan = Scan(p, topics={topic})
-            scans.append(scan)
-            yield from foreign_inputs(scan, topic, site or "replay", mapping or FieldMapping())
-        else:
-            scan = Scan(p)
-            scans.append(scan)
-            yield from moorwatch_inputs(scan)
-
-
-def in_range(t: int, start_ns: int | None, end_ns: int | None) -> bool:
-    """start <= t < end, either bound optional (ns)."""
-    return (start_ns is None or t >= start_ns) and (end_ns is None or t < end_ns)
-
-
 #: wind inputs fed to the monitor together in an unpaced replay: the estimator still takes them
 #: one by one, in order, but the loads of all their updates are one vectorised step and the
 #: sinks see the same records in the same order (the outputs are those of one at a time:
@@ -334,38 +313,11 @@ class Pacer:
             sleep(ahead)
 
 
-#: the youngest generation's threshold during a replay (Python's default is 700): a replay
-#: allocates and frees millions of small objects, nearly none of them in cycles, and a collection
-#: every 700 net allocations cost about a tenth of a 2-hour replay's time
-GC_YOUNG_THRESHOLD = 50_000
-
-
-def _quiet_collector() -> tuple[tuple[int, int, int], bool]:
-    """What exists before a replay (modules, models, pipelines) out of the garbage collector's
-    passes, and its youngest generation collected less often (``GC_YOUNG_THRESHOLD``), as the
-    live service does for its bursts. A caller that froze objects itself keeps them frozen and
-    its own freeze stands. Returns what :func:`_restore_collector` restores."""
-    old = gc.get_threshold()
-    froze = gc.get_freeze_count() == 0
-    if froze:
-        gc.collect()
-        gc.freeze()
-    gc.set_threshold(max(old[0], GC_YOUNG_THRESHOLD), *old[1:])
-    return old, froze
-
-
-def _restore_collector(state: tuple[tuple[int, int, int], bool]) -> None:
-    old, froze = state
-    gc.set_threshold(*old)
-    if froze:
-        gc.unfreeze()
-
-
 def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = None, *,
            sites: list[str] | None = None, start_ns: int | None = None, end_ns: int | None = None,
            speed: float | None = None, compare: bool = False, topic: str | None = None,
            mapping: FieldMapping | None = None,
-           progress: Callable[[int, int, int | None], None] | None = None) -> ReplayResult:
+           progress: Callable[[int, int, int | None], None] | None = None, front: bool | None = None) -> ReplayResult:
     """Replay ``paths`` in order through the pipeline into ``sinks`` (closed at the end).
 
     ``config``: None uses the configuration and models recorded in the first log (a foreign
@@ -374,7 +326,9 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
     None as fast as possible, else event seconds per wall second. ``compare``: check the
     replay against the recorded outputs (meaningful with the recorded configuration).
     ``topic``/``mapping``: read a foreign log's JSON messages on ``topic``. ``progress(bytes
-    done, bytes total, last event ns)`` is called as the scan advances."""
+    done, bytes total, last event ns)`` is called as the scan advances. ``front``: the scan and
+    the estimators in a child process (:mod:`moorwatch.replay.front`: the same outputs, on two
+    cores); None: where the replay is unpaced and the logs are at least FRONT_MIN_BYTES."""
     files = [Path(p) for p in paths]
     for p in files:
         if not p.is_file():
@@ -409,79 +363,67 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
     wanted = set(pipelines)
     scans: list[Scan] = []
     total = sum(p.stat().st_size for p in files)
-    done_before = 0
     n_inputs = n_samples = 0
     first = last = None
     wall0 = time.perf_counter()
     pacer = Pacer(speed)
     last_report = 0.0
-    batch: list[SiteInput] = []  # consecutive wind inputs, fed together (see BATCH)
-    batch_max = 1 if speed is not None else BATCH
+    if front is None:
+        front = speed is None and total >= FRONT_MIN_BYTES
+    stream_args = (files, scans, topic, mapping, wanted, sites, start_ns, end_ns, comparison is not None)
+    child = Front() if front else None
 
-    def feed_batch() -> None:
+    def account(inputs: list[SiteInput], results: list) -> None:
         nonlocal n_samples, first, last
-        if not batch:
-            return
-        results = monitor.feed(batch)
-        for inp, result in zip(batch, results, strict=True):
+        for inp, result in zip(inputs, results, strict=True):
             if inp.site not in pipelines:
                 continue
             n_samples += len(inp.samples)
-            verdicts = result.verdicts
-            if not verdicts:  # no verdicts: an internal error, counted by the monitor
-                continue
-            # the event span of the accepted samples (a wrong clock's samples do not stretch it)
-            if any(verdicts):
-                taken = [s.time_ns for s, v in zip(inp.samples, verdicts, strict=True) if not v]
-                if not taken:
-                    continue
-            else:  # every sample accepted (the usual message)
-                taken = list(map(_TIME_NS, inp.samples))
-            lo, hi = min(taken), max(taken)
-            first = lo if first is None or lo < first else first
-            last = hi if last is None or hi > last else last
-        batch.clear()
+            span = result.span  # the event span of the accepted samples (a wrong clock's do not stretch it)
+            if span is not None:
+                first = span[0] if first is None or span[0] < first else first
+                last = span[1] if last is None or span[1] > last else last
 
     collector = _quiet_collector()
     try:
-        for item in iter_inputs(files, scans, topic, (sites or [None])[0], mapping):
-            if isinstance(item, RecordedOutput):
-                if comparison is not None and item.site in wanted and in_range(item.time_ns, start_ns, end_ns):
-                    comparison.recorded(item)
-                continue
-            if item.site not in wanted:
-                if topic is None and sites:
-                    continue  # filtered out on purpose
-            if isinstance(item, SilenceInput):
-                if item.site in wanted:
-                    feed_batch()  # in order with the samples around it
-                    monitor.apply_silence(item.site, item.message, item.recv_ns)
-                continue
-            if isinstance(item, RejectInput) and not in_range(
-                    item.time_ns if item.time_ns is not None else item.recv_ns, start_ns, end_ns):
-                continue  # a rejection without an event time is placed by its log time
-            n_inputs += 1
-            if isinstance(item, RejectInput):
-                feed_batch()
-                monitor.record_rejected(item.site, item.reason, item.detail, item.time_ns, item.payload, item.recv_ns,
-                                        item.count)
-                continue
-            samples = item.samples if start_ns is None and end_ns is None else \
-                [s for s in item.samples if in_range(s.time_ns, start_ns, end_ns)]
-            if not samples:
-                continue
-            pacer.due(item.recv_ns, time.sleep)
-            batch.append(SiteInput(item.site, samples, item.recv_ns))
-            if len(batch) >= batch_max:
-                feed_batch()
-            if progress is not None and time.perf_counter() - last_report > 0.1:
-                last_report = time.perf_counter()
-                pos = scans[-1].position if scans else 0
-                if len(scans) > 1:
-                    done_before = sum(p.stat().st_size for p in files[: len(scans) - 1])
-                progress(done_before + pos, total, last)
-        feed_batch()
+        if child is not None:
+            child.start(files=[str(p) for p in files], topic=topic, mapping=mapping, wanted=wanted, sites=sites,
+                        start_ns=start_ns, end_ns=end_ns, recorded=comparison is not None,
+                        estimators={s: p.estimator for s, p in pipelines.items()},
+                        keep_samples=any(getattr(s, "wants_samples", True) for s in all_sinks), batch_max=BATCH)
+            stream: Iterator[tuple] = iter(child)
+        else:
+            stream = batched(events(*stream_args), 1 if speed is not None else BATCH)
+        for item in stream:
+            kind = item[0]
+            if kind == "batch":
+                inputs = item[1]
+                n_inputs += len(inputs)
+                for inp in inputs:
+                    pacer.due(inp.recv_ns, time.sleep)
+                if child is not None:
+                    account(inputs, monitor.feed_estimated(inputs, item[2]))
+                else:
+                    account(inputs, monitor.feed(inputs))
+                if progress is not None and time.perf_counter() - last_report > 0.1:
+                    last_report = time.perf_counter()
+                    progress(item[3] if child is not None else position(scans, files), total, last)
+            elif kind == "recorded":
+                comparison.recorded(item[1])  # type: ignore[union-attr]
+            elif kind == "silence":
+                x = item[1]
+                monitor.apply_silence(x.site, x.message, x.recv_ns)
+            elif kind == "reject":
+                x = item[1]
+                n_inputs += 1
+                monitor.record_rejected(x.site, x.reason, x.detail, x.time_ns, x.payload, x.recv_ns, x.count)
+            else:  # 'empty': a wind input with no sample in the time range
+                n_inputs += 1
+        if child is not None:
+            scans = child.scans
     finally:
+        if child is not None:
+            child.close()
         monitor.close()
         _restore_collector(collector)
     if comparison is not None:

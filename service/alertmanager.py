@@ -87,6 +87,8 @@ class AlertmanagerSink:
         self._thread = threading.Thread(target=self._run, name="alertmanager", daemon=True)
         self._thread.start()
 
+    wants_samples = False
+
     # ---- the sink interface ------------------------------------------------------------------
     def samples(self, site, samples, recv_ns) -> None:
         pass

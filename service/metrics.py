@@ -79,6 +79,8 @@ class MetricsSink:
         if extra is not None:
             r.register(_Extra(extra))
 
+    wants_samples = False  # their count only
+
     # ---- the sink interface ------------------------------------------------------------------
     def samples(self, site, samples, recv_ns) -> None:
         if samples:

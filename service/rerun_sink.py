@@ -109,6 +109,8 @@ class RerunSink:
     (a saved .rrd) only every ``max_rows`` values and on :meth:`close`, so that a saved file
     holds a few chunks per entity instead of one per second."""
 
+    wants_samples = False  # raw samples stay in the MCAP log
+
     def __init__(self, rec: rr.RecordingStream, sites: dict[str, SiteSettings], max_rows: int = 200_000,
                  stream: bool = True):
         self.rec = rec

@@ -26,7 +26,7 @@ from moorwatch.service.pipeline.modelfile import default_model_text, load_model
 #   checks), left out of `make check` as well;
 # - unit: everything else (pure functions and in-process pipelines).
 INTEGRATION = {"test_live", "test_security", "test_replay", "test_mcap_js", "test_sinks", "test_config", "test_study",
-               "test_untrusted_logs", "test_alertmanager", "test_silences"}
+               "test_untrusted_logs", "test_alertmanager", "test_silences", "test_replay_front"}
 SYSTEM = {"test_load", "test_robustness", "test_report", "test_alerting_service", "test_views", "test_fleet",
           "test_readme"}
 SLOW_UNIT = {"test_exceedance_monte_carlo", "test_monte_carlo", "test_band_coverage"}

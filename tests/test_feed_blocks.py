@@ -40,6 +40,7 @@ def _concat(parts: list[SampleBatch]) -> tuple[SampleBatch, list[int]]:
 
 def _state(est: WindEstimator) -> tuple:
     return (dict(est.rejections), est.accepted, est.gaps, est.stuck_seen, est.clock_resets, list(est.outages),
+            est.outages_seen,
             est._published_upto, est._last_time, est._last_value, est._same_run, est._outlier_run, est._late_run,
             est._main.acc.tolist(), est._spike_win.acc.tolist(), est._bins.sums.tobytes(), est._bins.index.tolist(),
             est._bins.max_index, est._main.first, est._main._queries, est._spike_win.first, est._spike_win._queries,
@@ -58,6 +59,9 @@ def _stream(seed: int, faults: bool, optional: bool, aligned: bool) -> list[Samp
         b = syn.stuck(b, 2000, 40)
         b = syn.duplicate(b, 0.005, rng)
         b = syn.reorder(b, 0.005, rng)
+        # two outages (gap_s is 2 s): one between messages of one-second blocks, one within a message
+        t = b.time_ns - T0
+        b = syn._take(b, np.flatnonzero(((t < 150 * NS) | (t >= 153 * NS)) & ((t < 300_500_000_000) | (t >= 305 * NS))))
         if optional:  # the sensor's own fields: a diagnostic word, temperatures out of range, validity off
             b = syn.flag_diagnostics(b, 0.002, rng)
             temp = b.temperature_k.copy()
@@ -107,6 +111,7 @@ def test_blocks_give_what_messages_one_at_a_time_give(seed, faults, optional, al
     for w, g, a in zip(want, got, alone, strict=True):
         assert repr(g.estimates) == repr(w.estimates) == repr(a.estimates)  # every float to the bit, NaN too
         assert g.verdicts.tolist() == w.verdicts.tolist() == a.verdicts.tolist()
+        assert g.outages == w.outages == a.outages  # each outage reported by the message that revealed it
     assert _state(many) == _state(one) == _state(each)
 
 

@@ -4,6 +4,7 @@ and its turbulence each cadence of event time out (see :class:`WindEstimator`)."
 from __future__ import annotations
 
 import math
+import operator
 import zlib
 from collections import Counter
 from dataclasses import dataclass
@@ -73,19 +74,47 @@ class WindEstimate:
     mean_sensor_m_s: tuple[float, float, float]
     tilt_deg: float
 
+    def __reduce__(self):
+        # pickled as its values (the replay's front process sends every estimate): a third of
+        # the cost of the slots dataclass's own state, each way
+        return _estimate_of, (_ESTIMATE_VALUES(self),)
+
+
+_ESTIMATE_FIELDS = tuple(f for f in WindEstimate.__dataclass_fields__)
+_ESTIMATE_VALUES = operator.attrgetter(*_ESTIMATE_FIELDS)
+
+
+def _estimate_of(values: tuple) -> WindEstimate:
+    """A WindEstimate from its field values in order (unpickling)."""
+    e = object.__new__(WindEstimate)
+    for name, v in zip(_ESTIMATE_FIELDS, values, strict=True):
+        object.__setattr__(e, name, v)
+    return e
+
 
 @dataclass(frozen=True)
 class Fed:
     """What one :meth:`WindEstimator.feed` produced: the estimates it published, in event-time
-    order, and ``verdicts`` (n,) int8 per sample of the batch in its input order (0 accepted,
-    else a :class:`Reason`)."""
+    order, ``verdicts`` (n,) int8 per sample of the batch in its input order (0 accepted, else
+    a :class:`Reason`), and the ``outages`` its samples revealed (last sample before, first
+    sample after, ns; see :attr:`WindEstimator.outages`), in order."""
 
     estimates: list[WindEstimate]
     verdicts: NDArray[np.int8]
+    outages: tuple[tuple[int, int], ...] = ()
 
     def labels(self) -> list[str]:
         """The verdicts as labels: '' for accepted, else the reason's label."""
         return verdict_labels(self.verdicts)
+
+    def __reduce__(self):
+        if not self.verdicts.any():  # every sample accepted (the usual message): their count
+            return _all_accepted, (self.estimates, len(self.verdicts), self.outages)
+        return Fed, (self.estimates, self.verdicts, self.outages)
+
+
+def _all_accepted(estimates: list[WindEstimate], n: int, outages: tuple) -> Fed:
+    return Fed(estimates, np.zeros(n, dtype=np.int8), outages)
 
 
 class WindEstimator:
@@ -146,6 +175,7 @@ class WindEstimator:
         self.clock_resets = 0
         #: the newest outages (last sample before, first sample after; ns), at most 16
         self.outages: list[tuple[int, int]] = []
+        self.outages_seen = 0  # outages ever recorded
         self._reset_bin: int | None = None  # the first interval after the last clock reset
         self._reset()
 
@@ -248,12 +278,15 @@ class WindEstimator:
             self.gaps += 1
             if first - prev >= outage_ns:
                 self.outages.append((prev, first))
+                self.outages_seen += 1
         if len(times) > 1:
             steps = times[1:] - times[:-1]
             gaps = np.flatnonzero(steps > limit)
             if gaps.size:  # the usual block has none: one pass over it
                 self.gaps += int(gaps.size)
-                self.outages += [(int(times[k]), int(times[k + 1])) for k in gaps.tolist() if steps[k] >= outage_ns]
+                new = [(int(times[k]), int(times[k + 1])) for k in gaps.tolist() if steps[k] >= outage_ns]
+                self.outages += new
+                self.outages_seen += len(new)
         if len(self.outages) > 16:
             del self.outages[:-16]  # the newest few
         last = int(times[-1])
@@ -350,6 +383,7 @@ class WindEstimator:
         n = len(batch)
         if n == 0:
             return Fed([], np.zeros(0, dtype=np.int8))
+        seen = self.outages_seen
         if batch.horizontal_only:
             self._horizontal_only = True
         in_order = n == 1 or bool((batch.time_ns[1:] >= batch.time_ns[:-1]).all())
@@ -384,7 +418,12 @@ class WindEstimator:
         else:
             verdicts = np.empty(n, dtype=np.int8)
             verdicts[order] = bad
-        return Fed(out, verdicts)
+        return Fed(out, verdicts, self._new_outages(seen))
+
+    def _new_outages(self, seen: int) -> tuple[tuple[int, int], ...]:
+        """The outages recorded since :attr:`outages_seen` was ``seen`` (the newest 16 at most)."""
+        k = self.outages_seen - seen
+        return tuple(self.outages[-k:]) if k else ()
 
     def feed_blocks(self, batch: SampleBatch, bounds: list[int], received_ns: list[int | None] | None = None,
                     out: list[Fed] | None = None) -> list[Fed]:
@@ -487,6 +526,7 @@ class WindEstimator:
         self._store_raw(t, x)
         prev = self._last_time
         limit = 2.0 * NS / self.rate_hz
+        seen = self.outages_seen
         if gap_free and self._first_bin is not None and prev is not None and int(t[0]) - prev <= limit:
             self._last_time = int(t[-1])  # later than everything taken before (the run's condition)
             self.accepted += len(t)
@@ -494,7 +534,7 @@ class WindEstimator:
             self._after_accept(t)
         self._late_run = 0
         out.extend(self._publish_until(int(t[-1])))
-        return Fed(out, np.zeros(len(t), dtype=np.int8))
+        return Fed(out, np.zeros(len(t), dtype=np.int8), self._new_outages(seen))
 
     def _take_clean_run(self, t: NDArray[np.int64], x: Array, lo: list[int], hi: list[int], bins: list[int],
                         gap_free: list[bool], k: int, r: int, out: list[Fed]) -> int:

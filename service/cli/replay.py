@@ -153,8 +153,9 @@ def _print_result(res, out: str | None) -> None:
 
 def _publish(files, args, mapping, start, end, speed) -> int:
     """Put the recorded samples back onto Zenoh as a live feed, at ``speed``."""
+    from moorwatch.replay.front import in_range, iter_inputs
     from moorwatch.replay.reader import Scan
-    from moorwatch.replay.run import Pacer, in_range, iter_inputs
+    from moorwatch.replay.run import Pacer
     from moorwatch.service.cli.signals import stop_on_signals
     from moorwatch.service.live import blocking_publisher, open_with_retry, zenoh_config
 

@@ -17,18 +17,20 @@ import operator
 import time
 import uuid
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import NamedTuple
 
 import numpy as np
 
-from moorwatch.model.wind import SampleBatch, WindEstimate, verdict_labels
+from moorwatch.model.wind import Fed, SampleBatch, WindEstimate, WindEstimator, verdict_labels
 from moorwatch.service.pipeline.events import Events
 from moorwatch.service.pipeline.protocol import (
     EXPLAINED_SAMPLES,
     MAX_SILENCE_S,
     MAX_SILENCES,
+    EncodedSamples,
     RejectedInput,
     SilenceMessage,
     SonicSample,
@@ -92,6 +94,55 @@ def to_blocks(messages: list[list[SonicSample]]) -> tuple[SampleBatch, list[int]
     return _batch_of(columns), bounds
 
 
+def estimate_inputs(estimators: dict[str, WindEstimator], inputs: list[SiteInput]) -> list[Fed | BaseException | None]:
+    """Step 1 for inputs in the order received: each site's inputs, in order, through its
+    estimator, together where they are more than one
+    (:meth:`moorwatch.model.wind.WindEstimator.feed_blocks`, the same to the bit as one by one).
+    Per input: its :class:`Fed`; None for a site without an estimator; or the exception an
+    unexpected error raised in it (the site's inputs after it are then taken one at a time).
+    No sinks, no counts: the monitor runs it, and so does the replay's front process
+    (:mod:`moorwatch.replay.front`)."""
+    out: list[Fed | BaseException | None] = [None] * len(inputs)
+    by_site: dict[str, list[int]] = {}
+    for i, inp in enumerate(inputs):
+        if inp.site in estimators:
+            by_site.setdefault(inp.site, []).append(i)
+    for site, idx in by_site.items():
+        est = estimators[site]
+        mine = [inputs[i] for i in idx]
+        done: list = []
+        blocks = to_blocks([inp.samples for inp in mine]) if len(mine) > 1 else None
+        if blocks is not None:
+            try:
+                est.feed_blocks(blocks[0], blocks[1], [inp.recv_ns for inp in mine], done)
+            except Exception as exc:  # noqa: BLE001 - the input's result: logged and counted by the monitor
+                done.append(exc)
+        for k, fed in enumerate(done):
+            out[idx[k]] = fed
+        for k in range(len(done), len(mine)):
+            try:
+                out[idx[k]] = est.feed(to_batch(mine[k].samples), mine[k].recv_ns)
+            except Exception as exc:  # noqa: BLE001 - as above
+                out[idx[k]] = exc
+    return out
+
+
+def accepted_span(samples: Sequence[SonicSample], verdicts: list[str]) -> tuple[int, int] | None:
+    """The earliest and latest time (ns) of the samples whose verdict is '' (accepted); None
+    when there is none."""
+    if isinstance(samples, EncodedSamples):  # every one accepted (how it is made)
+        return samples.span
+    if any(verdicts):
+        times = [s.time_ns for s, v in zip(samples, verdicts, strict=True) if not v]
+        if not times:
+            return None
+    else:
+        if not samples:
+            return None
+        times = list(map(_TIME_NS, samples))
+    return min(times), max(times)
+
+
 class ErrorPolicy(Enum):
     """What a failing sink (a full disk, a viewer gone) does to the run."""
 
@@ -114,12 +165,15 @@ class SiteInput(NamedTuple):
 @dataclass
 class FeedResult:
     """What one input produced: the estimates it caused to be published, each sample's verdict
-    ('' accepted, else the estimator's reason) and the events written to the sinks."""
+    ('' accepted, else the estimator's reason), the events written to the sinks and the
+    accepted samples' time span."""
 
     site: str
     estimates: list[WindEstimate] = field(default_factory=list)
     verdicts: list[str] = field(default_factory=list)
     events: Events = field(default_factory=Events)
+    #: the earliest and latest event time (ns) of the accepted samples, None: none accepted
+    span: tuple[int, int] | None = None
 
 
 @dataclass
@@ -152,7 +206,6 @@ class Monitor:
         self.rejections: Counter[str] = Counter()
         self.site_counts: dict[str, Counter[str]] = {s: Counter() for s in pipelines}
         self.last_sample_ns: dict[str, int | None] = {s: None for s in pipelines}
-        self._outage_seen: dict[str, tuple[int, int]] = {}
         self.sink_errors = 0
 
     # ---- raw messages ----------------------------------------------------------------------
@@ -226,74 +279,67 @@ class Monitor:
     # ---- the one entry ---------------------------------------------------------------------
     def feed(self, inputs: list[SiteInput]) -> list[FeedResult]:
         """Valid samples of messages, in the order received: each counted as received; every
-        site's estimator first (a site's messages together: :meth:`SitePipeline.estimate_blocks`),
-        then the loads of all their updates in one :func:`compute_loads` (the same numbers as
-        one at a time), then per
-        message its alerts (:meth:`SitePipeline.complete`) and sinks, in order. A sample the
-        estimator rejects is logged with its reason, the sample itself and its position in its
-        message, so that a replay can rebuild the message exactly. An input for a site that is
-        not configured is rejected as ``unknown_site``; an unexpected error in one message's
-        estimator or sinks is counted as ``internal_error`` for that message alone."""
-        fed_of: list = [None] * len(inputs)  # per input: its Fed, else None (not known, or an error)
-        by_site: dict[str, list[int]] = {}
-        for i, inp in enumerate(inputs):
+        site's estimator first (a site's messages together: :func:`estimate_inputs`), then the
+        loads of all their updates in one :func:`compute_loads` (the same numbers as one at a
+        time), then per message its alerts (:meth:`SitePipeline.complete`) and sinks, in order.
+        A sample the estimator rejects is logged with its reason, the sample itself and its
+        position in its message, so that a replay can rebuild the message exactly. An input for
+        a site that is not configured is rejected as ``unknown_site``; an unexpected error in
+        one message's estimator or sinks is counted as ``internal_error`` for that message
+        alone."""
+        self._receive(inputs)
+        sites = {inp.site for inp in inputs}
+        estimators = {s: self.pipelines[s].estimator for s in sites if s in self.pipelines}
+        return self._complete(inputs, estimate_inputs(estimators, inputs))
+
+    def feed_estimated(self, inputs: list[SiteInput], estimated: list[Fed | BaseException | None]) -> list[FeedResult]:
+        """:meth:`feed` for inputs whose first step ran elsewhere, by estimators of the same
+        sites and settings that took the same inputs before (the replay's front process,
+        :mod:`moorwatch.replay.front`): ``estimated`` what :func:`estimate_inputs` gave for
+        ``inputs``. The same counts, loads, alerts and sink records as :meth:`feed`; this
+        monitor's own estimators are left as they are."""
+        self._receive(inputs)
+        return self._complete(inputs, estimated)
+
+    def _receive(self, inputs: list[SiteInput]) -> None:
+        for inp in inputs:
             self.counts.received += 1
-            if self._known(inp.site, inp.payload, inp.recv_ns):
-                by_site.setdefault(inp.site, []).append(i)
-        for site, idx in by_site.items():
-            self._estimate_site(self.pipelines[site], [inputs[i] for i in idx], idx, fed_of)
+            self._known(inp.site, inp.payload, inp.recv_ns)
+
+    def _complete(self, inputs: list[SiteInput], estimated: list[Fed | BaseException | None]) -> list[FeedResult]:
+        """Steps 2 and 3 and the sinks for estimated inputs (see :meth:`feed`)."""
         stage: list = []
         jobs: list[LoadJob] = []
         out: list[FeedResult] = []
-        for inp, fed in zip(inputs, fed_of, strict=True):
+        for inp, fed in zip(inputs, estimated, strict=True):
+            if isinstance(fed, BaseException):
+                log.error("unexpected error in the estimator of %s", inp.site, exc_info=fed)
+                self.reject(inp.site, "internal_error", "see the service log", None, inp.payload, inp.recv_ns)
+                fed = None
             if fed is None:
                 out.append(FeedResult(inp.site))
                 continue
             pipe = self.pipelines[inp.site]
             need = [LoadJob(pipe, e) for e in fed.estimates if pipe.needs_loads(e)]
             result = FeedResult(inp.site, fed.estimates, verdict_labels(fed.verdicts))
-            stage.append((inp, result, len(jobs), len(need)))
+            result.span = accepted_span(inp.samples, result.verdicts)
+            stage.append((inp, result, len(jobs), len(need), fed.outages))
             out.append(result)
             jobs += need
         loads = self._loads(jobs)
-        for inp, result, j0, nj in stage:
+        for inp, result, j0, nj, outages in stage:
             mine = loads[j0:j0 + nj]
             if any(x is None for x in mine):
                 self.reject(inp.site, "internal_error", "see the service log", None, None, inp.recv_ns)
                 continue
             try:
-                result.events = self._finish(inp, result, mine)
+                result.events = self._finish(inp, result, mine, outages)
             except Exception:
                 if self.errors is ErrorPolicy.RAISE:
                     raise
                 log.exception("unexpected error finishing a message of %s", inp.site)
                 self.reject(inp.site, "internal_error", "see the service log", None, None, inp.recv_ns)
         return out
-
-    def _estimate_site(self, pipe: SitePipeline, inputs: list[SiteInput], idx: list[int], fed_of: list) -> None:
-        """Step 1 for one site's inputs (in order): together where they are more than one
-        (:meth:`SitePipeline.estimate_blocks`), else one by one; ``fed_of[idx[k]]`` gets input
-        k's Fed. An unexpected error is counted as ``internal_error`` for the input it arose
-        in, and the inputs after it are taken one at a time."""
-        done: list = []
-        blocks = to_blocks([inp.samples for inp in inputs]) if len(inputs) > 1 else None
-        if blocks is not None:
-            try:
-                pipe.estimate_blocks(blocks[0], blocks[1], [inp.recv_ns for inp in inputs], done)
-            except Exception:
-                inp = inputs[len(done)]
-                log.exception("unexpected error in the estimator of %s", inp.site)
-                self.reject(inp.site, "internal_error", "see the service log", None, inp.payload, inp.recv_ns)
-                done.append(None)
-        for k, fed in enumerate(done):
-            fed_of[idx[k]] = fed
-        for k in range(len(done), len(inputs)):
-            inp = inputs[k]
-            try:
-                fed_of[idx[k]] = pipe.estimate(to_batch(inp.samples), inp.recv_ns)
-            except Exception:
-                log.exception("unexpected error in the estimator of %s", inp.site)
-                self.reject(inp.site, "internal_error", "see the service log", None, inp.payload, inp.recv_ns)
 
     def _loads(self, jobs: list[LoadJob]) -> list[SiteLoads | None]:
         try:
@@ -309,7 +355,9 @@ class Monitor:
                 loads.append(None)
         return loads
 
-    def _finish(self, inp: SiteInput, result: FeedResult, loads: list[SiteLoads]) -> Events:
+    def _finish(self, inp: SiteInput, result: FeedResult, loads: list[SiteLoads],
+                outages: tuple[tuple[int, int], ...]) -> Events:
+        """Step 3 and the sinks for one input; ``outages``: those its samples revealed."""
         site = inp.site
         ev = self.pipelines[site].complete(result.estimates, loads)
         if any(result.verdicts):
@@ -323,14 +371,12 @@ class Monitor:
             accepted = inp.samples
         self.counts.accepted += len(accepted)
         self.site_counts[site]["accepted"] += len(accepted)
-        outages = self.pipelines[site].estimator.outages
-        if outages and outages[-1] != self._outage_seen.get(site):
-            self._outage_seen[site] = a, b = outages[-1]
+        for a, b in outages:
             self.site_counts[site]["outages"] += 1
             log.warning("site %s: no samples for %.1f s of event time (from %d to %d ns): samples were missed",
                         site, (b - a) / 1e9, a, b)
-        if accepted:
-            self.last_sample_ns[site] = max(map(_TIME_NS, accepted))
+        if result.span is not None:
+            self.last_sample_ns[site] = result.span[1]
         for sink in self.immediate:
             self._each(sink, "events", site, ev, inp.recv_ns)
         if self.defer_logs:

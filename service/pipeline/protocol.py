@@ -12,7 +12,7 @@ from __future__ import annotations
 import functools
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from typing import Annotated, Any, ClassVar, Generic, Literal, TypeVar
 
 import pydantic_core
@@ -354,6 +354,46 @@ class RejectedInput(Exception):
 
 
 SAMPLES = TypeAdapter(list[SonicSample])
+
+
+class EncodedSamples(Sequence[SonicSample]):
+    """A message's valid samples, every one accepted by the estimator (so finite), held as
+    their JSON: ``json`` the bytes of ``SAMPLES.dump_json(samples, exclude_none=True)`` (exact
+    for finite numbers), with their count ``n``, the first sample's time ``first_ns`` and the
+    ``span`` (earliest, latest) of their times (ns). What the replay's front process
+    (:mod:`moorwatch.replay.front`) hands over instead of the objects: the sinks that log the
+    samples take the JSON as it is, and the objects are made from it (validated again, the same
+    values) only where something reads them. ``json`` None: not kept (no sink wanted the
+    samples), and reading them is an error."""
+
+    __slots__ = ("n", "json", "first_ns", "span", "_items")
+
+    def __init__(self, n: int, json: bytes | None, first_ns: int, span: tuple[int, int]):
+        self.n, self.json, self.first_ns, self.span = n, json, first_ns, span
+        self._items: list[SonicSample] | None = None
+
+    def items(self) -> list[SonicSample]:
+        """The samples as objects (validated from the JSON on first use)."""
+        if self._items is None:
+            if self.json is None:
+                raise RuntimeError(f"the {self.n} samples of this input were not kept (no sink wanted them)")
+            self._items = SAMPLES.validate_json(self.json)
+        return self._items
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i):  # type: ignore[override]
+        return self.items()[i]
+
+    def __iter__(self) -> Iterator[SonicSample]:
+        return iter(self.items())
+
+    def __repr__(self) -> str:
+        return f"EncodedSamples(n={self.n}, span={self.span}, kept={self.json is not None})"
+
+    def __reduce__(self):
+        return EncodedSamples, (self.n, self.json, self.first_ns, self.span)
 
 
 class _WindBlock(_Input):

@@ -21,6 +21,7 @@ from moorwatch.service.pipeline.mcapfile import BackgroundFile, McapFile
 from moorwatch.service.pipeline.protocol import (
     SAMPLES,
     AlertMessage,
+    EncodedSamples,
     EstimateMessage,
     LoadsMessage,
     SonicSample,
@@ -79,7 +80,11 @@ class Sink(Protocol):
 
 
 class NullSink:
-    """A sink that writes nothing: the base of sinks that take only some of the calls."""
+    """A sink that writes nothing: the base of sinks that take only some of the calls.
+    ``wants_samples``: whether :meth:`samples` uses the samples (a replay keeps them for the
+    sinks that do; a sink without the attribute is taken to want them)."""
+
+    wants_samples = False
 
     def samples(self, site: str, samples: list[SonicSample], recv_ns: int) -> None:
         pass
@@ -118,6 +123,8 @@ class McapSink:
     writer's per-record work and the compression on another core; ``counts``, ``files``,
     ``write_failures`` and ``records_lost`` then as of the child's last flush, final after
     :meth:`close`)."""
+
+    wants_samples = True
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
                  flush_s: float = 1.0, rotate_bytes: int | None = None, rotate_s: float | None = None,
@@ -167,9 +174,13 @@ class McapSink:
         if not samples:
             return
         # the samples are finite (the estimator accepted them): pydantic's JSON is exact
+        if isinstance(samples, EncodedSamples) and samples.json is not None:  # that JSON, made by the replay's front
+            enc, first = samples.json, samples.first_ns
+        else:
+            enc, first = SAMPLES.dump_json(samples, exclude_none=True), samples[0].time_ns
         body = b'{"site": ' + json.dumps(site).encode() + b', "received_ns": ' + str(int(recv_ns)).encode() + \
-            b', "samples": ' + SAMPLES.dump_json(samples, exclude_none=True) + b"}"
-        self._write(f"/{site}/wind", "moorwatch.WindRecord", WIND_RECORD_SCHEMA, body, recv_ns, samples[0].time_ns)
+            b', "samples": ' + enc + b"}"
+        self._write(f"/{site}/wind", "moorwatch.WindRecord", WIND_RECORD_SCHEMA, body, recv_ns, first)
 
     def rejected(self, site: str, reason: str, detail: str, time_ns: int | None, payload: bytes | None,
                  recv_ns: int, position: int | None = None, count: int = 1) -> None:
@@ -230,6 +241,8 @@ def foxglove_log(a: AlertMessage) -> dict[str, Any]:
 
 class MemorySink:
     """Keeps everything in lists (tests, the demo's summary)."""
+
+    wants_samples = True
 
     def __init__(self) -> None:
         self.samples_in: list[tuple[str, SonicSample]] = []

@@ -192,13 +192,6 @@ class SitePipeline:
         the estimates it published and each sample's verdict."""
         return self.estimator.feed(batch, received_ns)
 
-    def estimate_blocks(self, batch: SampleBatch, bounds: list[int], received_ns: list[int | None],
-                        out: list[Fed]) -> list[Fed]:
-        """Step 1 for consecutive messages of this site at once (message k: samples
-        ``bounds[k]:bounds[k + 1]`` of ``batch``), the same as :meth:`estimate` on each in turn
-        (:meth:`moorwatch.model.wind.WindEstimator.feed_blocks`); appended to ``out``."""
-        return self.estimator.feed_blocks(batch, bounds, received_ns, out)
-
     def needs_loads(self, e: WindEstimate) -> bool:
         """Step 2 applies: an insufficient or calm estimate is never used for probabilities
         (alerts go no_data)."""
