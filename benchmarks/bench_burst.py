@@ -76,13 +76,14 @@ def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: boo
     from moorwatch.model.alerts import AlertBank
     from moorwatch.model.wind import WindEstimator
     from moorwatch.service.live import zenoh_config
+    from moorwatch.service.pipeline import inputs as inputs_mod
     from moorwatch.service.pipeline import monitor as monitor_mod
     from moorwatch.service.pipeline import site as site_mod
     from moorwatch.service.pipeline.sinks import McapSink
 
     clock = _Clock()
     clock.wrap(monitor_mod, "parse_wind", "parse")
-    clock.wrap(monitor_mod, "to_batch", "to_batch")
+    clock.wrap(inputs_mod, "to_batch", "to_batch")
     clock.wrap(WindEstimator, "feed", "estimator")
     clock.wrap(monitor_mod, "compute_loads", "loads")
     if hasattr(site_mod, "loads_records"):  # the messages of a call's updates together

@@ -7,6 +7,8 @@ peak resident memory is its own:
   raw      the mcap reader's iter_messages over the whole file plus json.loads of every message;
   replay   `replay` with no output sink (estimates, loads, probabilities and alerts computed);
   replay+  the same writing the replay's own MCAP log (the `--out` case).
+"peak RSS MB" is the replaying process's; "child MB" the peak of the replay's front process
+(the scan and the estimators on the other core: moorwatch.replay.front), where one ran.
 Then the shortcut's accuracy: a slice replayed with the response table and with the exact
 rerun at every update, compared component by component.
 
@@ -139,7 +141,8 @@ def phase(name: str, log: str, out: str | None) -> dict:
 
         cfg = load_config(None, sites=[{"id": SITE}], mcap={"path": None})
         r = replay([log], [], cfg, topic="/anemometer", mapping=FieldMapping.parse(FOREIGN_FIELDS), sites=[SITE])
-        res = {"samples": r.samples, "loads": r.loads, "alerts": r.alerts}
+        res = {"samples": r.samples, "loads": r.loads, "alerts": r.alerts,
+               "front_rss_mb": getattr(r, "front_peak_rss_mb", None)}
     elif name == "raw":
         from mcap.reader import make_reader
 
@@ -160,7 +163,8 @@ def phase(name: str, log: str, out: str | None) -> dict:
             except TypeError:  # a baseline from before background writing
                 sinks = [McapSink(out)]
         r = replay([log], sinks)
-        res = {"samples": r.samples, "loads": r.loads, "alerts": r.alerts}
+        res = {"samples": r.samples, "loads": r.loads, "alerts": r.alerts,
+               "front_rss_mb": getattr(r, "front_peak_rss_mb", None)}
     res["wall_s"] = time.perf_counter() - t0
     res["maxrss_mb"] = peak_rss_mb()
     return res
@@ -190,7 +194,7 @@ def check(log: Path, minutes: float) -> dict:
     from moorwatch.replay.reader import Scan
     from moorwatch.replay.run import recorded_config
     from moorwatch.replay.sources import WindInput, moorwatch_inputs
-    from moorwatch.service.pipeline.monitor import to_batch
+    from moorwatch.service.pipeline.inputs import to_batch
     from moorwatch.service.pipeline.site import SitePipeline
     from moorwatch.service.pipeline.sites import site_settings
 
@@ -293,12 +297,13 @@ def main() -> None:
         print(f"log: {hours:g} h at 20 Hz, {what}, {rows[0][1]['samples']} samples, {gen['bytes'] / 1e6:.1f} MB "
               f"(generated in {t_gen:.0f} s)")
         rate = "site-s per s" if args.case == "sites" else "x real time"
-        print(f"{'':28s} {'wall s':>8s} {rate:>12s} {'vs raw':>7s} {'peak RSS MB':>12s} "
+        print(f"{'':28s} {'wall s':>8s} {rate:>12s} {'vs raw':>7s} {'peak RSS MB':>12s} {'child MB':>9s} "
               f"{'samples':>9s} {'loads':>7s} {'alerts':>7s}")
         raw = rows[0][1]["wall_s"]
         for name, r in rows:
+            child = f"{r['front_rss_mb']:9.0f}" if r.get("front_rss_mb") else f"{'-':>9s}"
             print(f"{name:28s} {r['wall_s']:8.1f} {gen['event_s'] / r['wall_s']:12,.0f} {r['wall_s'] / raw:7.1f} "
-                  f"{r['maxrss_mb']:12.0f} {r['samples']:9d} {r.get('loads', 0):7d} {r.get('alerts', 0):7d}")
+                  f"{r['maxrss_mb']:12.0f} {child} {r['samples']:9d} {r.get('loads', 0):7d} {r.get('alerts', 0):7d}")
         if args.case == "own" and args.check_minutes > 0:
             c = check(log, args.check_minutes)
             print(f"shortcut vs exact rerun over {c['updates']} updates ({c['wall_s']:.0f} s): largest relative "

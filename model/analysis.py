@@ -24,13 +24,13 @@ from moorwatch.model import dense
 from moorwatch.model import response as rsp
 from moorwatch.model.assembly import Structure, assemble
 from moorwatch.model.errors import AnalysisInputError, ModelError
+from moorwatch.model.methods import Method
 from moorwatch.model.modes import Modes, check_constrained, low_modes_of, modes_of, solve_modes, with_added_damper
 from moorwatch.model.moments import SpectralMoments, moment_powers, quadrature_weights, spectral_moments
 from moorwatch.model.spec import ModelSpec
 from moorwatch.model.turbulence import WindState, force_spectra, gust_force_gains
 
 Array = NDArray[np.float64]
-Method = Literal["complex", "coupled", "uncoupled", "direct"]
 METHODS: tuple[str, ...] = ("complex", "coupled", "uncoupled", "direct")
 
 

@@ -52,7 +52,7 @@ from moorwatch.replay.sources import (
     foreign_inputs,
     moorwatch_inputs,
 )
-from moorwatch.service.pipeline.monitor import SiteInput, estimate_inputs
+from moorwatch.service.pipeline.inputs import SiteInput, estimate_inputs
 from moorwatch.service.pipeline.protocol import SAMPLES, EncodedSamples
 
 log = logging.getLogger("moorwatch.replay")

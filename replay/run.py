@@ -42,7 +42,8 @@ from moorwatch.replay.sources import FieldMapping, RecordedOutput
 from moorwatch.service.pipeline.config import ServiceConfig, SiteConfig, explain
 from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.events import Events
-from moorwatch.service.pipeline.monitor import Monitor, SiteInput
+from moorwatch.service.pipeline.inputs import SiteInput
+from moorwatch.service.pipeline.monitor import Monitor
 from moorwatch.service.pipeline.sinks import NullSink
 from moorwatch.service.pipeline.sites import build_pipelines
 
@@ -263,6 +264,8 @@ class ReplayResult:
     last_ns: int | None
     wall_s: float
     comparison: dict | None = None
+    #: the peak resident memory (MB) of the front's child process, where it ran (moorwatch.replay.front)
+    front_peak_rss_mb: float | None = None
 
     @property
     def event_span_s(self) -> float:
@@ -441,4 +444,5 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
         files=[str(p) for p in files], truncated={str(s.path): s.error or "" for s in scans if s.truncated},
         inputs=n_inputs, samples=n_samples, accepted=monitor.counts.accepted, rejected=dict(monitor.rejections),
         estimates=counter.estimates, loads=counter.loads, alerts=counter.alerts, first_ns=first, last_ns=last,
-        wall_s=time.perf_counter() - wall0, comparison=comparison.summary() if comparison else None)
+        wall_s=time.perf_counter() - wall0, comparison=comparison.summary() if comparison else None,
+        front_peak_rss_mb=child.peak_rss_mb if child is not None else None)

@@ -26,8 +26,8 @@ from moorwatch.service.cli.commands import log_metadata, recover
 from moorwatch.service.cli.main import main
 from moorwatch.service.live import build_service, zenoh_config
 from moorwatch.service.pipeline.config import load_config
+from moorwatch.service.pipeline.inputs import to_batch
 from moorwatch.service.pipeline.modelfile import default_model_text
-from moorwatch.service.pipeline.monitor import to_batch
 from moorwatch.service.pipeline.protocol import batch_payload
 from moorwatch.service.pipeline.sinks import McapSink, MemorySink
 from moorwatch.service.pipeline.site import SitePipeline

@@ -19,7 +19,7 @@ import pydantic_core
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 from moorwatch.model.alerts import Kind, Severity, StateName
-from moorwatch.model.analysis import Method
+from moorwatch.model.methods import Method
 from moorwatch.model.rules import Basis, Bound
 from moorwatch.model.wind import SampleBatch
 
