@@ -62,8 +62,11 @@ _TIME_NS = operator.attrgetter("time_ns")
 #: unpaced replay): about 45 minutes of one site at 20 Hz; below it the child's start (about a
 #: second of imports, on the other core) is not worth its while
 FRONT_MIN_BYTES = 2_000_000
-#: the child's estimator batches hold the inputs of up to this many sites' parent batches
-ESTIMATE_SITES = 32
+#: the child's estimator batches hold up to this many of the parent's batches (with several
+#: sites; one site's are taken one by one): 20 sites' blocks then hold about 50 messages each,
+#: where a block's fixed cost is already small, and the child's memory stays near a site's
+#: (a log of 20 sites: 100 MB at this, 124 MB at 32, for the same speed)
+ESTIMATE_SITES = 8
 #: messages (parent batches) the child may have sent ahead of the parent
 SEND_AHEAD = 48
 
@@ -254,10 +257,9 @@ def _run(conn: _Sender, job: dict) -> None:
     stream = events(files, scans, job["topic"], job["mapping"], job["wanted"], job["sites"], job["start_ns"],
                     job["end_ns"], job["recorded"])
     batch_max = job["batch_max"]
-    # the estimators take a site's inputs of up to this many of the parent's batches together,
-    # so that with several sites each site's messages still go through in blocks of the length
-    # of a single site's (the estimator's results do not depend on the grouping, and nothing
-    # else in the stream touches an estimator)
+    # the estimators take a site's inputs of several of the parent's batches together, so that
+    # with several sites each site's messages still go through in long blocks (the estimator's
+    # results do not depend on the grouping, and nothing else in the stream touches an estimator)
     est_max = batch_max * max(1, min(len(estimators), ESTIMATE_SITES))
     seq: list[tuple] = []  # the stream's events, in order, their batches not yet estimated
     pending = 0
