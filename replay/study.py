@@ -75,11 +75,13 @@ def plan(logs: list[str | Path], out_dir: str | Path, split: str = "file",
     return tasks
 
 
-def run_task(task: StudyTask, config_json: str | None) -> dict:
+def run_task(task: StudyTask, config_json: str | None, front: bool | None = None) -> dict:
     """One task: its replay (``config_json``: the what-if configuration as JSON; None: the one
     recorded in the log) into its what-if log, and both logs' summaries (restricted to the
     task's site). Returns plain data; the wall time is kept apart (``timing``) since it is the
-    only part that depends on where the task ran."""
+    only part that depends on where the task ran. ``front``: the replay's (None: its default,
+    a child process on the other core for a long log; a Dask worker passes False, since the
+    cluster's workers already hold the cores)."""
     from moorwatch.service.pipeline.sinks import McapSink
 
     cfg = ServiceConfig.model_validate_json(config_json) if config_json else None
@@ -93,7 +95,7 @@ def run_task(task: StudyTask, config_json: str | None) -> dict:
     sink = McapSink(task.out, metadata=replay_metadata(eff, models, [task.log]), log_time="event")
     t0 = time.perf_counter()
     try:
-        res = replay([task.log], [sink], cfg, sites=[task.site] if task.site else None)
+        res = replay([task.log], [sink], cfg, sites=[task.site] if task.site else None, front=front)
     except BaseException:
         sink.discard()
         raise
@@ -189,7 +191,7 @@ def _on_worker(task: StudyTask, config_json: str | None) -> dict:
 
     addr = get_worker().address
     try:
-        return {"result": run_task(task, config_json), "worker": addr}
+        return {"result": run_task(task, config_json, front=False), "worker": addr}
     except Exception as exc:  # noqa: BLE001 (any failure of a task is reported, with its worker, by the study)
         return {"error": f"{type(exc).__name__}: {exc}", "worker": addr}
 
