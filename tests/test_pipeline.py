@@ -107,3 +107,58 @@ def test_a_burst_computes_each_site_to_the_bit_as_it_would_alone(tmp_path):
     assert compared >= 6 * 3
     assert burst["t2"].table is None and burst["t3"].table is None  # the exact path was in the batches
     assert burst["t4"].settings.structure is not burst["t0"].settings.structure
+
+
+def test_a_batch_of_loads_messages_encodes_to_each_validated_message_byte_for_byte():
+    """LoadsBatch.json (every number of a batch through one to_json call, each message filled
+    into its site's template) gives the bytes of to_json of the message's plain values and of
+    the validated message's model_dump_json: two sites, one without limits on two components,
+    values NaN, infinite, negative zero, tiny and huge, lines outside the linear model (their
+    validity text), in one batch."""
+    import math
+
+    import numpy as np
+    import pydantic_core
+
+    from moorwatch.model.analysis import LoadColumns
+    from moorwatch.model.turbulence import WindState
+    from moorwatch.model.wind import WindEstimate
+    from moorwatch.service.pipeline.protocol import LoadsMessage
+    from moorwatch.service.pipeline.site import LoadsBatch
+    from moorwatch.service.pipeline.sites import build_pipelines
+
+    cfg = load_config(None, sites=[{"id": "plain"}, {"id": "few-limits", "exposure_s": 1234.5,
+                                                     "limits": {"nose_axial": "none", "line_2": "none"}}])
+    pipes = build_pipelines(cfg)
+    rng = np.random.default_rng(11)
+    n = 7
+    batch_pipes = [pipes["plain" if k % 3 else "few-limits"] for k in range(n)]
+    o = len(batch_pipes[0].components)
+    odd = [math.nan, math.inf, -math.inf, -0.0, 5e-324, 1.7976931348623157e308, 1e-5, 1e16, 123456.789]
+
+    def arr(scale: float) -> np.ndarray:
+        x = rng.normal(0.0, scale, (n, o))
+        x.flat[rng.choice(n * o, size=len(odd), replace=False)] = odd
+        return x
+
+    estimates = [WindEstimate(site=p.settings.site, time_ns=T0 + k * 10**9, start_ns=T0, mean_speed_m_s=12.0,
+                              direction_deg=0.0, sigma_u_m_s=1.5, sigma_v_m_s=1.2, sigma_w_m_s=0.6,
+                              turbulence_intensity=0.125, count=12000, availability=1.0, integral_time_s=None,
+                              length_scale_u_m=None, length_scale_rel_uncertainty=None, sigma_u_rel_uncertainty=None,
+                              sufficient=True, flags=(), mean_sensor_m_s=(12.0, 0.0, 0.0), tilt_deg=0.0)
+                 for k, p in enumerate(batch_pipes)]
+    winds = [WindState(12.0 + k / 3, 1.5, 1.2, 0.6) for k in range(n)]
+    static = arr(1e4)
+    valid = rng.random((n, o)) > 0.3
+    cols = LoadColumns(static, np.abs(arr(1e3)), arr(1e4), np.abs(arr(1.0)), arr(1.0), valid)
+    central = tuple(np.clip(arr(0.3), 0.0, 1.0) for _ in range(4))
+    band_lo = [np.clip(arr(0.2), 0.0, 1.0) for _ in range(4)]
+    band_hi = [np.clip(arr(0.4), 0.0, 1.0) for _ in range(4)]
+    has = np.stack([p.has_limit for p in batch_pipes])
+    assert not has.all() and has.any() and not valid.all()
+    batch = LoadsBatch(batch_pipes, estimates, winds, static, cols, central, band_lo, band_hi, arr(2e4), has)
+    for k in range(n):
+        fast = batch.json(k)
+        assert fast == pydantic_core.to_json(batch.data(k), inf_nan_mode="null")
+        assert fast == LoadsMessage.model_validate(batch.data(k)).model_dump_json().encode()
+    assert b"null" in batch.json(0) and b"may go slack" in batch.json(0) + batch.json(1)

@@ -159,12 +159,13 @@ class MessageRecord(Generic[M]):
     compare as their data. An update whose messages nobody reads (a replay counting its
     outputs) costs none of it."""
 
-    __slots__ = ("site", "time_ns", "_data", "_source", "_message", "_json")
+    __slots__ = ("site", "time_ns", "_data", "_source", "_message", "_json", "_encoder")
     model: ClassVar[type[BaseModel]]
 
     def __init__(self, data: dict[str, Any] | None = None, *, site: str | None = None, time_ns: int | None = None,
-                 source: Callable[[], dict[str, Any]] | None = None):
-        """``data``, or ``site``, ``time_ns`` and the ``source`` that makes the data."""
+                 source: Callable[[], dict[str, Any]] | None = None, encoder: Callable[[], bytes] | None = None):
+        """``data``, or ``site``, ``time_ns`` and the ``source`` that makes the data;
+        ``encoder``: what makes the JSON without the data (the same bytes), if anything."""
         if data is not None:
             site, time_ns = data["site"], data["time_ns"]
         elif source is None or site is None or time_ns is None:
@@ -175,6 +176,7 @@ class MessageRecord(Generic[M]):
         self._source = source
         self._message: M | None = None
         self._json: bytes | None = None
+        self._encoder = encoder
 
     @property
     def data(self) -> dict[str, Any]:
@@ -192,9 +194,13 @@ class MessageRecord(Generic[M]):
         return self._message  # type: ignore[return-value]
 
     def json(self) -> bytes:
-        """The message's JSON (encoded once)."""
+        """The message's JSON (encoded once: by the encoder where there is one)."""
         if self._json is None:
-            self._json = pydantic_core.to_json(self.data, inf_nan_mode="null")
+            if self._encoder is not None:
+                self._json = self._encoder()
+                self._encoder = None
+            else:
+                self._json = pydantic_core.to_json(self.data, inf_nan_mode="null")
         return self._json
 
     def __getattr__(self, name: str) -> Any:  # only for names not found on the record itself

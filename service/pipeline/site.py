@@ -12,10 +12,13 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
+import pydantic_core
 from numpy.typing import NDArray
 from scipy.special import ndtr, ndtri
 
@@ -184,6 +187,8 @@ class SitePipeline:
         self.alerts_version = 0  # counts the updates that changed an alert state (for status caches)
         self.last_loads: LoadsRecord | None = None
         self.last_estimate: EstimateRecord | None = None
+        #: the loads message's JSON template (see LoadsBatch.json): (its limits' key, template, getter)
+        self.loads_template: tuple | None = None
 
     # ---- the steps -----------------------------------------------------------------------
     def estimate(self, batch: SampleBatch, received_ns: int | None = None) -> Fed:
@@ -590,8 +595,64 @@ def loads_records(pipes: list[SitePipeline], estimates: list[WindEstimate], wind
     bands, ``emax`` the expected maxima, ``has`` where a limit is set), as records whose plain
     values are made when first read (:class:`LoadsBatch`)."""
     batch = LoadsBatch(pipes, estimates, winds, static, cols, central, band_lo, band_hi, emax, has)
-    return [LoadsRecord(site=p.settings.site, time_ns=e.time_ns, source=functools.partial(batch.data, k))
+    return [LoadsRecord(site=p.settings.site, time_ns=e.time_ns, source=functools.partial(batch.data, k),
+                        encoder=functools.partial(batch.json, k))
             for k, (p, e) in enumerate(zip(pipes, estimates, strict=True))]
+
+
+def _validity(static: float, rms: float, unit: str, k_design: float) -> str:
+    """Why the linear model does not hold for a component (its ``validity``)."""
+    return (f"static tension {static:.0f} {unit} is below {k_design:g} RMS ({k_design * rms:.0f} {unit}): the "
+            "line may go slack, where the linear model does not hold")
+
+
+#: the numbers of a component in :meth:`LoadsBatch.json`'s rows, in this order
+_FIELDS_OF_A_COMPONENT = ("static", "rms", "design", "upcrossing_rate_hz", "limit", "p_overload", "p_slack",
+                          "p_overload_now", "p_slack_now", "expected_max", "p_overload_band", "",
+                          "p_slack_band", "", "p_overload_now_band", "", "p_slack_now_band", "")
+_PER_COMPONENT = len(_FIELDS_OF_A_COMPONENT)
+_HEAD = 5  # a row's first numbers: exposure_s, wind_m_s, sigma_u_m_s, sigma_v_m_s, sigma_w_m_s
+
+
+def _loads_template(p: SitePipeline, has: list[bool], line: list[bool]) -> tuple[bytes, Callable]:
+    """A site's loads message as a ``bytes %`` template (its keys in LoadsMessage's field order,
+    its strings, and null where a component's field is None by its limits: no limit, no line)
+    and the getter that picks its arguments, in order, from a row of :meth:`LoadsBatch.json`'s
+    numbers followed by the time and each component's linear_valid and validity."""
+    s = p.settings
+    o = len(p.components)
+    time_at = _HEAD + o * _PER_COMPONENT
+
+    def lit(x: Any) -> bytes:  # a JSON literal, safe in a % template
+        return pydantic_core.to_json(x).replace(b"%", b"%%")
+
+    parts = [b'{"v":1,"site":', lit(s.site), b',"time_ns":%s,"exposure_s":%s,"wind_m_s":%s,"sigma_u_m_s":%s,'
+             b'"sigma_v_m_s":%s,"sigma_w_m_s":%s,"method":', lit(s.method), b',"components":[']
+    pick = [time_at, 0, 1, 2, 3, 4]
+    masks = {"limit": has, "p_overload": has, "p_overload_now": has, "p_overload_band": has,
+             "p_overload_now_band": has, "p_slack": line, "p_slack_now": line, "p_slack_band": line,
+             "p_slack_now_band": line}
+    for i, (name, unit) in enumerate(zip(p.components, s.structure.output_units, strict=True)):
+        base = _HEAD + i * _PER_COMPONENT
+        parts.append((b"," if i else b"") + b'{"component":' + lit(name) + b',"unit":' + lit(unit))
+        for f, key in enumerate(_FIELDS_OF_A_COMPONENT):
+            if not key:
+                continue  # a band's upper end, taken with its lower
+            if key == "p_overload_band":  # validity's place: after expected_max, before the bands
+                parts.append(b',"linear_valid":%s,"validity":%s')
+                pick += [time_at + 1 + 2 * i, time_at + 2 + 2 * i]
+            band = key.endswith("_band")
+            if key in masks and not masks[key][i]:
+                parts.append(b',"' + key.encode() + b'":null')
+            elif band:
+                parts.append(b',"' + key.encode() + b'":[%s,%s]')
+                pick += [base + f, base + f + 1]
+            else:
+                parts.append(b',"' + key.encode() + b'":%s')
+                pick.append(base + f)
+        parts.append(b"}")
+    parts.append(b"]}")
+    return b"".join(parts), operator.itemgetter(*pick)
 
 
 class LoadsBatch:
@@ -607,6 +668,7 @@ class LoadsBatch:
         self.pipes, self.estimates, self.winds = pipes, estimates, winds
         self._arrays = (static, cols, central, band_lo, band_hi, emax, has)
         self._lists: tuple | None = None
+        self._json: list[bytes] | None = None
 
     def _columns(self) -> tuple:
         static, cols, central, band_lo, band_hi, emax, has = self._arrays
@@ -634,18 +696,15 @@ class LoadsBatch:
         """Update k's loads message as plain values, in LoadsMessage's field order."""
         if self._lists is None:
             self._lists = self._columns()
-            self._arrays = ()  # converted: the arrays are no longer needed
         st, rms, des, ups, limit, p_over, p_slack, now_over, now_slack, emax, valid, b0, b1, b2, b3 = self._lists
         p, e, wind = self.pipes[k], self.estimates[k], self.winds[k]
         s = p.settings
         units = s.structure.output_units
         why: list[str | None] = [None] * len(units)
         if not all(valid[k]):
-            kd = s.k_design
             for i, (ok, st_i, rms_i, unit) in enumerate(zip(valid[k], st[k], rms[k], units, strict=True)):
                 if not ok:
-                    why[i] = (f"static tension {st_i:.0f} {unit} is below {kd:g} RMS ({kd * rms_i:.0f} {unit}): the "
-                              "line may go slack, where the linear model does not hold")
+                    why[i] = _validity(st_i, rms_i, unit, s.k_design)
         # a dict display per component (twice as fast as dict(zip(keys, values)))
         comps = [{"component": name, "unit": unit, "static": st_i, "rms": rms_i, "design": des_i,
                   "upcrossing_rate_hz": ups_i, "limit": lim, "p_overload": po, "p_slack": ps, "p_overload_now": no,
@@ -658,3 +717,49 @@ class LoadsBatch:
         return {"v": 1, "site": s.site, "time_ns": e.time_ns, "exposure_s": float(s.exposure_s),
                 "wind_m_s": float(wind.mean_speed_m_s), "sigma_u_m_s": float(sv[0]), "sigma_v_m_s": float(sv[1]),
                 "sigma_w_m_s": float(sv[2]), "method": s.method, "components": comps}
+
+    def json(self, k: int) -> bytes:
+        """Update k's loads message as JSON: the bytes of ``pydantic_core.to_json(self.data(k),
+        inf_nan_mode="null")`` (so of the validated message's ``model_dump_json``), made for the
+        whole batch at once when first asked for, without the plain values: every number of
+        the batch through one ``to_json`` call (the same serializer, so the same digits, NaN and
+        infinities as null), each message filled into its site's template (the keys, the
+        names and the nulls where a component has no limit or is no line) by ``bytes %``."""
+        if self._json is None:
+            self._json = self._encode()
+        return self._json[k]
+
+    def _encode(self) -> list[bytes]:
+        static, cols, central, band_lo, band_hi, emax, has = self._arrays
+        n, o = static.shape
+        if n == 0:
+            return []
+        exposure = [float(p.settings.exposure_s) for p in self.pipes]
+        head = np.array([[x, float(w.mean_speed_m_s), *map(float, w.sigmas_m_s)] for x, w in zip(
+            exposure, self.winds, strict=True)])
+        limits = np.stack([p.limits for p in self.pipes])
+        per = np.stack([static, cols.rms, cols.design, cols.upcrossing_rate_hz, limits, *central, emax,
+                        band_lo[0], band_hi[0], band_lo[1], band_hi[1], band_lo[2], band_hi[2], band_lo[3],
+                        band_hi[3]], axis=2).reshape(n, o * _PER_COMPONENT)
+        text = pydantic_core.to_json(np.hstack([head, per]).tolist(), inf_nan_mode="null")
+        rows = text[2:-2].split(b"],[")  # numbers and nulls only: no bracket or comma inside a value
+        valid = cols.linear_valid.tolist()
+        st, rms = static.tolist(), cols.rms.tolist()
+        line = self.pipes[0].tension.tolist()
+        out = []
+        for k, (p, e) in enumerate(zip(self.pipes, self.estimates, strict=True)):
+            key = (*has[k].tolist(), *line)
+            got = p.loads_template
+            if got is None or got[0] != key:  # made once per site (its settings are frozen)
+                got = p.loads_template = (key, *_loads_template(p, has[k].tolist(), line))
+            _, template, pick = got
+            s = p.settings
+            extra = [str(e.time_ns).encode()]
+            for i, ok in enumerate(valid[k]):
+                if ok:
+                    extra += (b"true", b"null")
+                else:
+                    unit = s.structure.output_units[i]
+                    extra += (b"false", pydantic_core.to_json(_validity(st[k][i], rms[k][i], unit, s.k_design)))
+            out.append(template % pick(rows[k].split(b",") + extra))
+        return out
