@@ -7,7 +7,7 @@ gathers consecutive wind inputs into the batches the monitor takes together. Bot
 in the replaying process (:func:`moorwatch.replay.run.replay` then feeds each batch to
 :meth:`Monitor.feed <moorwatch.service.pipeline.monitor.Monitor.feed>`) or in a child
 (:class:`Front`): the child scans and decodes the logs, runs each site's estimator over each
-batch (:func:`moorwatch.service.pipeline.monitor.estimate_inputs`, the monitor's own step 1)
+batch (:func:`moorwatch.service.pipeline.inputs.estimate_inputs`, the monitor's own step 1)
 with copies of the replay's estimators made before any input, and sends the batches with their
 estimates, in order, to the parent, which computes the loads, the alerts and the sinks
 (:meth:`Monitor.feed_estimated <moorwatch.service.pipeline.monitor.Monitor.feed_estimated>`)
@@ -15,10 +15,12 @@ while the child reads on. The outputs are the same either way (``tests/test_repl
 the same code on the same inputs in the same order, in two processes instead of one.
 
 The child is a new interpreter (``python -c``, as the MCAP writer's: not a fork, not
-multiprocessing's spawn), its socket the back-pressure (a child ahead of the parent waits at
-its next send, so that at most a few batches are in flight). A sample whose every check passed
-crosses as the JSON the log's wind record will hold (:class:`EncodedSamples`), made only where a
-sink writes the samples; anything else crosses as the objects.
+multiprocessing's spawn). It sends from a thread of its own, through a queue of at most
+``SEND_AHEAD`` messages (a full queue holds it: the back-pressure), so that it scans and
+estimates on while the parent computes. A message whose every sample passed every check
+crosses as its samples' count, span and the JSON the log's wind record will hold
+(:class:`EncodedSamples`: the JSON made only where a sink writes the samples); anything else
+crosses as the objects. Unpaced logs of ``FRONT_MIN_BYTES`` or more take the child by default.
 """
 
 from __future__ import annotations
@@ -59,7 +61,7 @@ log = logging.getLogger("moorwatch.replay")
 _TIME_NS = operator.attrgetter("time_ns")
 
 #: logs of at least this many bytes in all are replayed with the front in a child process (an
-#: unpaced replay): about 45 minutes of one site at 20 Hz; below it the child's start (about a
+#: unpaced replay): about 45 minutes of one site at 20 Hz; below it the child's start (half a
 #: second of imports, on the other core) is not worth its while
 FRONT_MIN_BYTES = 2_000_000
 #: the child's estimator batches hold up to this many of the parent's batches (with several
