@@ -94,12 +94,12 @@ def _site_log(path: Path, sites: list[str], configured: int) -> None:
     sink.close()
 
 
-@pytest.mark.parametrize("batch", [run_mod.BATCH, 7])
-def test_several_sites_with_faults_replay_the_same_with_the_front_in_a_child(tmp_path, monkeypatch, batch):
+def test_several_sites_with_faults_replay_the_same_with_the_front_in_a_child(tmp_path, monkeypatch):
     """Four sites' interleaved blocks (one unknown to the configuration) with every fault the
-    estimator checks and two outages each, in the replay's batches and in small ones (so that
-    the child's estimator groups span many of the parent's batches): the same either way."""
-    monkeypatch.setattr(run_mod, "BATCH", batch)
+    estimator checks and two outages each, in small batches (so that the child's estimator
+    groups span several of the parent's batches and a site's block many groups; the replay's
+    own batches are the golden log's test): the same either way."""
+    monkeypatch.setattr(run_mod, "BATCH", 7)
     log = tmp_path / "sites.mcap"
     _site_log(log, ["s0", "s1", "s2", "s3"], configured=3)
     inline, front = _both([log], tmp_path)
