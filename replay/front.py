@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import gc
 import logging
-import operator
 import os
 import pickle
 import queue
@@ -54,11 +53,10 @@ from moorwatch.replay.sources import (
     foreign_inputs,
     moorwatch_inputs,
 )
-from moorwatch.service.pipeline.inputs import SiteInput, estimate_inputs
+from moorwatch.service.pipeline.inputs import SiteInput, accepted_span, estimate_inputs
 from moorwatch.service.pipeline.protocol import SAMPLES, EncodedSamples
 
 log = logging.getLogger("moorwatch.replay")
-_TIME_NS = operator.attrgetter("time_ns")
 
 #: logs of at least this many bytes in all are replayed with the front in a child process (an
 #: unpaced replay): about 45 minutes of one site at 20 Hz; below it the child's start (half a
@@ -194,9 +192,8 @@ def _handover(samples: list, fed: Any, keep: bool) -> Any:
     """What crosses to the parent of an input's samples: where every one was accepted, their
     count, span and (``keep``: a sink writes them) JSON; else the objects."""
     if samples and fed is not None and not isinstance(fed, BaseException) and not fed.verdicts.any():
-        times = list(map(_TIME_NS, samples))
         return EncodedSamples(len(samples), SAMPLES.dump_json(samples, exclude_none=True) if keep else None,
-                              times[0], (min(times), max(times)))
+                              samples[0].time_ns, accepted_span(samples, ()))
     return samples
 
 
@@ -245,7 +242,7 @@ class _Sender:
         self.thread.join()
 
 
-def _run(conn: _Sender, job: dict) -> None:
+def _run(sender: _Sender, job: dict) -> None:
     files = [Path(p) for p in job["files"]]
     estimators = job["estimators"]
     keep = job["keep_samples"]
@@ -282,10 +279,10 @@ def _run(conn: _Sender, job: dict) -> None:
                      for inp, fed in zip(ev[1], mine, strict=True)]
             out.append(("batch", light, [_portable(r) if isinstance(r, BaseException) else r for r in mine], at))
             k += n
-            conn.send(out)
+            sender.send(out)
             out.clear()
         if out:
-            conn.send(out)
+            sender.send(out)
             out.clear()
         seq.clear()
         pending = 0
@@ -300,13 +297,13 @@ def _run(conn: _Sender, job: dict) -> None:
     except Exception as exc:  # noqa: BLE001 - the scan's error (a log that is not MCAP...), at its place in the stream
         flush()  # the batches before it, as the replaying process would have fed them
         out.append(("error", _portable(exc)))
-        conn.send(out)
+        sender.send(out)
         return
     flush()
     summary = [dict(path=str(s.path), truncated=s.truncated, error=s.error, messages=s.messages,
                     topics_seen=set(s.topics_seen), corrupt_chunks=s.corrupt_chunks) for s in scans]
     out.append(("end", summary, _peak_rss_mb()))
-    conn.send(out)
+    sender.send(out)
 
 
 def _peak_rss_mb() -> float | None:

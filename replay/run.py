@@ -373,7 +373,6 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
     last_report = 0.0
     if front is None:
         front = speed is None and total >= FRONT_MIN_BYTES
-    stream_args = (files, scans, topic, mapping, wanted, sites, start_ns, end_ns, comparison is not None)
     child = Front() if front else None
 
     def account(inputs: list[SiteInput], results: list) -> None:
@@ -396,7 +395,8 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
                         keep_samples=any(getattr(s, "wants_samples", True) for s in all_sinks), batch_max=BATCH)
             stream: Iterator[tuple] = iter(child)
         else:
-            stream = batched(events(*stream_args), 1 if speed is not None else BATCH)
+            inline = events(files, scans, topic, mapping, wanted, sites, start_ns, end_ns, comparison is not None)
+            stream = batched(inline, 1 if speed is not None else BATCH)
         for item in stream:
             kind = item[0]
             if kind == "batch":

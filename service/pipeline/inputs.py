@@ -69,14 +69,14 @@ def to_blocks(messages: list[list[SonicSample]]) -> tuple[SampleBatch, list[int]
 
 
 class SiteInput(NamedTuple):
-    """One message's valid samples for a site: ``recv_ns`` its receive time (wall clock, ns);
-    ``payload`` the message as received, logged with an internal error (optional)."""
+    """One message's valid samples for a site (a list, or from the replay's front process
+    :class:`EncodedSamples`): ``recv_ns`` its receive time (wall clock, ns); ``payload`` the
+    message as received, logged with an internal error (optional)."""
 
     site: str
-    samples: list[SonicSample]
+    samples: Sequence[SonicSample]
     recv_ns: int
     payload: bytes | None = None
-
 
 
 def estimate_inputs(estimators: dict[str, WindEstimator], inputs: list[SiteInput]) -> list[Fed | BaseException | None]:
@@ -112,7 +112,7 @@ def estimate_inputs(estimators: dict[str, WindEstimator], inputs: list[SiteInput
     return out
 
 
-def accepted_span(samples: Sequence[SonicSample], verdicts: list[str]) -> tuple[int, int] | None:
+def accepted_span(samples: Sequence[SonicSample], verdicts: Sequence[str]) -> tuple[int, int] | None:
     """The earliest and latest time (ns) of the samples whose verdict is '' (accepted); None
     when there is none."""
     if isinstance(samples, EncodedSamples):  # every one accepted (how it is made)

@@ -11,6 +11,7 @@ for replay alike, and hands its events to the sinks.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 import operator
 from collections.abc import Callable
@@ -39,7 +40,15 @@ from moorwatch.model.turbulence import PAPER_SCALES_M, WindState
 from moorwatch.model.wind import Fed, QualityConfig, SampleBatch, WindEstimate, WindEstimator
 from moorwatch.service.pipeline.errors import ConfigError
 from moorwatch.service.pipeline.events import Events, alert_message, estimate_message
-from moorwatch.service.pipeline.protocol import AlertMessage, EstimateRecord, LoadsRecord, SilenceMessage
+from moorwatch.service.pipeline.protocol import (
+    VERSION,
+    AlertMessage,
+    ComponentLoad,
+    EstimateRecord,
+    LoadsMessage,
+    LoadsRecord,
+    SilenceMessage,
+)
 
 #: 'table': the response through :class:`moorwatch.model.table.ResponseTable`; 'exact': a rerun
 ResponseMode = Literal["table", "exact"]
@@ -187,8 +196,12 @@ class SitePipeline:
         self.alerts_version = 0  # counts the updates that changed an alert state (for status caches)
         self.last_loads: LoadsRecord | None = None
         self.last_estimate: EstimateRecord | None = None
-        #: the loads message's JSON template (see LoadsBatch.json): (its limits' key, template, getter)
-        self.loads_template: tuple | None = None
+
+    @functools.cached_property
+    def loads_template(self) -> tuple[bytes, Callable]:
+        """This site's loads message as a ``bytes %`` template and the getter of its arguments
+        (:meth:`LoadsBatch.json`), made once: the settings, limits and lines do not change."""
+        return _loads_template(self)
 
     # ---- the steps -----------------------------------------------------------------------
     def estimate(self, batch: SampleBatch, received_ns: int | None = None) -> Fed:
@@ -606,53 +619,69 @@ def _validity(static: float, rms: float, unit: str, k_design: float) -> str:
             "line may go slack, where the linear model does not hold")
 
 
-#: the numbers of a component in :meth:`LoadsBatch.json`'s rows, in this order
-_FIELDS_OF_A_COMPONENT = ("static", "rms", "design", "upcrossing_rate_hz", "limit", "p_overload", "p_slack",
-                          "p_overload_now", "p_slack_now", "expected_max", "p_overload_band", "",
-                          "p_slack_band", "", "p_overload_now_band", "", "p_slack_now_band", "")
-_PER_COMPONENT = len(_FIELDS_OF_A_COMPONENT)
-_HEAD = 5  # a row's first numbers: exposure_s, wind_m_s, sigma_u_m_s, sigma_v_m_s, sigma_w_m_s
+#: the probabilities of :func:`component_probabilities`, in its order (the bands of _bands likewise)
+_CENTRAL = ("p_overload", "p_slack", "p_overload_now", "p_slack_now")
+#: a row of :meth:`LoadsBatch.json`'s numbers: the message's own, then each component's (a band
+#: takes two, its ends)
+_HEAD = ("exposure_s", "wind_m_s", "sigma_u_m_s", "sigma_v_m_s", "sigma_w_m_s")
+_NUMBERS = ("static", "rms", "design", "upcrossing_rate_hz", "limit", *_CENTRAL, "expected_max",
+            *(c + "_band" for c in _CENTRAL))
+_WIDTH = {key: 2 if key.endswith("_band") else 1 for key in _NUMBERS}
+# each one's place among a component's numbers
+_AT = dict(zip(_NUMBERS, itertools.accumulate([_WIDTH[k] for k in _NUMBERS[:-1]], initial=0), strict=True))
+_PER_COMPONENT = sum(_WIDTH.values())
+#: a component's fields that are None where it has no limit or is no line (as LoadsBatch._columns masks them)
+_NEEDS_LIMIT = frozenset(("limit", "p_overload", "p_overload_now", "p_overload_band", "p_overload_now_band"))
+_NEEDS_LINE = frozenset(("p_slack", "p_slack_now", "p_slack_band", "p_slack_now_band"))
 
 
-def _loads_template(p: SitePipeline, has: list[bool], line: list[bool]) -> tuple[bytes, Callable]:
-    """A site's loads message as a ``bytes %`` template (its keys in LoadsMessage's field order,
-    its strings, and null where a component's field is None by its limits: no limit, no line)
-    and the getter that picks its arguments, in order, from a row of :meth:`LoadsBatch.json`'s
-    numbers followed by the time and each component's linear_valid and validity."""
+def _loads_template(p: SitePipeline) -> tuple[bytes, Callable]:
+    """The site's loads message as a ``bytes %`` template, its keys in LoadsMessage's and
+    ComponentLoad's field order (their model_fields), its strings, and null where a
+    component's field is None by its limits (no limit, no line); and the getter that picks its
+    arguments, in order, from a row of :meth:`LoadsBatch.json`'s numbers followed by the time
+    and each component's linear_valid and validity."""
     s = p.settings
-    o = len(p.components)
-    time_at = _HEAD + o * _PER_COMPONENT
+    names, units = p.components, s.structure.output_units
+    has, line = p.has_limit.tolist(), p.tension.tolist()
+    extra = len(_HEAD) + len(names) * _PER_COMPONENT  # the row's time, then linear_valid and validity
 
     def lit(x: Any) -> bytes:  # a JSON literal, safe in a % template
         return pydantic_core.to_json(x).replace(b"%", b"%%")
 
-    parts = [b'{"v":1,"site":', lit(s.site), b',"time_ns":%s,"exposure_s":%s,"wind_m_s":%s,"sigma_u_m_s":%s,'
-             b'"sigma_v_m_s":%s,"sigma_w_m_s":%s,"method":', lit(s.method), b',"components":[']
-    pick = [time_at, 0, 1, 2, 3, 4]
-    masks = {"limit": has, "p_overload": has, "p_overload_now": has, "p_overload_band": has,
-             "p_overload_now_band": has, "p_slack": line, "p_slack_now": line, "p_slack_band": line,
-             "p_slack_now_band": line}
-    for i, (name, unit) in enumerate(zip(p.components, s.structure.output_units, strict=True)):
-        base = _HEAD + i * _PER_COMPONENT
-        parts.append((b"," if i else b"") + b'{"component":' + lit(name) + b',"unit":' + lit(unit))
-        for f, key in enumerate(_FIELDS_OF_A_COMPONENT):
-            if not key:
-                continue  # a band's upper end, taken with its lower
-            if key == "p_overload_band":  # validity's place: after expected_max, before the bands
-                parts.append(b',"linear_valid":%s,"validity":%s')
-                pick += [time_at + 1 + 2 * i, time_at + 2 + 2 * i]
-            band = key.endswith("_band")
-            if key in masks and not masks[key][i]:
-                parts.append(b',"' + key.encode() + b'":null')
-            elif band:
-                parts.append(b',"' + key.encode() + b'":[%s,%s]')
-                pick += [base + f, base + f + 1]
+    pick: list[int] = []
+
+    def component(i: int) -> bytes:
+        base = len(_HEAD) + i * _PER_COMPONENT
+        fields = []
+        for key in ComponentLoad.model_fields:
+            if key in ("component", "unit"):
+                value = lit(names[i] if key == "component" else units[i])
+            elif key in ("linear_valid", "validity"):
+                value = b"%s"
+                pick.append(extra + 1 + 2 * i + (key == "validity"))
+            elif (key in _NEEDS_LIMIT and not has[i]) or (key in _NEEDS_LINE and not line[i]):
+                value = b"null"
+            elif key.endswith("_band"):
+                value = b"[%s,%s]"
+                pick.extend((base + _AT[key], base + _AT[key] + 1))
             else:
-                parts.append(b',"' + key.encode() + b'":%s')
-                pick.append(base + f)
-        parts.append(b"}")
-    parts.append(b"]}")
-    return b"".join(parts), operator.itemgetter(*pick)
+                value = b"%s"
+                pick.append(base + _AT[key])
+            fields.append(lit(key) + b":" + value)
+        return b"{" + b",".join(fields) + b"}"
+
+    fields = []
+    for key in LoadsMessage.model_fields:
+        if key in ("v", "site", "method"):
+            value = lit({"v": VERSION, "site": s.site, "method": s.method}[key])
+        elif key == "components":
+            value = b"[" + b",".join(component(i) for i in range(len(names))) + b"]"
+        else:
+            value = b"%s"
+            pick.append(extra if key == "time_ns" else _HEAD.index(key))
+        fields.append(lit(key) + b":" + value)
+    return b"{" + b",".join(fields) + b"}", operator.itemgetter(*pick)
 
 
 class LoadsBatch:
@@ -730,36 +759,34 @@ class LoadsBatch:
         return self._json[k]
 
     def _encode(self) -> list[bytes]:
-        static, cols, central, band_lo, band_hi, emax, has = self._arrays
+        static, cols, central, band_lo, band_hi, emax, _ = self._arrays
         n, o = static.shape
         if n == 0:
             return []
-        exposure = [float(p.settings.exposure_s) for p in self.pipes]
-        head = np.array([[x, float(w.mean_speed_m_s), *map(float, w.sigmas_m_s)] for x, w in zip(
-            exposure, self.winds, strict=True)])
-        limits = np.stack([p.limits for p in self.pipes])
-        per = np.stack([static, cols.rms, cols.design, cols.upcrossing_rate_hz, limits, *central, emax,
-                        band_lo[0], band_hi[0], band_lo[1], band_hi[1], band_lo[2], band_hi[2], band_lo[3],
-                        band_hi[3]], axis=2).reshape(n, o * _PER_COMPONENT)
+        head = np.array([[float(p.settings.exposure_s), float(w.mean_speed_m_s), *map(float, w.sigmas_m_s)]
+                         for p, w in zip(self.pipes, self.winds, strict=True)])
+        columns = {"static": static, "rms": cols.rms, "design": cols.design,
+                   "upcrossing_rate_hz": cols.upcrossing_rate_hz, "limit": np.stack([p.limits for p in self.pipes]),
+                   "expected_max": emax,
+                   **dict(zip(_CENTRAL, central, strict=True)),
+                   **{c + "_band": (lo, hi) for c, lo, hi in zip(_CENTRAL, band_lo, band_hi, strict=True)}}
+        per = np.stack([a for key in _NUMBERS for a in (columns[key] if key.endswith("_band") else (columns[key],))],
+                       axis=2).reshape(n, o * _PER_COMPONENT)
         text = pydantic_core.to_json(np.hstack([head, per]).tolist(), inf_nan_mode="null")
         rows = text[2:-2].split(b"],[")  # numbers and nulls only: no bracket or comma inside a value
         valid = cols.linear_valid.tolist()
         st, rms = static.tolist(), cols.rms.tolist()
-        line = self.pipes[0].tension.tolist()
+        all_valid = [b"true", b"null"] * o
         out = []
         for k, (p, e) in enumerate(zip(self.pipes, self.estimates, strict=True)):
-            key = (*has[k].tolist(), *line)
-            got = p.loads_template
-            if got is None or got[0] != key:  # made once per site (its settings are frozen)
-                got = p.loads_template = (key, *_loads_template(p, has[k].tolist(), line))
-            _, template, pick = got
-            s = p.settings
+            template, pick = p.loads_template
             extra = [str(e.time_ns).encode()]
-            for i, ok in enumerate(valid[k]):
-                if ok:
-                    extra += (b"true", b"null")
-                else:
-                    unit = s.structure.output_units[i]
-                    extra += (b"false", pydantic_core.to_json(_validity(st[k][i], rms[k][i], unit, s.k_design)))
+            if all(valid[k]):
+                extra += all_valid
+            else:
+                s = p.settings
+                for i, ok in enumerate(valid[k]):
+                    extra += (b"true", b"null") if ok else (b"false", pydantic_core.to_json(
+                        _validity(st[k][i], rms[k][i], s.structure.output_units[i], s.k_design)))
             out.append(template % pick(rows[k].split(b",") + extra))
         return out
