@@ -8,6 +8,9 @@ alone (``parse_wind``). CPU time (``time.process_time``), the median over ``--bu
 The garbage collector runs as in ``moorwatch serve``: what exists once the windows have filled is
 frozen out of its passes (serve freezes at start-up), and it waits while a burst is handled
 (serve's worker turns it off for a burst and on when idle); ``--gc default`` leaves it alone.
+Between bursts the response tables are filled around the speeds in use (``ResponseTable.warm``
+until it has nothing left), outside the timing, as serve's worker does in its idle time: a wind
+that drifts into new speeds (one site's does) then computes no table node inside an update.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_burst.py [--sites 200] [--bursts 35] [--stages]
 
@@ -48,6 +51,13 @@ class Encoded(NullSink):
     def events(self, site, ev, recv_ns):
         for m in (*ev.estimates, *ev.loads, *ev.alerts):
             ev.encoded(m)
+
+
+def warm(mon) -> None:
+    """Fill every site's response table around the speeds in use, as serve does when idle."""
+    for table in {id(p.table): p.table for p in mon.pipelines.values() if p.table is not None}.values():
+        while table.warm():
+            pass
 
 
 class _Clock:
@@ -113,6 +123,7 @@ def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: boo
         whole += time.perf_counter() - t0
         if serve_gc:
             gc.enable()
+        warm(mon)
         for r in res:
             outputs += [r.events.encoded(m) for m in (*r.events.estimates, *r.events.loads, *r.events.alerts)]
     mcap.close()
@@ -174,6 +185,7 @@ def main() -> None:
 
     for k in range(fill):  # the windows fill
         mon.handle_many(burst(k))
+        warm(mon)
     serve_gc = args.gc == "serve"
     if serve_gc:
         gc.collect()
@@ -192,6 +204,7 @@ def main() -> None:
         whole.append(time.process_time() - t)
         if serve_gc:
             gc.enable()
+        warm(mon)
     med = float(np.median(whole))
     fl = float(np.median(floor))
     print(f"burst of {n} sites, median of {args.bursts} (CPU):")

@@ -105,7 +105,7 @@ def point_probability(p: Process, level: float, upper: bool = True) -> float:
 def _exposure_and_method(exposure_s, method: Method) -> np.ndarray:
     """The exposures as an array (s), checked finite and >= 0, and the method checked."""
     ex = np.asarray(exposure_s, float)
-    if not (np.all(np.isfinite(ex)) and np.all(ex >= 0)):
+    if not (np.isfinite(ex).all() and (ex >= 0).all()):
         raise AnalysisInputError(f"exposure_s = {exposure_s!r}: expected finite numbers >= 0")
     if method not in ("poisson", "vanmarcke"):
         raise AnalysisInputError(f"method {method!r}: expected 'poisson' or 'vanmarcke'")
@@ -146,7 +146,7 @@ def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
         a = scipy.special.ndtr(r)
         p = scipy.special.ndtr(-r) + a * -np.expm1(-eta * ex) if survival is not True else None
         q = a * np.exp(-eta * ex) if survival else None
-    if not np.all(m0 > 0):  # no fluctuation: the level is crossed only if already beyond it
+    if not (m0 > 0).all():  # no fluctuation: the level is crossed only if already beyond it
         p = None if p is None else np.where(m0 > 0, p, np.where(dist > 0, 0.0, 1.0))
         q = None if q is None else np.where(m0 > 0, q, np.where(dist > 0, 1.0, 0.0))
     return _pick(p, q, survival)
@@ -217,7 +217,7 @@ def two_sided_exceedance_probabilities(mean, m0, m1, m2, upper_level, lower_leve
             inside = np.where(r_u < 0, scipy.special.ndtr(r_u) - scipy.special.ndtr(-r_l),
                               np.where(r_l < 0, scipy.special.ndtr(r_l) - scipy.special.ndtr(-r_u), 1.0 - outside))
             q = np.clip(inside, 0.0, 1.0) * np.exp(-eta * ex)
-    if not np.all(m0 > 0):  # no fluctuation: exceeded only if already outside the band
+    if not (m0 > 0).all():  # no fluctuation: exceeded only if already outside the band
         inside_band = (mean < hi) & (mean > lo)
         p = None if p is None else np.where(m0 > 0, p, np.where(inside_band, 0.0, 1.0))
         q = None if q is None else np.where(m0 > 0, q, np.where(inside_band, 1.0, 0.0))

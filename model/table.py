@@ -221,8 +221,8 @@ class ResponseTable:
             ia = np.array([where[j] for j in js])
             ib = np.array([where[j + 1] for j in js])
             at_speed = np.array([g.speed_m_s for g in got])
-            all_st, all_m, all_d = (np.stack([g.static for g in got]), np.stack([g.m for g in got]),
-                                    np.stack([g.dm_dc for g in got]))
+            all_st, all_m, all_d = (np.array([g.static for g in got]), np.array([g.m for g in got]),
+                                    np.array([g.dm_dc for g in got]))  # np.array: a third of np.stack's cost
             a_st, b_st, a_m, b_m, a_d, b_d = all_st[ia], all_st[ib], all_m[ia], all_m[ib], all_d[ia], all_d[ib]
             lr = (np.array(speeds) - at_speed[ia]) / (at_speed[ib] - at_speed[ia])
             st = a_st + lr[:, None] * (b_st - a_st)  # linear in U between the nodes
@@ -262,9 +262,49 @@ def friction_dampers(a2: float, r0: NDArray[np.float64], r1: NDArray[np.float64]
     within 1e-13 of c (at most 50 steps): row by row the arithmetic of the scalar iteration,
     so each c is the same to the bit however many rows share the call. Not found (False, c
     undefined) where r0 <= 0, a step's slope is not positive, c leaves c > 0, or friction
-    halves the rate variance (r0 + c r1 <= r0 / 2: outside first order)."""
+    halves the rate variance (r0 + c r1 <= r0 / 2: outside first order).
+
+    Up to ``_SCALAR_ROWS`` rows (a site's own update, as free-running loggers bring them) go
+    through :func:`_friction_damper`, the same iteration in Python floats (IEEE double, the
+    same operations in the same order: the same bits, tests/test_table.py), which costs a few
+    microseconds a row where the array iteration's numpy calls cost about 100 us at any size."""
     r0 = np.asarray(r0, float)
     r1 = np.asarray(r1, float)
+    if r0.size <= _SCALAR_ROWS:
+        rows = [_friction_damper(a2, x, y) for x, y in zip(r0.ravel().tolist(), r1.ravel().tolist(), strict=True)]
+        return (np.array([c for c, _ in rows], float).reshape(r0.shape),
+                np.array([f for _, f in rows], bool).reshape(r0.shape))
+    return _friction_dampers_array(a2, r0, r1)
+
+
+#: at most this many rows take the scalar iteration (:func:`friction_dampers`)
+_SCALAR_ROWS = 8
+
+
+def _friction_damper(a2: float, r0: float, r1: float) -> tuple[float, bool]:
+    """One row of :func:`friction_dampers` in Python floats: (c, found)."""
+    found = r0 > 0.0
+    c = math.sqrt(a2 / (r0 if found else 1.0))
+    active = found
+    for _ in range(50):
+        if not active:
+            break
+        f = c * c * (r0 + c * r1) - a2
+        df = 2.0 * c * r0 + 3.0 * c * c * r1
+        if df <= 0.0:  # flat: the row stops, c as it was
+            found = active = False
+            break
+        step = f / df
+        c = c - step
+        if c <= 0.0:
+            found = active = False
+            break
+        active = not (abs(step) <= 1e-13 * c)
+    return c, bool(found and not (r0 + c * r1 <= 0.5 * r0))
+
+
+def _friction_dampers_array(a2: float, r0: NDArray[np.float64], r1: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
+    """:func:`friction_dampers` over arrays of rows, each its own iteration."""
     found = r0 > 0.0
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         c = np.sqrt(a2 / np.where(found, r0, 1.0))

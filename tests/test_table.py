@@ -164,7 +164,8 @@ def test_friction_dampers_are_the_scalar_iteration_to_the_bit():
     """Every row of the vectorised Newton iteration against the scalar one: the same c to the
     bit, or not found where the scalar gives none: rows that converge in a few steps, whose
     friction halves the variance, whose slope turns negative, with r0 zero, negative or NaN,
-    and however many rows share the call (one, or all)."""
+    and however many rows share the call (one, or all): up to eight take the iteration in Python
+    floats, more the array's, and the two agree to the bit on every row."""
     from moorwatch.model.table import friction_dampers
 
     rng = np.random.default_rng(7)
@@ -184,3 +185,14 @@ def test_friction_dampers_are_the_scalar_iteration_to_the_bit():
             assert ok1[0] and (one[0] == c[i] or np.isnan(c[i]))
     kinds = {"found": found.sum(), "none": (~found).sum()}
     assert kinds["found"] > 1000 and kinds["none"] > 500
+    # a few rows (a site's own update) take the iteration in Python floats: the array's bits,
+    # its c as well where nothing is found, in calls of 1 to 8 rows
+    from moorwatch.model.table import _SCALAR_ROWS, _friction_dampers_array
+
+    assert _SCALAR_ROWS == 8
+    for k in range(0, m, 7):
+        sl = slice(k, k + 1 + k % 8)
+        c_few, f_few = friction_dampers(a2, r0[sl], r1[sl])
+        c_arr, f_arr = _friction_dampers_array(a2, r0[sl], r1[sl])
+        assert np.array_equal(f_few, f_arr) and np.array_equal(f_few, found[sl]), k
+        assert np.array_equal(c_few, c_arr, equal_nan=True), k

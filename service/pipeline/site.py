@@ -370,16 +370,17 @@ def _responses(pipes: list[SitePipeline], winds: list[WindState], moved: Moved |
         return static0[None], mom0[None]
     n, o = len(pipes), len(pipes[0].settings.structure.output_names)
     static, mom = np.zeros((1 + moved.count, n, o)), np.zeros((1 + moved.count, n, 4, o))
-    shares = np.zeros((n, 4, 3, o))
-    static[0], mom[0] = _response_at(pipes, winds, shares)
+    shares = np.zeros((2 * n, 4, 3, o))
     at_speed = [w.with_speed(float(u)) for u, w in zip(moved.speed_m_s, winds, strict=True)]
-    static[1], mom[1] = _response_at(pipes, at_speed, None)
-    s0 = np.array([w.sigmas_m_s for w in winds])
-    for i in range(3):
-        si = moved.sigmas_m_s[i]
-        g = np.where(s0[:, i] > 0, (si / np.where(s0[:, i] > 0, s0[:, i], 1.0)) ** 2 - 1.0, 0.0)
-        static[2 + i] = static[0]
-        mom[2 + i] = mom[0] + g[:, None, None] * shares[:, :, i]
+    # the winds and the moved speeds in one call (row by row the same numbers as in two: one
+    # table query's fixed cost instead of two), the shares of the first n rows only
+    both = _response_at(pipes + pipes, winds + at_speed, shares, n)
+    static[:2], mom[:2] = both[0].reshape(2, n, o), both[1].reshape(2, n, 4, o)
+    shares = shares[:n]
+    s0 = np.array([w.sigmas_m_s for w in winds]).T  # (3, n)
+    g = np.where(s0 > 0, (moved.sigmas_m_s / np.where(s0 > 0, s0, 1.0)) ** 2 - 1.0, 0.0)  # (3, n)
+    static[2:5] = static[0]
+    mom[2:5] = mom[0] + g[:, :, None, None] * np.moveaxis(shares, 2, 0)  # the three inputs at once
     if moved.scales is not None:
         static[5], mom[5] = static[0], mom[0]  # a site whose scales are the paper's: nothing moves
         est = [j for j, p in enumerate(pipes) if p.settings.scales == "estimated"]
@@ -388,11 +389,17 @@ def _responses(pipes: list[SitePipeline], winds: list[WindState], moved: Moved |
     return static, mom
 
 
-def _response_at(pipes: list[SitePipeline], winds: list[WindState], shares: NDArray | None) -> tuple[NDArray, NDArray]:
+def _response_at(pipes: list[SitePipeline], winds: list[WindState], shares: NDArray | None,
+                 shared_rows: int | None = None) -> tuple[NDArray, NDArray]:
     """Static (n, o) and moments (n, 4, o) of each pipe at its wind: its response table where it
     applies, else the exact analysis; ``shares`` (n, 4, 3, o), when given, filled with each gust
-    input's share of the moments."""
+    input's share of the moments in its first ``shared_rows`` rows (default all; the exact
+    analysis computes them for those rows only, the table for every row)."""
     n, o = len(pipes), len(pipes[0].settings.structure.output_names)
+    if shares is None:
+        shared_rows = 0
+    elif shared_rows is None:
+        shared_rows = n
     static, mom = np.zeros((n, o)), np.zeros((n, 4, o))
     done = np.zeros(n, bool)
     tables: dict[int, list[int]] = {}
@@ -404,13 +411,13 @@ def _response_at(pipes: list[SitePipeline], winds: list[WindState], shares: NDAr
         static[js], mom[js], done[js] = got.static, got.moments, got.ok
         if shares is not None:
             shares[js] = got.shares
-    for j in np.flatnonzero(~done):  # no table, or outside it: the exact analysis
+    for j in np.flatnonzero(~done).tolist():  # no table, or outside it: the exact analysis
         s = pipes[j].settings
         res = analyze(s.structure, winds[j], s.method, k_design=s.k_design, describe_modes=0,
-                      grid_points=s.grid_points, peak_points=s.peak_points, input_moments=shares is not None)
+                      grid_points=s.grid_points, peak_points=s.peak_points, input_moments=j < shared_rows)
         m = res.moments
         static[j], mom[j] = res.static.outputs, (m.m0, m.m1, m.m2, m.m4)
-        if shares is not None:
+        if j < shared_rows:
             shares[j] = res.input_moments.m[:, :, :o]
     return static, mom
 
@@ -435,7 +442,7 @@ def component_probabilities(static, moments: SpectralMoments, has, limits, line,
     p_low, c_low = low if survival else (low, None)
     # the point-in-time tails at the three levels (limit, -limit, 0), each side in one call:
     # element-wise, the numbers of one call per level and side
-    levels = np.stack(np.broadcast_arrays(limits, -limits, np.zeros_like(static)))
+    levels = np.array(np.broadcast_arrays(limits, -limits, np.zeros_like(static)))  # (3, n, o)
     above_hi, above_lo, c_now_slack = point_probabilities(static, m0, levels, True)
     below_hi, below_lo, now_slack = point_probabilities(static, m0, levels, False)
     now_over = np.where(has, above_hi + below_lo, np.nan)
@@ -524,7 +531,7 @@ def _bands(pipes: list[SitePipeline], every: tuple, n: int, spare: tuple) -> tup
     from it would move with the last bit of the arithmetic."""
     zb = np.array([p.settings.band_z for p in pipes])[:, None]
     # the four probabilities stacked (4, states, o): each operation once, element-wise
-    x, c_x = np.stack(every), np.stack(spare)
+    x, c_x = np.array(every), np.array(spare)  # (4, states, o): np.array, a third of np.stack's cost
     with np.errstate(invalid="ignore"):
         upper = x > 0.5  # each element's probit once, from the side that keeps its digits
         z = ndtri(np.clip(np.where(upper, c_x, x), _P_FLOOR, 1.0))
@@ -581,18 +588,19 @@ def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
         exposure = np.array([p.settings.exposure_s for p in pipes])[:, None]
         moments = SpectralMoments(mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3])
         cols = load_columns(structure, static, moments, k_design)
-        has = np.stack([p.has_limit for p in pipes])
-        limits = np.where(has, np.stack([p.limits for p in pipes]), 0.0)
+        has = np.array([p.has_limit for p in pipes])  # (n, o); np.array, not np.stack: a third of its cost
+        limits = np.where(has, np.array([p.limits for p in pipes]), 0.0)
         line = pipes[0].tension
-        tile = (k_states, 1)
         args = (all_static, SpectralMoments(all_mom[:, 0], all_mom[:, 1], all_mom[:, 2], all_mom[:, 3]),
-                np.tile(has, tile), np.tile(limits, tile), line, np.tile(exposure, tile))
+                np.concatenate([has] * k_states), np.concatenate([limits] * k_states), line,
+                np.concatenate([exposure] * k_states))  # each (k_states n, .): np.tile's copies, at half its cost
         every, spare = component_probabilities(*args, survival=True)
         central = tuple(x[:n] for x in every)
         band_lo, band_hi = _bands(pipes, every, n, spare)
         emax = expected_maxima(static, moments.m0, moments.m2, exposure)
         # what the alert rules read (SiteLoads.probabilities): the central values, then the upper ends
-        probs = np.nan_to_num(np.concatenate([*central, *band_hi], axis=1), nan=0.0)
+        probs = np.concatenate([*central, *band_hi], axis=1)  # probabilities: NaN or within [0, 1]
+        probs[np.isnan(probs)] = 0.0
         records = loads_records(pipes, estimates, winds, static, cols, central, band_lo, band_hi, emax, has)
         for k, i in enumerate(idx):
             out[i] = SiteLoads(records[k], probs[k])
@@ -714,7 +722,7 @@ class LoadsBatch:
                 out.append(row if all(m) else [p if k else None for p, k in zip(row, m, strict=True)])
             return out
 
-        limit = masked(np.stack([p.limits for p in self.pipes]), over_mask)
+        limit = masked(np.array([p.limits for p in self.pipes]), over_mask)
         p_over, now_over = masked(central[0], over_mask), masked(central[2], over_mask)
         p_slack, now_slack = masked(central[1], line_mask), masked(central[3], line_mask)
         bands = [pairs(band_lo[j], band_hi[j], over_mask if j % 2 == 0 else line_mask) for j in range(4)]
@@ -766,7 +774,7 @@ class LoadsBatch:
         head = np.array([[float(p.settings.exposure_s), float(w.mean_speed_m_s), *map(float, w.sigmas_m_s)]
                          for p, w in zip(self.pipes, self.winds, strict=True)])
         columns = {"static": static, "rms": cols.rms, "design": cols.design,
-                   "upcrossing_rate_hz": cols.upcrossing_rate_hz, "limit": np.stack([p.limits for p in self.pipes]),
+                   "upcrossing_rate_hz": cols.upcrossing_rate_hz, "limit": np.array([p.limits for p in self.pipes]),
                    "expected_max": emax,
                    **dict(zip(_CENTRAL, central, strict=True)),
                    **{c + "_band": (lo, hi) for c, lo, hi in zip(_CENTRAL, band_lo, band_hi, strict=True)}}
