@@ -97,6 +97,20 @@ def point_probabilities(mean, m0, level, upper: bool = True) -> NDArray[np.float
     return scipy.special.ndtr(-r)
 
 
+def point_probabilities_both(mean, m0, level) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(above, below): :func:`point_probabilities` of ``level`` as an upper and as a lower
+    level, to the bit, from one reduced level: below's r is above's negated (a - b and b - a,
+    and their quotients by sigma, are exact negatives in IEEE arithmetic) but where there is
+    no fluctuation and the mean is at the level (or NaN), where both are -inf."""
+    mean, m0, level = np.asarray(mean, float), np.asarray(m0, float), np.asarray(level, float)
+    live = m0 > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        above_mean, below_mean = level > mean, level < mean
+        r = np.where(live, (level - mean) / np.sqrt(m0), np.where(above_mean, np.inf, -np.inf))
+        r_low = np.where(live | above_mean | below_mean, -r, -np.inf)
+    return scipy.special.ndtr(-r), scipy.special.ndtr(-r_low)
+
+
 def point_probability(p: Process, level: float, upper: bool = True) -> float:
     """:func:`point_probabilities` of one process."""
     return float(point_probabilities(p.mean, p.m0, level, upper))
@@ -113,12 +127,15 @@ def _exposure_and_method(exposure_s, method: Method) -> np.ndarray:
 
 
 def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
-                             method: Method = "vanmarcke", survival: bool | Literal["both"] = False):
+                             method: Method = "vanmarcke", survival: bool | Literal["both"] = False, *,
+                             nu0_hz=None, q=None):
     """Vectorised :func:`exceedance_probability` over arrays (broadcast together) of means,
     moments, levels, exposures (s) and ``upper`` flags: one call for every output of a model,
     or of many sites. Element-wise only: an element's value does not depend on the others.
     ``survival``: 1 - P instead (no crossing), computed as Phi(r) exp(-eta T) so that it keeps
-    its digits where P is within a few eps of 1; "both": (P, 1 - P) from one evaluation."""
+    its digits where P is within a few eps of 1; "both": (P, 1 - P) from one evaluation.
+    ``nu0_hz``, ``q``: ``rice_rate_hz(m0, m2)`` and ``vanmarcke_q(m0, m1, m2)`` of the
+    broadcast moments when the caller has them (several calls on the same moments)."""
     ex = _exposure_and_method(exposure_s, method)
     arrays = [np.asarray(a, float) for a in (mean, m0, m1, m2, level)]
     up = np.asarray(upper, bool)
@@ -128,13 +145,13 @@ def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         dist = np.where(up, level - mean, mean - level)
         r = dist / np.sqrt(m0)  # +-inf (or nan) where there is no fluctuation: handled last
-        nu0 = rice_rate_hz(m0, m2)
+        nu0 = rice_rate_hz(m0, m2) if nu0_hz is None else nu0_hz
         half_r2 = 0.5 * r * r
         e = np.exp(-half_r2)
         if method == "poisson":
             eta = nu0 * e  # Rice (1944)
         else:  # Vanmarcke (1975), single barrier, q_e = q^b, bounded by the mean-crossing rate
-            q = vanmarcke_q(m0, m1, m2)
+            q = vanmarcke_q(m0, m1, m2) if q is None else q
             clump = -np.expm1(-math.sqrt(2.0 * math.pi) * q**BANDWIDTH_EXPONENT * r)
             # fmin: at r -> 0+ the ratio is 0/0 (nan) and the bound nu0 applies
             eta = np.fmin(nu0 * e * clump / -np.expm1(-half_r2), nu0)
@@ -160,7 +177,8 @@ def _pick(p, q, survival):
 
 
 def two_sided_exceedance_probabilities(mean, m0, m1, m2, upper_level, lower_level, exposure_s,
-                                       method: Method = "vanmarcke", survival: bool | Literal["both"] = False):
+                                       method: Method = "vanmarcke", survival: bool | Literal["both"] = False, *,
+                                       nu0_hz=None, q=None):
     """Probability that the load leaves the band [``lower_level``, ``upper_level``] at least once
     within ``exposure_s`` (s): an overload of |load| beyond a limit is the band [-limit, limit].
     Arrays broadcast together, element-wise only (as :func:`exceedance_probabilities`).
@@ -184,18 +202,18 @@ def two_sided_exceedance_probabilities(mean, m0, m1, m2, upper_level, lower_leve
     line_2 at +-3.5 sigma over 600 s it gave 0.86 against 0.65 by Monte Carlo
     (tests/test_exceedance_monte_carlo.py). ``survival``: 1 - P instead (the band never left),
     A exp(-eta T), which keeps its digits where P is within a few eps of 1; "both": (P, 1 - P)
-    from one evaluation."""
+    from one evaluation. ``nu0_hz``, ``q``: as :func:`exceedance_probabilities` takes them."""
     ex = _exposure_and_method(exposure_s, method)
     mean, m0, m1, m2, hi, lo = np.broadcast_arrays(*(np.asarray(a, float) for a in
                                                      (mean, m0, m1, m2, upper_level, lower_level)))
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         sigma = np.sqrt(m0)
         r_u, r_l = (hi - mean) / sigma, (mean - lo) / sigma
-        nu0 = rice_rate_hz(m0, m2)  # Rice's mean-crossing rate, Hz
+        nu0 = rice_rate_hz(m0, m2) if nu0_hz is None else nu0_hz  # Rice's mean-crossing rate, Hz
         if method == "poisson":
             eta = nu0 * (np.exp(-0.5 * r_u * r_u) + np.exp(-0.5 * r_l * r_l))
         else:
-            q = vanmarcke_q(m0, m1, m2)
+            q = vanmarcke_q(m0, m1, m2) if q is None else q
             qe = q**BANDWIDTH_EXPONENT
             one = (1.0 - q) ** 2  # how much the up- and down-crossings share one envelope
 

@@ -257,3 +257,35 @@ def test_a_band_near_certainty_does_not_move_with_the_last_bit_of_the_arithmetic
         edges.append((lo[1][0, 0], hi[1][0, 0]))
     edges = np.array(edges)
     assert np.abs(np.diff(edges, axis=0)).max() < 1e-9
+
+
+def test_both_sides_and_shared_rates_are_the_separate_calls_to_the_bit():
+    """point_probabilities_both gives point_probabilities above and below bit for bit (no
+    fluctuation, the mean at the level, NaN, a zero level among 20,000 random ones); the
+    exceedance functions given their rates (nu0_hz, q: what the pipeline computes once for
+    both calls) give what they compute themselves."""
+    from moorwatch.model.exceedance import point_probabilities, point_probabilities_both
+    from moorwatch.model.moments import rice_rate_hz, vanmarcke_q
+
+    rng = np.random.default_rng(3)
+    n = 20_000
+    mean, m0, level = rng.normal(0, 1e4, n), np.abs(rng.normal(0, 1e7, n)), rng.normal(0, 1e4, n)
+    m0[::7] = 0.0
+    level[::11] = mean[::11]
+    level[::13] = 0.0
+    m0[::19] = 1e-300
+    mean[5], m0[6], level[8], m0[9] = np.nan, np.nan, np.nan, -1.0
+    above, below = point_probabilities_both(mean, m0, level)
+    assert np.array_equal(above, point_probabilities(mean, m0, level, True), equal_nan=True)
+    assert np.array_equal(below, point_probabilities(mean, m0, level, False), equal_nan=True)
+    m2 = m0 * rng.uniform(0.1, 10.0, n)
+    m1 = np.sqrt(np.abs(m0 * m2)) * rng.uniform(0.0, 1.0, n)
+    rates = {"nu0_hz": rice_rate_hz(m0, m2), "q": vanmarcke_q(m0, m1, m2)}
+    lim = np.abs(level) + 1.0
+    for survival in (False, True, "both"):
+        got = two_sided_exceedance_probabilities(mean, m0, m1, m2, lim, -lim, 600.0, survival=survival, **rates)
+        want = two_sided_exceedance_probabilities(mean, m0, m1, m2, lim, -lim, 600.0, survival=survival)
+        assert np.array_equal(got, want, equal_nan=True)
+        got = exceedance_probabilities(mean, m0, m1, m2, 0.0, 600.0, False, survival=survival, **rates)
+        want = exceedance_probabilities(mean, m0, m1, m2, 0.0, 600.0, False, survival=survival)
+        assert np.array_equal(got, want, equal_nan=True)

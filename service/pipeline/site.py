@@ -30,10 +30,10 @@ from moorwatch.model.errors import AnalysisInputError
 from moorwatch.model.exceedance import (
     exceedance_probabilities,
     expected_maxima,
-    point_probabilities,
+    point_probabilities_both,
     two_sided_exceedance_probabilities,
 )
-from moorwatch.model.moments import SpectralMoments
+from moorwatch.model.moments import SpectralMoments, rice_rate_hz, vanmarcke_q
 from moorwatch.model.rules import ConditionRule, RuleSettings, inhibited, resolve_rules
 from moorwatch.model.table import ResponseTable
 from moorwatch.model.turbulence import PAPER_SCALES_M, WindState
@@ -435,16 +435,17 @@ def component_probabilities(static, moments: SpectralMoments, has, limits, line,
     the bands' probit transform), from the same evaluation."""
     m0, m1, m2 = moments.m0, moments.m1, moments.m2
     how = "both" if survival else False
+    # the two calls' rates from the same moments, once
+    rates = {"nu0_hz": rice_rate_hz(m0, m2), "q": vanmarcke_q(m0, m1, m2)} if m0.shape == static.shape else {}
     # overload: |load| beyond the limit, the band [-limit, limit] left at least once (two-sided)
-    over = two_sided_exceedance_probabilities(static, m0, m1, m2, limits, -limits, exposure, survival=how)
-    low = exceedance_probabilities(static, m0, m1, m2, 0.0, exposure, False, survival=how)  # tension < 0
+    over = two_sided_exceedance_probabilities(static, m0, m1, m2, limits, -limits, exposure, survival=how, **rates)
+    low = exceedance_probabilities(static, m0, m1, m2, 0.0, exposure, False, survival=how, **rates)  # tension < 0
     p_over, c_over = over if survival else (over, None)
     p_low, c_low = low if survival else (low, None)
-    # the point-in-time tails at the three levels (limit, -limit, 0), each side in one call:
+    # the point-in-time tails at the three levels (limit, -limit, 0), both sides in one call:
     # element-wise, the numbers of one call per level and side
     levels = np.array(np.broadcast_arrays(limits, -limits, np.zeros_like(static)))  # (3, n, o)
-    above_hi, above_lo, c_now_slack = point_probabilities(static, m0, levels, True)
-    below_hi, below_lo, now_slack = point_probabilities(static, m0, levels, False)
+    (above_hi, above_lo, c_now_slack), (below_hi, below_lo, now_slack) = point_probabilities_both(static, m0, levels)
     now_over = np.where(has, above_hi + below_lo, np.nan)
     probs = (np.where(has, p_over, np.nan), np.where(line, p_low, np.nan), now_over, np.where(line, now_slack, np.nan))
     if not survival:
