@@ -119,6 +119,33 @@ class Structure:
         return idx, rows, cols, np.ascontiguousarray(flat[:, idx])
 
     @cached_property
+    def stiffness_pattern(self) -> NDArray[np.intp]:
+        """Flat indices (e,), ascending, of every entry of an (n, n) matrix that K(U) = K_s +
+        sum_i T_i G_i + U^2 W can hold nonzero (the union of the three's nonzeros; 1,000 of
+        11,881 on the default model): what the long-double Rayleigh quotients of
+        :func:`moorwatch.model.modes.sharpen_quotients` sum over."""
+        nz = (self.k_struct != 0) | (self.weathercock != 0)
+        if self.geometric.size:
+            nz |= np.any(self.geometric != 0, axis=0)
+        return np.flatnonzero(nz)
+
+    @cached_property
+    def response_io(self) -> tuple[Array, Array]:
+        """The analysis's input and output matrices, made once: P (n, 4) the three gust loads'
+        columns and the bearing's unit moment, Q (o + 1 + 3, n) the outputs' rows, the bearing's
+        rotation and the centre of buoyancy's X, Y, Z (read-only)."""
+        b = self.bearing_vector
+        p = np.column_stack([self.gust_inputs, b])
+        q = np.vstack([self.output_rows, b[None, :], self.displacement_rows])
+        p.flags.writeable = q.flags.writeable = False
+        return p, q
+
+    @cached_property
+    def rigid_yaw_mass(self) -> float:
+        """r^T M r of :attr:`rigid_yaw` (kg m^2): its modal mass, for the rigid-mode test."""
+        return float(self.rigid_yaw @ self.m @ self.rigid_yaw)
+
+    @cached_property
     def weathercock_pattern(self) -> tuple[NDArray[np.intp], Array]:
         """The weathercock matrix's nonzeros: (flat indices (e,), values (e,) per (m/s)^2)."""
         idx = np.flatnonzero(self.weathercock)

@@ -109,7 +109,7 @@ def check_constrained(structure: Structure, lam: Array, phi: Array, k: Array | N
         rigid[cand] = lam[cand] <= ZERO_TOL * size
     m = structure.m
     r = structure.rigid_yaw
-    r_norm = float(r @ m @ r)
+    r_norm = structure.rigid_yaw_mass
     for i in np.flatnonzero(rigid):
         share = float((phi[:, i] @ m @ r) ** 2 / r_norm) if r_norm > 0 else 0.0
         if lam[i] < -1e-6 * scale:
@@ -277,21 +277,29 @@ def term_sizes(k: Array, phi: Array) -> Array:
     return np.einsum("ij,ij->j", a, np.abs(k) @ a)
 
 
-def sharpen_quotients(k: Array, m: Array, lam: Array, phi: Array, sizes: Array | None = None) -> Array:
+def sharpen_quotients(k: Array, m: Array, lam: Array, phi: Array, sizes: Array | None = None,
+                      pattern: NDArray[np.intp] | None = None) -> Array:
     """The eigenvalues ``lam`` (r,) rad^2/s^2 of the mass-normalised ``phi`` (n, r), with those
     whose Rayleigh quotient phi^T K phi / phi^T M phi cancels (below ``CANCEL_TOL`` of the sum
     of its terms' sizes) recomputed with numpy's long double. The quotient's error is second
     order in the shape's but first order in the rounding of its sum: in light wind the
     weathervane mode's omega^2 is 3e-11 of the sum, and double evaluation left 1.6e-7 on its
     frequency (tests/test_modes.py checks it to 1e-8 against inverse iteration in long double).
-    ``sizes``: :func:`term_sizes` of ``phi`` when the caller has them."""
+    ``sizes``: :func:`term_sizes` of ``phi`` when the caller has them; ``pattern``: ascending
+    flat indices that hold every nonzero of ``k`` (:attr:`Structure.stiffness_pattern`), used
+    when ``k`` has none outside them (the sum over it then adds only exact zeros besides K's
+    own terms, in their order: the same bits)."""
     if sizes is None:
         sizes = term_sizes(k, phi)
     sel = np.flatnonzero(np.abs(lam) < CANCEL_TOL * sizes)
     if sel.size == 0:
         return lam
     # the sum over K's nonzeros only (a banded element matrix: about a sixteenth of its entries)
-    idx = np.flatnonzero(k != 0)
+    flat = k.ravel()
+    if pattern is not None and np.count_nonzero(flat[pattern]) == np.count_nonzero(flat):
+        idx = pattern
+    else:
+        idx = np.flatnonzero(flat)
     r, c = np.divmod(idx, k.shape[1])
     kv = k.ravel()[idx].astype(np.longdouble)
     out = lam.copy()
@@ -307,7 +315,7 @@ def _modes(structure: Structure, k: Array, c: Array, lam: Array, phi: Array, n_d
     the cancelling quotients sharpened (:func:`sharpen_quotients`), the rigid ones found, the
     lowest ``n_describe`` described, the damping ``c`` projected."""
     sizes = term_sizes(k, phi)
-    lam = sharpen_quotients(k, structure.m, lam, phi, sizes)
+    lam = sharpen_quotients(k, structure.m, lam, phi, sizes, structure.stiffness_pattern)
     rigid = check_constrained(structure, lam, phi, k, sizes)
     omega = np.sqrt(np.clip(lam, 0.0, None))
     omega[rigid] = 0.0

@@ -93,9 +93,10 @@ def quadrature_weights(omega_rad_s: Array) -> Array:
     h0 = h[0:last:2]
     h1 = h[1:last:2]
     hs = h0 + h1
-    np.add.at(q, np.arange(0, last, 2), hs / 6.0 * (2.0 - h1 / h0))
-    np.add.at(q, np.arange(1, last, 2), hs**3 / (6.0 * h0 * h1))
-    np.add.at(q, np.arange(2, last + 1, 2), hs / 6.0 * (2.0 - h0 / h1))
+    # each a strided slice of distinct points: the additions of np.add.at, in its order
+    q[0:last:2] += hs / 6.0 * (2.0 - h1 / h0)
+    q[1:last:2] += hs**3 / (6.0 * h0 * h1)
+    q[2:last + 1:2] += hs / 6.0 * (2.0 - h0 / h1)
     if last == n - 2:  # one interval left: Cartwright's correction (scipy.integrate.simpson)
         a, b = h[-2], h[-1]
         q[-1] += (2 * b * b + 3 * a * b) / (6 * (a + b))
