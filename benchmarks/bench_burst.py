@@ -13,6 +13,12 @@ until it has nothing left), outside the timing, as serve's worker does in its id
 that drifts into new speeds (one site's does) then computes no table node inside an update.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_burst.py [--sites 200] [--bursts 35] [--stages]
+        [--baseline DIR [--rounds 3]]
+
+Printed per site update: the median burst's CPU and the lowest (the machine's interference only
+ever adds). ``--baseline DIR``: the same measurement with another checkout's code (its own
+.venv), this code and that alternately in fresh processes, ``--rounds`` times each, each
+figure the best of its code's runs beside the other's.
 
 ``--stages``: then the same bursts again with each stage of the worker timed (wrappers around the
 pipeline's own functions, wall clock on this one thread), writing a real MCAP log as well, and a
@@ -162,15 +168,45 @@ def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: boo
 
 
 def main() -> None:
-    from moorwatch.service.pipeline.sites import build_pipelines
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sites", type=int, default=200)
     ap.add_argument("--bursts", type=int, default=35)
     ap.add_argument("--stages", action="store_true", help="then time each stage of the worker")
     ap.add_argument("--gc", choices=("serve", "default"), default="serve",
                     help="the garbage collector as moorwatch serve runs it (default), or left alone")
+    ap.add_argument("--baseline", type=Path, help="another checkout (with its .venv) to run beside this code")
+    ap.add_argument("--rounds", type=int, default=3, help="runs of each code, alternating (with --baseline)")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.baseline is None:
+        measure(args)
+        return
+    from bench_model import run_worker  # the same fresh-process worker as the model benchmark
+
+    flags = ["--sites", str(args.sites), "--bursts", str(args.bursts), "--gc", args.gc]
+    runs: dict[str, list[dict]] = {"this": [], "baseline": []}
+    for _ in range(args.rounds):
+        for name, root in (("this", None), ("baseline", args.baseline)):
+            runs[name].append(run_worker(__file__, root, flags))
+    print(f"burst of {args.sites} sites, {args.bursts} bursts per run, {args.rounds} alternating runs of each "
+          "code; CPU per site update (us), the best run's:")
+    print(f"{'code':<9} {'median':>8} {'lowest':>8} {'parse alone':>12}")
+    best = {}
+    for name, rs in runs.items():
+        best[name] = {k: min(r[k] for r in rs) for k in ("median_us", "lowest_us", "parse_us")}
+        b = best[name]
+        print(f"{name:<9} {b['median_us']:8.0f} {b['lowest_us']:8.0f} {b['parse_us']:12.0f}")
+    print(f"this / baseline: median {best['this']['median_us'] / best['baseline']['median_us']:.3f}, "
+          f"lowest {best['this']['lowest_us'] / best['baseline']['lowest_us']:.3f}")
+
+
+def measure(args) -> None:
+    """The bursts in this process (see the module docstring); with ``--worker`` the figures as
+    one line of JSON."""
+    import json
+
+    from moorwatch.service.pipeline.sites import build_pipelines
+
     n, fill = args.sites, 35
     cfg = load_config(None, sites=[{"id": f"s{i}", "window_s": 30.0, "max_future_s": float("inf")}
                                    for i in range(n)])
@@ -207,8 +243,12 @@ def main() -> None:
         warm(mon)
     med = float(np.median(whole))
     fl = float(np.median(floor))
+    if args.worker:
+        print(json.dumps({"median_us": 1e6 * med / n, "lowest_us": 1e6 * min(whole) / n, "parse_us": 1e6 * fl / n}))
+        return
     print(f"burst of {n} sites, median of {args.bursts} (CPU):")
-    print(f"  Monitor.handle_many   {1e3 * med:7.1f} ms   {1e6 * med / n:5.0f} us per site update")
+    print(f"  Monitor.handle_many   {1e3 * med:7.1f} ms   {1e6 * med / n:5.0f} us per site update "
+          f"(the lowest burst {1e6 * min(whole) / n:.0f} us)")
     print(f"  parse_wind alone      {1e3 * fl:7.1f} ms   {1e6 * fl / n:5.0f} us per site update   "
           f"(whole / parse: {med / fl:.1f})")
     if args.stages:
