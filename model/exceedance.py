@@ -227,13 +227,14 @@ def two_sided_exceedance_probabilities(mean, m0, m1, m2, upper_level, lower_leve
             eta = rate(r_u, r_l) + rate(r_l, r_u)
         # 1 - A exp(-eta T) with A = 1 - outside, as outside + A (1 - exp(-eta T)): a small
         # probability keeps its digits (see exceedance_probabilities)
-        outside = np.clip(scipy.special.ndtr(-r_u) + scipy.special.ndtr(-r_l), 0.0, 1.0)
+        tail_u, tail_l = scipy.special.ndtr(-r_u), scipy.special.ndtr(-r_l)  # beyond each barrier
+        outside = np.clip(tail_u + tail_l, 0.0, 1.0)
         p = outside + (1.0 - outside) * -np.expm1(-eta * ex) if survival is not True else None
         q = None
         if survival:
             # A itself from the two tails where the mean is beyond a barrier (A small, no 1 - x)
-            inside = np.where(r_u < 0, scipy.special.ndtr(r_u) - scipy.special.ndtr(-r_l),
-                              np.where(r_l < 0, scipy.special.ndtr(r_l) - scipy.special.ndtr(-r_u), 1.0 - outside))
+            inside = np.where(r_u < 0, scipy.special.ndtr(r_u) - tail_l,
+                              np.where(r_l < 0, scipy.special.ndtr(r_l) - tail_u, 1.0 - outside))
             q = np.clip(inside, 0.0, 1.0) * np.exp(-eta * ex)
     if not (m0 > 0).all():  # no fluctuation: exceeded only if already outside the band
         inside_band = (mean < hi) & (mean > lo)

@@ -85,8 +85,15 @@ class TableBatch:
 class _Node:
     speed_m_s: float
     static: Array  # (o,)
-    m: Array  # (4, 3, o + 1)
-    dm_dc: Array  # (4, 3, o + 1)
+    md: Array  # (2, 4, 3, o + 1): the moments m and their derivative dm_dc, side by side
+
+    @property
+    def m(self) -> Array:
+        return self.md[0]
+
+    @property
+    def dm_dc(self) -> Array:
+        return self.md[1]
 
 
 class ResponseTable:
@@ -164,7 +171,7 @@ class ResponseTable:
                           grid_points=self.grid[0], peak_points=self.grid[1])
             im = res.input_moments
             assert im is not None
-            node = _Node(u, res.static.outputs.copy(), im.m, im.dm_dc)
+            node = _Node(u, res.static.outputs.copy(), np.array([im.m, im.dm_dc]))
             self._nodes[j] = node
         return node
 
@@ -216,23 +223,21 @@ class ResponseTable:
                 if j not in self._used:
                     self._use(j)
             need = list(dict.fromkeys([k for j in first_use for k in (j, j + 1)]))
-            where = {k: i for i, k in enumerate(need)}
-            got = [self._node(k) for k in need]
-            ia = np.array([where[j] for j in js])
-            ib = np.array([where[j + 1] for j in js])
-            at_speed = np.array([g.speed_m_s for g in got])
-            all_st, all_m, all_d = (np.array([g.static for g in got]), np.array([g.m for g in got]),
-                                    np.array([g.dm_dc for g in got]))  # np.array: a third of np.stack's cost
-            a_st, b_st, a_m, b_m, a_d, b_d = all_st[ia], all_st[ib], all_m[ia], all_m[ib], all_d[ia], all_d[ib]
-            lr = (np.array(speeds) - at_speed[ia]) / (at_speed[ib] - at_speed[ia])
+            by_index = {k: self._node(k) for k in need}
+            lower, upper = [by_index[j] for j in js], [by_index[j + 1] for j in js]
+            a_st, b_st = np.array([g.static for g in lower]), np.array([g.static for g in upper])
+            a_md, b_md = np.array([g.md for g in lower]), np.array([g.md for g in upper])  # (r, 2, 4, 3, o + 1)
+            # each row's position between its nodes, in Python floats (the same IEEE operations)
+            lr = np.array([(u - a.speed_m_s) / (b.speed_m_s - a.speed_m_s)
+                           for u, a, b in zip(speeds, lower, upper, strict=True)])
             st = a_st + lr[:, None] * (b_st - a_st)  # linear in U between the nodes
-            m = a_m + lr[:, None, None, None] * (b_m - a_m)  # (r, 4, 3, o + 1)
-            dm = a_d + lr[:, None, None, None] * (b_d - a_d)
+            md = a_md + lr[:, None, None, None, None] * (b_md - a_md)  # the moments and their derivative
+            m, dm = md[:, 0], md[:, 1]  # (r, 4, 3, o + 1) each
             s2 = np.array([winds[i].sigmas_m_s for i in rows], float) ** 2  # (r, 3)
             # Eq. (9): each input's share scales with its sigma^2; summed u, v, w in that order
-            w0, w1, w2 = s2[:, 0, None, None], s2[:, 1, None, None], s2[:, 2, None, None]
-            tot = w0 * m[:, :, 0] + w1 * m[:, :, 1] + w2 * m[:, :, 2]  # (r, 4, o + 1)
-            dtot = w0 * dm[:, :, 0] + w1 * dm[:, :, 1] + w2 * dm[:, :, 2]
+            w0, w1, w2 = s2[:, 0, None, None, None], s2[:, 1, None, None, None], s2[:, 2, None, None, None]
+            both = w0 * md[:, :, :, 0] + w1 * md[:, :, :, 1] + w2 * md[:, :, :, 2]  # (r, 2, 4, o + 1)
+            tot, dtot = both[:, 0], both[:, 1]
             cr = np.zeros(rows.size)
             if self.torque_n_m > 0.0:
                 ck, found = friction_dampers(coulomb_gain(self.torque_n_m) ** 2, tot[:, 2, -1], dtot[:, 2, -1])
