@@ -121,7 +121,7 @@ class Structure:
     @cached_property
     def stiffness_pattern(self) -> NDArray[np.intp]:
         """Flat indices (e,), ascending, of every entry of an (n, n) matrix that K(U) = K_s +
-        sum_i T_i G_i + U^2 W can hold nonzero (the union of the three's nonzeros; 1,000 of
+        sum_i T_i G_i + U^2 W can hold nonzero (the union of the three's nonzeros; 741 of
         11,881 on the default model): what the long-double Rayleigh quotients of
         :func:`moorwatch.model.modes.sharpen_quotients` sum over."""
         nz = (self.k_struct != 0) | (self.weathercock != 0)
