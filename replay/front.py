@@ -155,11 +155,11 @@ def position(scans: list[Scan], files: list[Path]) -> int:
 GC_YOUNG_THRESHOLD = 50_000
 
 
-def _quiet_collector() -> tuple[tuple[int, int, int], bool]:
+def quiet_collector() -> tuple[tuple[int, int, int], bool]:
     """What exists before a replay (modules, models, pipelines) out of the garbage collector's
     passes, and its youngest generation collected less often (``GC_YOUNG_THRESHOLD``), as the
     live service does for its bursts. A caller that froze objects itself keeps them frozen and
-    its own freeze stands. Returns what :func:`_restore_collector` restores."""
+    its own freeze stands. Returns what :func:`restore_collector` restores."""
     old = gc.get_threshold()
     froze = gc.get_freeze_count() == 0
     if froze:
@@ -169,7 +169,8 @@ def _quiet_collector() -> tuple[tuple[int, int, int], bool]:
     return old, froze
 
 
-def _restore_collector(state: tuple[tuple[int, int, int], bool]) -> None:
+def restore_collector(state: tuple[tuple[int, int, int], bool]) -> None:
+    """The collector as it was before :func:`quiet_collector` (its ``state``)."""
     old, froze = state
     gc.set_threshold(*old)
     if froze:
@@ -252,7 +253,7 @@ def _run(sender: _Sender, job: dict) -> None:
     root.addHandler(_Relay(out))
     root.setLevel(logging.WARNING)
     root.propagate = False
-    _quiet_collector()  # as the replaying process runs it
+    quiet_collector()  # as the replaying process runs it
     stream = events(files, scans, job["topic"], job["mapping"], job["wanted"], job["sites"], job["start_ns"],
                     job["end_ns"], job["recorded"])
     batch_max = job["batch_max"]

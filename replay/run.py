@@ -31,11 +31,11 @@ from moorwatch.replay.errors import LogError
 from moorwatch.replay.front import (
     FRONT_MIN_BYTES,
     Front,
-    _quiet_collector,
-    _restore_collector,
     batched,
     events,
     position,
+    quiet_collector,
+    restore_collector,
 )
 from moorwatch.replay.reader import Scan, read_metadata
 from moorwatch.replay.sources import FieldMapping, RecordedOutput
@@ -386,7 +386,7 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
                 first = span[0] if first is None or span[0] < first else first
                 last = span[1] if last is None or span[1] > last else last
 
-    collector = _quiet_collector()
+    collector = quiet_collector()
     try:
         if child is not None:
             child.start(files=[str(p) for p in files], topic=topic, mapping=mapping, wanted=wanted, sites=sites,
@@ -428,7 +428,7 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
         if child is not None:
             child.close()
         monitor.close()
-        _restore_collector(collector)
+        restore_collector(collector)
     if comparison is not None:
         comparison.finish()
     if progress is not None:

@@ -156,7 +156,8 @@ def test_a_batch_of_loads_messages_encodes_to_each_validated_message_byte_for_by
     band_hi = [np.clip(arr(0.4), 0.0, 1.0) for _ in range(4)]
     has = np.stack([p.has_limit for p in batch_pipes])
     assert not has.all() and has.any() and not valid.all()
-    batch = LoadsBatch(batch_pipes, estimates, winds, static, cols, central, band_lo, band_hi, arr(2e4), has)
+    limits = np.stack([p.limits for p in batch_pipes])
+    batch = LoadsBatch(batch_pipes, estimates, winds, static, cols, central, band_lo, band_hi, arr(2e4), has, limits)
     for k in range(n):
         fast = batch.json(k)
         assert fast == pydantic_core.to_json(batch.data(k), inf_nan_mode="null")

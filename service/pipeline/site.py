@@ -435,8 +435,8 @@ def component_probabilities(static, moments: SpectralMoments, has, limits, line,
     the bands' probit transform), from the same evaluation."""
     m0, m1, m2 = moments.m0, moments.m1, moments.m2
     how = "both" if survival else False
-    # the two calls' rates from the same moments, once
-    rates = {"nu0_hz": rice_rate_hz(m0, m2), "q": vanmarcke_q(m0, m1, m2)} if m0.shape == static.shape else {}
+    # the two calls' rates from the same moments, once (element-wise: they broadcast as the moments do)
+    rates = {"nu0_hz": rice_rate_hz(m0, m2), "q": vanmarcke_q(m0, m1, m2)}
     # overload: |load| beyond the limit, the band [-limit, limit] left at least once (two-sided)
     over = two_sided_exceedance_probabilities(static, m0, m1, m2, limits, -limits, exposure, survival=how, **rates)
     low = exceedance_probabilities(static, m0, m1, m2, 0.0, exposure, False, survival=how, **rates)  # tension < 0
@@ -590,7 +590,8 @@ def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
         moments = SpectralMoments(mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3])
         cols = load_columns(structure, static, moments, k_design)
         has = np.array([p.has_limit for p in pipes])  # (n, o); np.array, not np.stack: a third of its cost
-        limits = np.where(has, np.array([p.limits for p in pipes]), 0.0)
+        given = np.array([p.limits for p in pipes])  # (n, o) as configured (NaN where none is set)
+        limits = np.where(has, given, 0.0)
         line = pipes[0].tension
         args = (all_static, SpectralMoments(all_mom[:, 0], all_mom[:, 1], all_mom[:, 2], all_mom[:, 3]),
                 np.concatenate([has] * k_states), np.concatenate([limits] * k_states), line,
@@ -602,7 +603,7 @@ def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
         # what the alert rules read (SiteLoads.probabilities): the central values, then the upper ends
         probs = np.concatenate([*central, *band_hi], axis=1)  # probabilities: NaN or within [0, 1]
         probs[np.isnan(probs)] = 0.0
-        records = loads_records(pipes, estimates, winds, static, cols, central, band_lo, band_hi, emax, has)
+        records = loads_records(pipes, estimates, winds, static, cols, central, band_lo, band_hi, emax, has, given)
         for k, i in enumerate(idx):
             out[i] = SiteLoads(records[k], probs[k])
     return out
@@ -610,13 +611,14 @@ def compute_loads(jobs: list[LoadJob]) -> list[SiteLoads]:
 
 def loads_records(pipes: list[SitePipeline], estimates: list[WindEstimate], winds: list[WindState], static: NDArray,
                   cols: LoadColumns, central: tuple, band_lo: list, band_hi: list, emax: NDArray,
-                  has: NDArray[np.bool_]) -> list[LoadsRecord]:
+                  has: NDArray[np.bool_], limits: NDArray) -> list[LoadsRecord]:
     """The loads message of each of ``n`` updates of one model (:func:`compute_loads`'s
     arrays, each (n, o): ``static`` N or N m, ``cols`` the RMS, design values, up-crossing
     rates and validity, ``central`` the four probabilities, ``band_lo``/``band_hi`` their
-    bands, ``emax`` the expected maxima, ``has`` where a limit is set), as records whose plain
-    values are made when first read (:class:`LoadsBatch`)."""
-    batch = LoadsBatch(pipes, estimates, winds, static, cols, central, band_lo, band_hi, emax, has)
+    bands, ``emax`` the expected maxima, ``has`` where a limit is set, ``limits`` each
+    pipeline's :attr:`SitePipeline.limits`), as records whose plain values are made when first
+    read (:class:`LoadsBatch`)."""
+    batch = LoadsBatch(pipes, estimates, winds, static, cols, central, band_lo, band_hi, emax, has, limits)
     return [LoadsRecord(site=p.settings.site, time_ns=e.time_ns, source=functools.partial(batch.data, k),
                         encoder=functools.partial(batch.json, k))
             for k, (p, e) in enumerate(zip(pipes, estimates, strict=True))]
@@ -702,14 +704,14 @@ class LoadsBatch:
 
     def __init__(self, pipes: list[SitePipeline], estimates: list[WindEstimate], winds: list[WindState],
                  static: NDArray, cols: LoadColumns, central: tuple, band_lo: list, band_hi: list, emax: NDArray,
-                 has: NDArray[np.bool_]):
+                 has: NDArray[np.bool_], limits: NDArray):
         self.pipes, self.estimates, self.winds = pipes, estimates, winds
-        self._arrays = (static, cols, central, band_lo, band_hi, emax, has)
+        self._arrays = (static, cols, central, band_lo, band_hi, emax, has, limits)
         self._lists: tuple | None = None
         self._json: list[bytes] | None = None
 
     def _columns(self) -> tuple:
-        static, cols, central, band_lo, band_hi, emax, has = self._arrays
+        static, cols, central, band_lo, band_hi, emax, has, limits = self._arrays
         n, o = static.shape
         over_mask, line_mask = has, np.broadcast_to(self.pipes[0].tension, (n, o))
 
@@ -723,7 +725,7 @@ class LoadsBatch:
                 out.append(row if all(m) else [p if k else None for p, k in zip(row, m, strict=True)])
             return out
 
-        limit = masked(np.array([p.limits for p in self.pipes]), over_mask)
+        limit = masked(limits, over_mask)
         p_over, now_over = masked(central[0], over_mask), masked(central[2], over_mask)
         p_slack, now_slack = masked(central[1], line_mask), masked(central[3], line_mask)
         bands = [pairs(band_lo[j], band_hi[j], over_mask if j % 2 == 0 else line_mask) for j in range(4)]
@@ -768,14 +770,14 @@ class LoadsBatch:
         return self._json[k]
 
     def _encode(self) -> list[bytes]:
-        static, cols, central, band_lo, band_hi, emax, _ = self._arrays
+        static, cols, central, band_lo, band_hi, emax, _, limits = self._arrays
         n, o = static.shape
         if n == 0:
             return []
         head = np.array([[float(p.settings.exposure_s), float(w.mean_speed_m_s), *map(float, w.sigmas_m_s)]
                          for p, w in zip(self.pipes, self.winds, strict=True)])
         columns = {"static": static, "rms": cols.rms, "design": cols.design,
-                   "upcrossing_rate_hz": cols.upcrossing_rate_hz, "limit": np.array([p.limits for p in self.pipes]),
+                   "upcrossing_rate_hz": cols.upcrossing_rate_hz, "limit": limits,
                    "expected_max": emax,
                    **dict(zip(_CENTRAL, central, strict=True)),
                    **{c + "_band": (lo, hi) for c, lo, hi in zip(_CENTRAL, band_lo, band_hi, strict=True)}}
