@@ -100,7 +100,10 @@ def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: boo
     clock = _Clock()
     clock.wrap(monitor_mod, "parse_wind", "parse")
     clock.wrap(inputs_mod, "to_batch", "to_batch")
-    clock.wrap(WindEstimator, "feed", "estimator")
+    if hasattr(monitor_mod, "estimate_inputs"):  # step 1 whole (its sites together, or one by one), to_batch in it
+        clock.wrap(monitor_mod, "estimate_inputs", "step 1")
+    else:  # a baseline's, message by message
+        clock.wrap(WindEstimator, "feed", "estimator")
     clock.wrap(monitor_mod, "compute_loads", "loads")
     if hasattr(site_mod, "loads_records"):  # the messages of a call's updates together
         clock.wrap(site_mod, "loads_records", "loads messages")
@@ -150,6 +153,8 @@ def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: boo
         sub.undeclare()
         pub.undeclare()
     t = clock.t
+    if "step 1" in t:  # to_batch runs inside step 1
+        t["estimator"] = t.pop("step 1") - t.get("to_batch", 0.0)
     rows = [("parse and validate", t["parse"]), ("samples to arrays (to_batch)", t["to_batch"]),
             ("estimator", t["estimator"]),
             ("loads (response, exceedance)", t["loads"] - t["loads messages"]),

@@ -13,8 +13,9 @@ from hypothesis import strategies as st
 
 from moorwatch.model import synthesis as syn
 from moorwatch.model.turbulence import WindState
-from moorwatch.model.wind import NS, SampleBatch, WindEstimator
+from moorwatch.model.wind import NS, Fed, SampleBatch, WindEstimator
 from moorwatch.model.wind.quality import QualityConfig
+from moorwatch.model.wind.sites import feed_sites
 
 RATE = 20.0
 T0 = 1_800_000_000 * NS
@@ -143,3 +144,69 @@ def test_a_clean_stream_takes_the_short_ways_and_a_spike_leaves_them_for_one_mes
         assert calls == [len(spiky)]
         assert out[350].verdicts.tolist().count(10) == 1  # Reason.SPIKE
         assert est.rejections["spike"] == 1
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), faults=st.lists(st.booleans(), min_size=4, max_size=4),
+       optional=st.booleans(), skip=st.floats(0.0, 0.3), received=st.sampled_from(["none", "on time", "some ahead"]))
+def test_sites_together_give_what_each_site_alone_gives(seed, faults, optional, skip, received):
+    """``feed_sites`` (a service's round with one message from each of several sites) against
+    each site's own ``feed`` and its reference ``_feed_full``: the same estimates to the bit,
+    verdicts and state after, for four sites with their own limits and faults, each missing
+    rounds at random (so that the rounds' sites and message sizes differ)."""
+    rng = np.random.default_rng(seed + 7)
+    streams = [_stream(seed + 31 * k, faults[k], optional, True) for k in range(4)]
+    qualities = [QualityConfig(), QualityConfig(spike_sigmas=4.0), QualityConfig(max_component_m_s=22.0),
+                 QualityConfig(max_future_s=0.5)]
+
+    def make():
+        return [WindEstimator(f"s{k}", RATE, window_s=120.0, quality=qualities[k]) for k in range(4)]
+
+    ref, alone, together = make(), make(), make()
+    pos = [0] * 4
+    while any(p < len(s) for p, s in zip(pos, streams, strict=True)):
+        sites = [k for k in range(4) if pos[k] < len(streams[k]) and rng.random() >= skip]
+        msgs = [streams[k][pos[k]] for k in sites]
+        recv = []
+        for m in msgs:
+            if received == "none" or len(m) == 0:
+                recv.append(None)
+            else:
+                late = int(m.time_ns.max()) + 50_000_000
+                recv.append(late - 10 * NS if received == "some ahead" and rng.random() < 0.02 else late)
+        got = feed_sites([together[k] for k in sites], msgs, recv)
+        for k, m, r, g in zip(sites, msgs, recv, got, strict=True):
+            w, a = ref[k]._feed_full(m, r), alone[k].feed(m, r)
+            assert repr(g.estimates) == repr(w.estimates) == repr(a.estimates)
+            assert g.verdicts.tolist() == w.verdicts.tolist() == a.verdicts.tolist()
+            assert g.outages == w.outages == a.outages
+            pos[k] += 1
+    for k in range(4):
+        assert _state(together[k]) == _state(ref[k]) == _state(alone[k])
+
+
+def test_a_clean_round_of_sites_is_taken_together():
+    """The usual round (every site's message clean) takes the stacked way: no site's ``feed``
+    is called once the windows have their reference velocity, and a site whose message holds
+    a spike candidate goes through ``feed`` alone."""
+    rng = np.random.default_rng(5)
+    streams = []
+    for k in range(5):
+        b, _ = syn.sonic_record(WindState(10.0 + k, 1.2), 90.0, RATE, 300.0, rng, start_ns=T0)
+        streams.append(syn.split(_plain(b)))
+    streams[2][250].u_m_s[4] += 25.0
+    ests = [WindEstimator(f"s{k}", RATE, window_s=120.0) for k in range(5)]
+    calls: list[tuple[int, int]] = []
+    for k, e in enumerate(ests):
+        feed = e.feed
+
+        def counted(batch, received_ns=None, feed=feed, k=k):
+            calls.append((k, int(batch.time_ns[0])))
+            return feed(batch, received_ns)
+
+        e.feed = counted
+    for r in range(len(streams[0])):
+        out = feed_sites(ests, [s[r] for s in streams], [None] * 5)
+        assert all(isinstance(f, Fed) for f in out)
+    assert [c for c in calls if c[1] > T0] == [(2, int(streams[2][250].time_ns[0]))]
+    assert ests[2].rejections["spike"] == 1

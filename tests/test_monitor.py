@@ -67,14 +67,14 @@ def test_an_unexpected_error_in_one_message_spoils_only_that_message():
     mem = MemorySink()
     mon = Monitor(build_pipelines(cfg), [mem])
     est = mon.pipelines["m1"].estimator
-    real = est.feed
+    real = est._publish_until  # what every way through the estimator calls first with a message's samples
 
-    def feed(batch, received_ns=None):
-        if int(batch.time_ns[0]) >= T0 + 12 * 10**9:
+    def publish_until(t):
+        if t >= T0 + 12 * 10**9:
             raise _Broken("a bug")
-        return real(batch, received_ns)
+        return real(t)
 
-    est.feed = feed
+    est._publish_until = publish_until
     for k in range(14):
         mon.handle_many([(f"moorwatch/{s}/wind", blocks[s][k], _received(k)) for s in blocks])
     assert mon.rejections["internal_error"] == 2  # m1's last two messages

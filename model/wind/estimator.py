@@ -514,14 +514,26 @@ class WindEstimator:
         order, knowing that no check but the spike test can reject a sample; None, with nothing
         changed, when the spike test would look at a sample."""
         ref = self._spike_reference(b)
-        if ref is not None:
-            if self._is_outlier(x, ref).any():
-                return None
+        if ref is not None and self._is_outlier(x, ref).any():
+            return None
+        out, seen = self._accept_clean(t, x, b, gap_free, ref is not None)
+        out.extend(self._publish_until(int(t[-1])))
+        return Fed(out, np.zeros(len(t), dtype=np.int8), self._new_outages(seen))
+
+    def _accept_clean(self, t: NDArray[np.int64], x: Array, b: int, gap_free: bool, spike_tested: bool,
+                      row: Array | None = None) -> tuple[list[WindEstimate], int]:
+        """What :meth:`_take_clean` does with a message whose spike test (``spike_tested``:
+        there was a reference to test against) found no candidate, up to the updates its last
+        sample makes due (:meth:`_due`, left to the caller): returns the updates its first
+        sample made due and :attr:`outages_seen` before it. ``row``: its sums about the
+        window's reference velocity (:meth:`IntervalBins.row`), when the caller has them
+        (:func:`moorwatch.model.wind.sites.feed_sites`)."""
+        if spike_tested:
             self._outlier_run = 0
         out = self._publish_until(int(t[0]))
         self._same_run = 0
         self._last_value = (float(x[-1, 0]), float(x[-1, 1]), float(x[-1, 2]))
-        self._bins.add(b, x)
+        self._bins.add(b, x, row)
         self._remember(t)
         self._store_raw(t, x)
         prev = self._last_time
@@ -533,8 +545,7 @@ class WindEstimator:
         else:
             self._after_accept(t)
         self._late_run = 0
-        out.extend(self._publish_until(int(t[-1])))
-        return Fed(out, np.zeros(len(t), dtype=np.int8), self._new_outages(seen))
+        return out, seen
 
     def _take_clean_run(self, t: NDArray[np.int64], x: Array, lo: list[int], hi: list[int], bins: list[int],
                         gap_free: list[bool], k: int, r: int, out: list[Fed]) -> int:
@@ -804,19 +815,23 @@ class WindEstimator:
     # ---- publication ----------------------------------------------------------------------
     def _publish_until(self, t: int) -> list[WindEstimate]:
         """Publish every boundary B (end of interval b) with B + lateness <= t."""
+        return [self._estimate(b) for b in self._due(t)]
+
+    def _due(self, t: int) -> range:
+        """The intervals b whose update is due by event time t (ns): every boundary B (end of
+        interval b) with B + lateness <= t not yet published, marked published."""
         if self._first_bin is None:
-            return []
+            return range(0)
         lateness = round(self.quality.lateness_s * NS)
         last_closed = (t - lateness) // self.cadence_ns - 1
         if self._published_upto is None:
             self._published_upto = self._first_bin - 1
         if last_closed <= self._published_upto:
-            return []
+            return range(0)
         # after a long silence publish at most one window of (empty) updates
         start = max(self._published_upto + 1, last_closed - self.n_bins + 1)
-        out = [self._estimate(b) for b in range(start, last_closed + 1)]
         self._published_upto = last_closed
-        return out
+        return range(start, last_closed + 1)
 
     def advance(self, time_ns: int) -> list[WindEstimate]:
         """Take any held samples and publish the updates due by event time ``time_ns`` (the end
@@ -845,6 +860,20 @@ class WindEstimator:
     def _estimate_from(self, last_bin: int, n: int, mean: Array, scatter: Array) -> WindEstimate:
         """The update at the end of interval ``last_bin`` from its window's count ``n``, mean
         (3,) m/s and scatter about the mean (3, 3) (m/s)^2 (:meth:`RunningWindow.query`)."""
+        if n < 3:
+            return self._estimate_with(last_bin, n, mean, None, None)
+        cov = scatter / (n - 1)
+        r = rotation_to_mean_wind(mean)
+        # variances along the rotated axes: diag(R C R^T), row by row
+        var = ((r @ cov) * r).sum(axis=1).tolist()
+        return self._estimate_with(last_bin, n, mean, r, var)
+
+    def _estimate_with(self, last_bin: int, n: int, mean: Array, r: Array | None, var: list[float] | None
+                       ) -> WindEstimate:
+        """:meth:`_estimate_from` from the count, the mean (3,) m/s, the rotation to the mean
+        wind ``r`` (3, 3) and the variances along its axes ``var`` (3 floats, (m/s)^2; both
+        None where n < 3), however they were computed (site by site, or across sites by
+        :func:`moorwatch.model.wind.sites.feed_sites`, the same operations)."""
         end_ns = (last_bin + 1) * self.cadence_ns
         start_ns = end_ns - self.window_ns
         expected = self.window_ns / NS * self.rate_hz
@@ -861,17 +890,13 @@ class WindEstimator:
             flags.append("gap")  # the window holds an outage of gap_s or more (estimator.outages)
         if self._reset_bin is not None and last_bin - self.n_bins < self._reset_bin:
             flags.append("clock_reset")  # the window began after the sensor's clock jumped back
-        if n < 3:
+        if r is None or var is None:
             return WindEstimate(
                 site=self.site, time_ns=end_ns, start_ns=start_ns, mean_speed_m_s=math.nan, direction_deg=math.nan,
                 sigma_u_m_s=math.nan, sigma_v_m_s=math.nan, sigma_w_m_s=None, turbulence_intensity=math.nan,
                 count=n, availability=availability, integral_time_s=None, length_scale_u_m=None,
                 length_scale_rel_uncertainty=None, sigma_u_rel_uncertainty=None, sufficient=False,
                 flags=(*flags, "no_data"), mean_sensor_m_s=(math.nan,) * 3, tilt_deg=math.nan)
-        cov = scatter / (n - 1)
-        r = rotation_to_mean_wind(mean)
-        # variances along the rotated axes: diag(R C R^T), row by row
-        var = ((r @ cov) * r).sum(axis=1).tolist()
         mx, my, mz = mean.tolist()
         speed = math.sqrt(mx * mx + my * my + mz * mz)
         su, sv = math.sqrt(max(var[0], 0.0)), math.sqrt(max(var[1], 0.0))

@@ -79,12 +79,17 @@ def rotation_to_mean_wind(mean: Array) -> Array:
     atan2(v, u), then about the new y by atan2(w, sqrt(u^2 + v^2)); written out, with
     cos and sin taken from the components: R = [[cp ct, cp st, sp], [-st, ct, 0],
     [-sp ct, -sp st, cp]]."""
-    u, v, w = mean.tolist()
+    return np.array(rotation_rows(*mean.tolist()))
+
+
+def rotation_rows(u: float, v: float, w: float) -> list[list[float]]:
+    """:func:`rotation_to_mean_wind` of the mean (u, v, w) m/s as nested lists (rows), for
+    stacking the rotations of many windows into one array."""
     h = math.hypot(u, v)
     m = math.sqrt(h * h + w * w)
     ct, st = (u / h, v / h) if h > 0 else (1.0, 0.0)
     cp, sp = (h / m, w / m) if m > 0 else (1.0, 0.0)
-    return np.array([[cp * ct, cp * st, sp], [-st, ct, 0.0], [-sp * ct, -sp * st, cp]])
+    return [[cp * ct, cp * st, sp], [-st, ct, 0.0], [-sp * ct, -sp * st, cp]]
 
 
 def direction_from_deg(mean: Array, heading_deg: float) -> float:

@@ -44,12 +44,14 @@ class IntervalBins:
             self.sums[k] = 0.0
         return k
 
-    def add(self, b: int, xs: Array) -> None:
-        """Add samples xs (m, 3) of interval b (and to every running window that holds b)."""
+    def add(self, b: int, xs: Array, row: Array | None = None) -> None:
+        """Add samples xs (m, 3) of interval b (and to every running window that holds b);
+        ``row``: their :meth:`row`, when the caller has it (then :attr:`ref` is set)."""
         if self.ref is None:
             self.ref = xs[0].copy()
         k = self._slot(b)
-        row = self.row(xs)
+        if row is None:
+            row = self.row(xs)
         self.sums[k] += row
         if b > self.max_index:
             self.max_index = b
@@ -79,6 +81,22 @@ class RunningWindow:
 
     def query(self, first: int, last: int) -> tuple[int, Array, Array]:
         """(count, mean (3,), scatter about the mean (3, 3)) of intervals first..last."""
+        return self.moments(self.totals(first, last))
+
+    def moments(self, acc: Array) -> tuple[int, Array, Array]:
+        """(count, mean (3,) m/s, scatter about the mean (3, 3) (m/s)^2) of a window's sums
+        (WIDTH,) about the bins' reference (:meth:`totals`); (0, zeros, zeros) where the count
+        is not positive."""
+        b = self.bins
+        n = float(acc[0])
+        if n <= 0 or b.ref is None:
+            return 0, np.zeros(3), np.zeros((3, 3))
+        dm = acc[1:4] / n
+        return int(round(n)), b.ref + dm, acc[4:].reshape(3, 3) - n * (dm[:, None] * dm[None, :])
+
+    def totals(self, first: int, last: int) -> Array:
+        """The sums (WIDTH,) of intervals first..last (the window moved to start at ``first``:
+        each query in turn, as :meth:`query`)."""
         b = self.bins
         self._queries += 1
         if self.first is None or first < self.first or first - self.first > 8 or self._queries % self.exact_every == 0:
@@ -93,8 +111,4 @@ class RunningWindow:
             k = extra % b.size
             if b.index[k] == extra:
                 acc = acc - b.sums[k]
-        n = float(acc[0])
-        if n <= 0 or b.ref is None:
-            return 0, np.zeros(3), np.zeros((3, 3))
-        dm = acc[1:4] / n
-        return int(round(n)), b.ref + dm, acc[4:].reshape(3, 3) - n * (dm[:, None] * dm[None, :])
+        return acc

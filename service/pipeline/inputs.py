@@ -12,6 +12,7 @@ from typing import NamedTuple
 import numpy as np
 
 from moorwatch.model.wind import Fed, SampleBatch, WindEstimator
+from moorwatch.model.wind.sites import feed_sites
 from moorwatch.service.pipeline.protocol import EncodedSamples, SonicSample
 
 _TIME_NS = operator.attrgetter("time_ns")
@@ -82,7 +83,9 @@ class SiteInput(NamedTuple):
 def estimate_inputs(estimators: dict[str, WindEstimator], inputs: list[SiteInput]) -> list[Fed | BaseException | None]:
     """Step 1 for inputs in the order received: each site's inputs, in order, through its
     estimator, together where they are more than one
-    (:meth:`moorwatch.model.wind.WindEstimator.feed_blocks`, the same to the bit as one by one).
+    (:meth:`moorwatch.model.wind.WindEstimator.feed_blocks`, the same to the bit as one by one),
+    and the sites with one input each together too
+    (:func:`moorwatch.model.wind.sites.feed_sites`, the same to the bit as site by site).
     Per input: its :class:`Fed`; None for a site without an estimator; or the exception an
     unexpected error raised in it (the site's inputs after it are then taken one at a time).
     No sinks, no counts: the monitor runs it, and so does the replay's front process
@@ -92,6 +95,19 @@ def estimate_inputs(estimators: dict[str, WindEstimator], inputs: list[SiteInput
     for i, inp in enumerate(inputs):
         if inp.site in estimators:
             by_site.setdefault(inp.site, []).append(i)
+    singles = [idx[0] for idx in by_site.values() if len(idx) == 1]
+    if len(singles) > 1:  # one message from each of several sites (a synchronised burst): together
+        batches: list[SampleBatch] = []
+        for i in singles:
+            try:
+                batches.append(to_batch(inputs[i].samples))
+            except Exception as exc:  # noqa: BLE001 - as below
+                out[i] = exc
+        singles = [i for i in singles if out[i] is None]
+        fed = feed_sites([estimators[inputs[i].site] for i in singles], batches, [inputs[i].recv_ns for i in singles])
+        for i, f in zip(singles, fed, strict=True):
+            out[i] = f
+        by_site = {s: idx for s, idx in by_site.items() if len(idx) > 1}
     for site, idx in by_site.items():
         est = estimators[site]
         mine = [inputs[i] for i in idx]
