@@ -115,6 +115,7 @@ def test_a_batch_of_loads_messages_encodes_to_each_validated_message_byte_for_by
     the validated message's model_dump_json: two sites, one without limits on two components,
     values NaN, infinite, negative zero, tiny and huge, lines outside the linear model (their
     validity text), in one batch."""
+    import dataclasses
     import math
 
     import numpy as np
@@ -163,3 +164,19 @@ def test_a_batch_of_loads_messages_encodes_to_each_validated_message_byte_for_by
         assert fast == pydantic_core.to_json(batch.data(k), inf_nan_mode="null")
         assert fast == LoadsMessage.model_validate(batch.data(k)).model_dump_json().encode()
     assert b"null" in batch.json(0) and b"may go slack" in batch.json(0) + batch.json(1)
+    # the plain values made row by row (the first few asked for) and over the whole batch at once
+    # (a larger batch, every update asked for) are the same; each update's validity by component
+    # without the data is the data's
+    def thrice(a: np.ndarray) -> np.ndarray:
+        return np.vstack([a] * 3)
+
+    big = LoadsBatch(batch_pipes * 3, estimates * 3, winds * 3, thrice(static),
+                     LoadColumns(*(thrice(getattr(cols, f.name)) for f in dataclasses.fields(cols))),
+                     tuple(map(thrice, central)), list(map(thrice, band_lo)), list(map(thrice, band_hi)),
+                     thrice(arr(2e4)), thrice(has), thrice(limits))
+    rows = [repr(big.data(k)) for k in range(3 * n)]
+    assert big._lists is not None  # past the first few, made at once
+    assert rows == [repr(big._row_data(k)) for k in range(3 * n)]
+    assert rows[:n] == rows[n:2 * n] == rows[2 * n:]
+    for k in range(3 * n):
+        assert big.validity(k) == {c["component"]: c["linear_valid"] for c in big.data(k)["components"]}

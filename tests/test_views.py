@@ -179,3 +179,57 @@ def test_the_rerun_view_as_a_user_sees_it(demo_log, tmp_path):
         if "--serve-web" in text and str(rrd) in text:
             left.append(text)
     assert not left, left
+
+
+def test_the_scenes_element_states_are_those_of_the_alerts_and_validity_so_far():
+    """SceneState.update (which skips the elements when neither an alert nor a component's
+    validity moved) against the states recomputed from scratch after every update, over a
+    random sequence of alert transitions (both severities, several kinds per component) and
+    loads with lines going in and out of the linear model: the same states, and each update
+    reports exactly the elements whose state changed."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from moorwatch.service.pipeline.config import load_config
+    from moorwatch.service.pipeline.events import Events
+    from moorwatch.service.pipeline.protocol import LoadsRecord
+    from moorwatch.service.pipeline.scene import SceneState, monitored_elements
+    from moorwatch.service.pipeline.sites import build_pipelines
+
+    structure = next(iter(build_pipelines(load_config(None)).values())).settings.structure
+    elements = monitored_elements(structure)
+    comps = sorted({c for cs in elements.values() for c in cs})
+    rng = np.random.default_rng(4)
+    scene, firing, valid = SceneState.of(structure), {}, {}
+    rank = {"normal": 0, "slack": 1, "warning": 2, "critical": 3}
+
+    def expected() -> dict[str, str]:
+        def state(c: str) -> str:
+            sev = [s for ident, s in firing.items() if ident.split("/")[1] == c]
+            return "critical" if "critical" in sev else "warning" if sev else (
+                "normal" if valid.get(c, True) else "slack")
+        return {el: max((state(c) for c in cs), key=rank.__getitem__) for el, cs in elements.items()}
+
+    before: dict[str, str] = {}
+    for _ in range(400):
+        alerts = []
+        for _ in range(int(rng.integers(0, 3)) if rng.random() < 0.3 else 0):
+            c, kind, sev = rng.choice(comps), rng.choice(["overload", "slack"]), rng.choice(["warning", "critical"])
+            to = rng.choice(["pending", "firing", "recovering", "normal", "no_data"])
+            alerts.append(SimpleNamespace(identity=f"s/{c}/{kind}/{sev}", severity=str(sev), to_state=str(to)))
+            if to in ("firing", "recovering"):
+                firing[alerts[-1].identity] = str(sev)
+            else:
+                firing.pop(alerts[-1].identity, None)
+        loads = []
+        if rng.random() < 0.8:
+            if rng.random() < 0.2:
+                valid = {c: bool(rng.random() < 0.8) for c in comps}
+            loads = [LoadsRecord({"site": "s", "time_ns": 1, "components": [
+                {"component": c, "linear_valid": valid.get(c, True)} for c in comps]})]
+        changed = scene.update(Events(loads=loads, alerts=alerts))
+        want = expected()
+        assert scene.states == want
+        assert changed == {el: st for el, st in want.items() if before.get(el) != st}
+        before = want

@@ -221,10 +221,24 @@ class MessageRecord(Generic[M]):
 
 class LoadsRecord(MessageRecord[LoadsMessage]):
     """A :class:`LoadsMessage` as a :class:`MessageRecord` (nine components' dicts cost about 25
-    us, their validation 26 us, their JSON 20 us: none of it where nothing reads them)."""
+    us, their validation 26 us, their JSON 20 us: none of it where nothing reads them).
+    ``validity``: what gives :meth:`valid_by_component` without the data, if anything."""
 
-    __slots__ = ()
+    __slots__ = ("_validity",)
     model = LoadsMessage
+
+    def __init__(self, data: dict[str, Any] | None = None, *, site: str | None = None, time_ns: int | None = None,
+                 source: Callable[[], dict[str, Any]] | None = None, encoder: Callable[[], bytes] | None = None,
+                 validity: Callable[[], dict[str, bool]] | None = None):
+        super().__init__(data, site=site, time_ns=time_ns, source=source, encoder=encoder)
+        self._validity = validity
+
+    def valid_by_component(self) -> dict[str, bool]:
+        """Each component's ``linear_valid`` by its name (what the scene colours by), from the
+        data where it is made, else without it."""
+        if self._data is None and self._validity is not None:
+            return self._validity()
+        return {c["component"]: c["linear_valid"] for c in self.data["components"]}
 
 
 class EstimateRecord(MessageRecord[EstimateMessage]):

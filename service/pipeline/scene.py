@@ -88,28 +88,36 @@ class SceneState:
     def of(cls, structure: Structure) -> SceneState:
         return cls(monitored_elements(structure))
 
-    def _component_state(self, component: str) -> str:
-        sev = [s for ident, s in self.firing.items() if ident.split("/")[1:2] == [component]]
-        if "critical" in sev:
-            return "critical"
-        if sev:
-            return "warning"
-        return "normal" if self.valid.get(component, True) else "slack"
-
     def update(self, ev: Events) -> dict[str, str]:
+        moved = bool(ev.alerts)
         for a in ev.alerts:
             if a.to_state in ("firing", "recovering"):  # an episode lasts until it clears
                 self.firing[a.identity] = a.severity
             else:
                 self.firing.pop(a.identity, None)
         if ev.loads:
-            self.valid = {c["component"]: c["linear_valid"] for c in ev.loads[-1].data["components"]}
+            valid = ev.loads[-1].valid_by_component()
+            if valid != self.valid:
+                self.valid, moved = valid, True
+        if not moved and self.states:  # the states are those of the alerts and validity they were made of
+            return {}
+        top: dict[str, str] = {}  # component -> critical where one of its alerts is, else the severity firing
+        for ident, sev in self.firing.items():
+            comp = ident.split("/")[1]  # site/component/kind/severity
+            if sev == "critical" or comp not in top:
+                top[comp] = sev
         changed = {}
         for el, comps in self.elements.items():
-            st = max((self._component_state(c) for c in comps), key=_RANK.__getitem__)
+            st = max((self._component_state(c, top) for c in comps), key=_RANK.__getitem__)
             if self.states.get(el) != st:
                 self.states[el] = changed[el] = st
         return changed
+
+    def _component_state(self, component: str, top: dict[str, str]) -> str:
+        sev = top.get(component)
+        if sev is not None:
+            return "critical" if sev == "critical" else "warning"
+        return "normal" if self.valid.get(component, True) else "slack"
 
 
 # ---- Foxglove: foxglove.SceneUpdate ---------------------------------------------------------

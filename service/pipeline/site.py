@@ -620,7 +620,7 @@ def loads_records(pipes: list[SitePipeline], estimates: list[WindEstimate], wind
     read (:class:`LoadsBatch`)."""
     batch = LoadsBatch(pipes, estimates, winds, static, cols, central, band_lo, band_hi, emax, has, limits)
     return [LoadsRecord(site=p.settings.site, time_ns=e.time_ns, source=functools.partial(batch.data, k),
-                        encoder=functools.partial(batch.json, k))
+                        encoder=functools.partial(batch.json, k), validity=functools.partial(batch.validity, k))
             for k, (p, e) in enumerate(zip(pipes, estimates, strict=True))]
 
 
@@ -699,8 +699,10 @@ class LoadsBatch:
     """The arrays of one :func:`compute_loads` call's updates (see :func:`loads_records`) and
     each update's message as plain values, :meth:`data`: a component's overload fields None
     without a limit, its slack fields None where it is no line, its validity the reason where
-    the linear model does not hold. The masks and conversions are made over the whole batch at
-    once, when the first update's data is asked for; then one dict per component."""
+    the linear model does not hold. The masks and conversions are made from each update's rows
+    of the arrays for the first few updates asked for (a burst's alerts read a few of hundreds),
+    then over the whole batch at once (a sink that reads every update's); then one dict per
+    component, the same values either way."""
 
     def __init__(self, pipes: list[SitePipeline], estimates: list[WindEstimate], winds: list[WindState],
                  static: NDArray, cols: LoadColumns, central: tuple, band_lo: list, band_hi: list, emax: NDArray,
@@ -708,19 +710,25 @@ class LoadsBatch:
         self.pipes, self.estimates, self.winds = pipes, estimates, winds
         self._arrays = (static, cols, central, band_lo, band_hi, emax, has, limits)
         self._lists: tuple | None = None
+        self._asked = 0  # updates whose data was made row by row
         self._json: list[bytes] | None = None
 
-    def _columns(self) -> tuple:
+    def _columns(self, rows: slice | int = slice(None)) -> tuple:
+        """The numbers of updates ``rows`` (all, or one) as lists of plain values: per field
+        (n, o) lists (one update: (1, o)); None where a component has no limit (its overload
+        fields) or is no line (its slack fields); each band a list of (lo, hi) pairs."""
         static, cols, central, band_lo, band_hi, emax, has, limits = self._arrays
-        n, o = static.shape
-        over_mask, line_mask = has, np.broadcast_to(self.pipes[0].tension, (n, o))
+        if isinstance(rows, int):
+            rows = slice(rows, rows + 1)
+        over_mask = has[rows]
+        line_mask = np.broadcast_to(self.pipes[0].tension, over_mask.shape)
 
         def masked(x: NDArray, mask: NDArray[np.bool_]) -> list[list]:  # (n, o) floats, None where not mask
-            return np.where(mask, x, None).tolist()
+            return np.where(mask, x[rows], None).tolist()
 
         def pairs(lo: NDArray, hi: NDArray, mask: NDArray[np.bool_]) -> list[list]:  # (lo, hi), None where not mask
             out = []
-            for a, b, m in zip(lo.tolist(), hi.tolist(), mask.tolist(), strict=True):
+            for a, b, m in zip(lo[rows].tolist(), hi[rows].tolist(), mask.tolist(), strict=True):
                 row = list(zip(a, b, strict=True))
                 out.append(row if all(m) else [p if k else None for p, k in zip(row, m, strict=True)])
             return out
@@ -729,20 +737,39 @@ class LoadsBatch:
         p_over, now_over = masked(central[0], over_mask), masked(central[2], over_mask)
         p_slack, now_slack = masked(central[1], line_mask), masked(central[3], line_mask)
         bands = [pairs(band_lo[j], band_hi[j], over_mask if j % 2 == 0 else line_mask) for j in range(4)]
-        return (static.tolist(), cols.rms.tolist(), cols.design.tolist(), cols.upcrossing_rate_hz.tolist(), limit,
-                p_over, p_slack, now_over, now_slack, emax.tolist(), cols.linear_valid.tolist(), *bands)
+        return (static[rows].tolist(), cols.rms[rows].tolist(), cols.design[rows].tolist(),
+                cols.upcrossing_rate_hz[rows].tolist(), limit, p_over, p_slack, now_over, now_slack,
+                emax[rows].tolist(), cols.linear_valid[rows].tolist(), *bands)
+
+    def validity(self, k: int) -> dict[str, bool]:
+        """Update k's ``linear_valid`` by component (what :meth:`data` holds), from the arrays."""
+        return dict(zip(self.pipes[k].components, self._arrays[1].linear_valid[k].tolist(), strict=True))
 
     def data(self, k: int) -> dict:
         """Update k's loads message as plain values, in LoadsMessage's field order."""
-        if self._lists is None:
+        if self._lists is not None:
+            lists, r = self._lists, k
+        elif self._asked < 8:  # the first few: from their own rows
+            self._asked += 1
+            lists, r = self._columns(k), 0
+        else:  # many (a sink that reads every update's): the whole batch's at once
             self._lists = self._columns()
-        st, rms, des, ups, limit, p_over, p_slack, now_over, now_slack, emax, valid, b0, b1, b2, b3 = self._lists
+            lists, r = self._lists, k
+        return self._data_of(k, lists, r)
+
+    def _row_data(self, k: int) -> dict:
+        """:meth:`data` from update k's own rows (what it does for the first few asked for)."""
+        return self._data_of(k, self._columns(k), 0)
+
+    def _data_of(self, k: int, lists: tuple, r: int) -> dict:
+        """Update k's plain values from :meth:`_columns` ``lists``, whose row r is its."""
+        st, rms, des, ups, limit, p_over, p_slack, now_over, now_slack, emax, valid, b0, b1, b2, b3 = lists
         p, e, wind = self.pipes[k], self.estimates[k], self.winds[k]
         s = p.settings
         units = s.structure.output_units
         why: list[str | None] = [None] * len(units)
-        if not all(valid[k]):
-            for i, (ok, st_i, rms_i, unit) in enumerate(zip(valid[k], st[k], rms[k], units, strict=True)):
+        if not all(valid[r]):
+            for i, (ok, st_i, rms_i, unit) in enumerate(zip(valid[r], st[r], rms[r], units, strict=True)):
                 if not ok:
                     why[i] = _validity(st_i, rms_i, unit, s.k_design)
         # a dict display per component (twice as fast as dict(zip(keys, values)))
@@ -751,8 +778,8 @@ class LoadsBatch:
                   "p_slack_now": ns, "expected_max": em, "linear_valid": ok, "validity": wy, "p_overload_band": c0,
                   "p_slack_band": c1, "p_overload_now_band": c2, "p_slack_now_band": c3}
                  for name, unit, st_i, rms_i, des_i, ups_i, lim, po, ps, no, ns, em, ok, wy, c0, c1, c2, c3 in zip(
-                     p.components, units, st[k], rms[k], des[k], ups[k], limit[k], p_over[k], p_slack[k], now_over[k],
-                     now_slack[k], emax[k], valid[k], why, b0[k], b1[k], b2[k], b3[k], strict=True)]
+                     p.components, units, st[r], rms[r], des[r], ups[r], limit[r], p_over[r], p_slack[r], now_over[r],
+                     now_slack[r], emax[r], valid[r], why, b0[r], b1[r], b2[r], b3[r], strict=True)]
         sv = wind.sigmas_m_s
         return {"v": 1, "site": s.site, "time_ns": e.time_ns, "exposure_s": float(s.exposure_s),
                 "wind_m_s": float(wind.mean_speed_m_s), "sigma_u_m_s": float(sv[0]), "sigma_v_m_s": float(sv[1]),
