@@ -13,7 +13,11 @@ until it has nothing left), outside the timing, as serve's worker does in its id
 that drifts into new speeds (one site's does) then computes no table node inside an update.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_burst.py [--sites 200] [--bursts 35] [--stages]
-        [--baseline DIR [--rounds 3]]
+        [--mcap] [--baseline DIR [--rounds 3]]
+
+``--mcap``: the worker writes the MCAP log as ``serve`` does too (its default sink: every record
+encoded by the worker and handed to the writer's child process, the scene of every site's
+structure kept up to date), so that the figure is serve's worker's whole cost per update.
 
 Printed per site update: the median burst's CPU and the lowest (the machine's interference only
 ever adds). ``--baseline DIR``: the same measurement with another checkout's code (its own
@@ -111,16 +115,21 @@ def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: boo
         clock.wrap(site_mod.SitePipeline, "loads_message", "loads messages")
     clock.wrap(site_mod.SitePipeline, "complete", "complete")
     clock.wrap(AlertBank, "update", "alerts")
-    try:  # as serve writes it (mcap.background = true: a child process writes the file)
-        mcap = McapSink(tmp / "stages.mcap", background=True)
-    except TypeError:  # a baseline from before background writing
-        mcap = McapSink(tmp / "stages.mcap")
+    own = [s for s in mon.sinks if isinstance(s, McapSink)]  # --mcap's, else one for the stages
+    if own:
+        mcap = own[0]
+    else:
+        try:  # as serve writes it (mcap.background = true: a child process writes the file)
+            mcap = McapSink(tmp / "stages.mcap", background=True)
+        except TypeError:  # a baseline from before background writing
+            mcap = McapSink(tmp / "stages.mcap")
     clock.wrap(mcap, "samples", "MCAP")
     clock.wrap(mcap, "events", "MCAP ")
     enc = mon.sinks[0]
     clock.wrap(enc, "events", "encode")
-    mon.sinks.append(mcap)
-    mon._logs.append(mcap)
+    if not own:
+        mon.sinks.append(mcap)
+        mon._logs.append(mcap)
     whole = 0.0
     outputs: list[bytes] = []
     for k in range(first, first + bursts):
@@ -135,7 +144,8 @@ def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: boo
         warm(mon)
         for r in res:
             outputs += [r.events.encoded(m) for m in (*r.events.estimates, *r.events.loads, *r.events.alerts)]
-    mcap.close()
+    if not own:
+        mcap.close()
     # the Zenoh puts of the same outputs (one publisher per site and kind in the service; one here)
     port = 17000 + os.getpid() % 20000
     ep = f"tcp/127.0.0.1:{port}"
@@ -177,6 +187,7 @@ def main() -> None:
     ap.add_argument("--sites", type=int, default=200)
     ap.add_argument("--bursts", type=int, default=35)
     ap.add_argument("--stages", action="store_true", help="then time each stage of the worker")
+    ap.add_argument("--mcap", action="store_true", help="with serve's MCAP log (and its scene) as a sink")
     ap.add_argument("--gc", choices=("serve", "default"), default="serve",
                     help="the garbage collector as moorwatch serve runs it (default), or left alone")
     ap.add_argument("--baseline", type=Path, help="another checkout (with its .venv) to run beside this code")
@@ -188,7 +199,7 @@ def main() -> None:
         return
     from bench_model import run_worker  # the same fresh-process worker as the model benchmark
 
-    flags = ["--sites", str(args.sites), "--bursts", str(args.bursts), "--gc", args.gc]
+    flags = ["--sites", str(args.sites), "--bursts", str(args.bursts), "--gc", args.gc, *(["--mcap"] * args.mcap)]
     runs: dict[str, list[dict]] = {"this": [], "baseline": []}
     for _ in range(args.rounds):
         for name, root in (("this", None), ("baseline", args.baseline)):
@@ -215,7 +226,18 @@ def measure(args) -> None:
     n, fill = args.sites, 35
     cfg = load_config(None, sites=[{"id": f"s{i}", "window_s": 30.0, "max_future_s": float("inf")}
                                    for i in range(n)])
-    mon = Monitor(build_pipelines(cfg), [Encoded()])
+    pipes = build_pipelines(cfg)
+    sinks: list = [Encoded()]
+    mcap_dir = None
+    if args.mcap:  # as serve writes it: a child process writes the file, the scene of every site's structure
+        import tempfile
+
+        from moorwatch.service.pipeline.sinks import McapSink
+
+        mcap_dir = tempfile.TemporaryDirectory()
+        sinks.append(McapSink(Path(mcap_dir.name) / "burst.mcap", background=True,
+                              structures={s: p.settings.structure for s, p in pipes.items()}))
+    mon = Monitor(pipes, sinks)
     rng = np.random.default_rng(1)
     total = fill + args.bursts * (2 if args.stages else 1)
     blocks = {f"s{i}": split(sonic_record(WindState(14.0 + 0.02 * i, 1.5), 270.0, 20.0, total, rng,
@@ -250,7 +272,15 @@ def measure(args) -> None:
     fl = float(np.median(floor))
     if args.worker:
         print(json.dumps({"median_us": 1e6 * med / n, "lowest_us": 1e6 * min(whole) / n, "parse_us": 1e6 * fl / n}))
-        return
+    else:
+        report(args, mon, burst, fill, n, med, fl, whole, serve_gc)
+    if mcap_dir is not None:
+        sinks[-1].close()
+        mcap_dir.cleanup()
+
+
+def report(args, mon, burst, fill: int, n: int, med: float, fl: float, whole: list[float], serve_gc: bool) -> None:
+    """The figures of :func:`measure`, printed, then ``--stages``."""
     print(f"burst of {n} sites, median of {args.bursts} (CPU):")
     print(f"  Monitor.handle_many   {1e3 * med:7.1f} ms   {1e6 * med / n:5.0f} us per site update "
           f"(the lowest burst {1e6 * min(whole) / n:.0f} us)")
