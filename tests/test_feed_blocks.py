@@ -210,3 +210,37 @@ def test_a_clean_round_of_sites_is_taken_together():
         assert all(isinstance(f, Fed) for f in out)
     assert [c for c in calls if c[1] > T0] == [(2, int(streams[2][250].time_ns[0]))]
     assert ests[2].rejections["spike"] == 1
+
+
+def test_a_fault_in_one_sites_estimate_is_that_sites_result_alone():
+    """A site whose estimate raises gets the exception as its message's result; the other
+    sites of the round get what they would alone, and a limit beyond int64's range (a huge
+    max_future_s) is no fault."""
+    rng = np.random.default_rng(8)
+    streams = []
+    for k in range(4):
+        b, _ = syn.sonic_record(WindState(9.0 + k, 1.0), 60.0, RATE, 200.0, rng, start_ns=T0)
+        streams.append(syn.split(_plain(b)))
+    q = QualityConfig(max_future_s=1e12)
+    ests = [WindEstimator(f"s{k}", RATE, window_s=60.0, quality=q) for k in range(4)]
+    alone = [WindEstimator(f"s{k}", RATE, window_s=60.0, quality=q) for k in range(4)]
+    real = ests[1]._estimate_with
+    bad_round = 150
+
+    def broken(*a, **kw):
+        if state["round"] == bad_round:
+            raise RuntimeError("a bug")
+        return real(*a, **kw)
+
+    state = {"round": 0}
+    ests[1]._estimate_with = broken
+    for r in range(len(streams[0])):
+        state["round"] = r
+        recv = [int(s[r].time_ns[-1]) + 50_000_000 for s in streams]
+        got = feed_sites(ests, [s[r] for s in streams], recv)
+        for k in range(4):
+            want = alone[k].feed(streams[k][r], recv[k])
+            if k == 1 and r == bad_round:
+                assert isinstance(got[k], RuntimeError)
+            elif k != 1 or r < bad_round:  # (after its fault, the broken site's state is its own)
+                assert repr(got[k].estimates) == repr(want.estimates)

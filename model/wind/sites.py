@@ -14,8 +14,8 @@ from moorwatch.model.wind.estimator import Fed, WindEstimator
 from moorwatch.model.wind.samples import SampleBatch, rotation_rows
 from moorwatch.model.wind.window import WIDTH
 
-#: no 'future' check (a receive time that no sample's time reaches), ns
-_NO_LIMIT = 2**62
+#: the latest sample time an int64 holds (ns): no 'future' check, or a limit beyond it
+_NO_LIMIT = 2**63 - 1
 _IDENTITY = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
 
 
@@ -34,7 +34,7 @@ def feed_sites(estimators: Sequence[WindEstimator], batches: Sequence[SampleBatc
     and the window sums of the ones that pass (count, sum of x - ref, sum of (x - ref)(x -
     ref)^T, m/s and (m/s)^2 about each window's reference velocity) are one stacked product:
     the same operations per site as one site's :meth:`moorwatch.model.wind.window.IntervalBins.row`
-    (tests/test_wind.py compares them bit for bit). Each site's state changes, updates and
+    (tests/test_feed_blocks.py compares them bit for bit). Each site's state changes, updates and
     estimates then follow in turn, as :meth:`WindEstimator.feed` makes them; every other
     message goes through :meth:`WindEstimator.feed` itself."""
     m = len(estimators)
@@ -50,8 +50,11 @@ def feed_sites(estimators: Sequence[WindEstimator], batches: Sequence[SampleBatc
             groups.setdefault(key, []).append(i)
     for idx in groups.values():
         if len(idx) > 1:
-            _feed_group([estimators[i] for i in idx], [batches[i] for i in idx], [received_ns[i] for i in idx],
-                        idx, out)
+            try:
+                _feed_group([estimators[i] for i in idx], [batches[i] for i in idx], [received_ns[i] for i in idx],
+                            idx, out)
+            except Exception:  # noqa: BLE001 - a fault of the stacked checks: those not taken go one by one
+                pass
     for i in range(m):
         if out[i] is None:
             try:
@@ -77,8 +80,9 @@ def _feed_group(ests: list[WindEstimator], batches: list[SampleBatch], rec: list
     cad = np.array([e.cadence_ns for e in ests], dtype=np.int64)
     b0 = t[:, 0] // cad
     ok = (t[:, -1] // cad) == b0  # one interval
-    limit = np.array([_NO_LIMIT if r is None or not math.isfinite(q.max_future_s) else r + round(q.max_future_s * NS)
-                      for r, q in zip(rec, qs, strict=True)], dtype=np.int64)
+    limit = np.array([_NO_LIMIT if r is None or not math.isfinite(q.max_future_s)
+                      else min(r + round(q.max_future_s * NS), _NO_LIMIT) for r, q in zip(rec, qs, strict=True)],
+                     dtype=np.int64)
     ok &= t[:, -1] <= limit
     # the checks that need no history (moorwatch.model.wind.quality.instrument_clean, per site)
     with np.errstate(invalid="ignore"):
@@ -145,7 +149,10 @@ def _feed_group(ests: list[WindEstimator], batches: list[SampleBatch], rec: list
         except Exception as exc:  # noqa: BLE001 - as in feed_sites
             heads.pop(j, None)
             out[idx[j]] = exc
-    estimates = _estimates(ests, due)
+    try:
+        estimates = _estimates(ests, due)
+    except Exception as exc:  # noqa: BLE001 - their states have moved: each such message's result
+        estimates = dict.fromkeys(heads, exc)
     for j, (head, seen) in heads.items():
         if isinstance(estimates.get(j), BaseException):
             out[idx[j]] = estimates[j]
