@@ -27,7 +27,7 @@ from moorwatch.model.wind.quality import (
     run_lengths,
     verdict_labels,
 )
-from moorwatch.model.wind.samples import Array, SampleBatch, rotation_to_mean_wind
+from moorwatch.model.wind.samples import Array, SampleBatch, rotation_rows, rotation_to_mean_wind
 from moorwatch.model.wind.scales import integral_scale
 from moorwatch.model.wind.window import WIDTH, IntervalBins, RunningWindow
 
@@ -115,6 +115,24 @@ class Fed:
 
 def _all_accepted(estimates: list[WindEstimate], n: int, outages: tuple) -> Fed:
     return Fed(estimates, np.zeros(n, dtype=np.int8), outages)
+
+
+_IDENTITY = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+
+
+def rotated_variances(counts: list[int], mean: Array, scatter: Array) -> tuple[Array, list[list[float]]]:
+    """For k windows with sample counts ``counts``, means ``mean`` (k, 3) m/s and scatters
+    about the mean ``scatter`` (k, 3, 3) (m/s)^2: the rotation to each mean wind (k, 3, 3)
+    (:func:`rotation_to_mean_wind`) and the variances along its axes, diag(R C R^T) with C the
+    scatter / (count - 1) (k lists of 3, (m/s)^2): the operations of
+    :meth:`WindEstimator._estimate_from`, window by window (one matrix product each), so the
+    same bits. Windows of fewer than 3 samples get the identity and variances not to be used."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cov = scatter / (np.array(counts, dtype=float) - 1.0)[:, None, None]
+        rot = np.array([rotation_rows(*mu) if c >= 3 else _IDENTITY for mu, c in zip(mean.tolist(), counts,
+                                                                                     strict=True)])
+        var = (np.matmul(rot, cov) * rot).sum(axis=2).tolist()
+    return rot, var
 
 
 class WindEstimator:
@@ -662,7 +680,7 @@ class WindEstimator:
                 return None
         # ---- the queries' values, all at once ---------------------------------------------------
         acc = np.cumsum(np.vstack([main.acc, *deltas]), axis=0)  # acc[i]: the sums after i steps
-        results: list[tuple[int, Array, Array]] = []
+        counts: list[int] = []
         if queried:
             q_acc = acc[[p for _, _, p, _ in queried]]
             for depth in range(max(len(ex) for *_, ex in queried)):  # the newer intervals, subtracted in order
@@ -672,9 +690,9 @@ class WindEstimator:
                 dm = q_acc[:, 1:4] / n[:, None]
                 mean = bins_.ref + dm
                 scatter = q_acc[:, 4:].reshape(-1, 3, 3) - n[:, None, None] * (dm[:, :, None] * dm[:, None, :])
-            for i, ni in enumerate(n.tolist()):
-                # as RunningWindow.query: nothing where the count is not positive (NaN passes, as there)
-                results.append((0, np.zeros(3), np.zeros((3, 3))) if ni <= 0 else (int(round(ni)), mean[i], scatter[i]))
+            # as RunningWindow.moments: no samples where the count is not positive
+            counts = [0 if ni <= 0 else int(round(ni)) for ni in n.tolist()]
+            rot, var = rotated_variances(counts, mean, scatter)
         # ---- the state after, as one at a time leaves it -----------------------------------------
         main.acc, main.first, main._queries = acc[-1].copy(), first, queries
         if spike_rows:
@@ -700,8 +718,9 @@ class WindEstimator:
         self._published_upto = pub
         # ---- the updates, in order, and each message's Fed --------------------------------------
         per_message: list[list[WindEstimate]] = [[] for _ in range(k, e)]
-        for (j, b, _, _), (cnt, mu, sc) in zip(queried, results, strict=True):
-            per_message[j - k].append(self._estimate_from(b, cnt, mu, sc))
+        for i, ((j, b, _, _), cnt) in enumerate(zip(queried, counts, strict=True)):
+            per_message[j - k].append(self._estimate_with(b, cnt, mean[i], rot[i].copy(), var[i]) if cnt >= 3
+                                      else self._estimate_with(b, cnt, mean[i], None, None))
         for j in range(k, e):
             out.append(Fed(per_message[j - k], np.zeros(hi[j] - lo[j], dtype=np.int8)))
         return e

@@ -10,13 +10,12 @@ from collections.abc import Sequence
 import numpy as np
 
 from moorwatch.model.timebase import NS
-from moorwatch.model.wind.estimator import Fed, WindEstimator
-from moorwatch.model.wind.samples import SampleBatch, rotation_rows
+from moorwatch.model.wind.estimator import Fed, WindEstimator, rotated_variances
+from moorwatch.model.wind.samples import SampleBatch
 from moorwatch.model.wind.window import WIDTH
 
 #: the latest sample time an int64 holds (ns): no 'future' check, or a limit beyond it
 _NO_LIMIT = 2**63 - 1
-_IDENTITY = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
 
 
 def feed_sites(estimators: Sequence[WindEstimator], batches: Sequence[SampleBatch],
@@ -177,10 +176,7 @@ def _estimates(ests: list[WindEstimator], due: list[tuple[int, int, np.ndarray]]
         mean = np.array([ests[j]._bins.ref for j, _, _ in due]) + dm  # (k, 3) m/s
         scatter = acc[:, 4:].reshape(-1, 3, 3) - n[:, None, None] * (dm[:, :, None] * dm[:, None, :])
         counts = [int(round(c)) if c > 0 else 0 for c in n.tolist()]
-        cov = scatter / (np.array(counts, dtype=float) - 1.0)[:, None, None]
-    means = mean.tolist()
-    rot = np.array([rotation_rows(*mu) if c >= 3 else _IDENTITY for mu, c in zip(means, counts, strict=True)])
-    var = (np.matmul(rot, cov) * rot).sum(axis=2).tolist()  # diag(R C R^T), row by row
+    rot, var = rotated_variances(counts, mean, scatter)
     for i, (j, b, _) in enumerate(due):
         mine = got.setdefault(j, [])
         if isinstance(mine, BaseException):
