@@ -4,7 +4,8 @@ the streaming estimator and the integral scales.
 ``samples``: :class:`SampleBatch`, the sensor frame and the mean-wind rotation; ``quality``:
 :class:`QualityConfig`, the rejection :class:`Reason` and the checks that need no history;
 ``window``: the per-interval sums and running totals; ``scales``: the integral scales;
-``estimator``: :class:`WindEstimate` and :class:`WindEstimator`.
+``estimator``: :class:`WindEstimate` and :class:`WindEstimator`; ``sites``: one message of each
+of many sites' estimators at once (:func:`moorwatch.model.wind.sites.feed_sites`).
 """
 
 from moorwatch.model.timebase import NS
