@@ -29,7 +29,7 @@ from moorwatch.model.wind.quality import (
 )
 from moorwatch.model.wind.samples import Array, SampleBatch, rotation_rows, rotation_to_mean_wind
 from moorwatch.model.wind.scales import integral_scale
-from moorwatch.model.wind.window import WIDTH, IntervalBins, RunningWindow
+from moorwatch.model.wind.window import WIDTH, IntervalBins, RunningWindow, stacked_moments
 
 
 def _part(batch: SampleBatch, a: int, b: int) -> SampleBatch:
@@ -120,19 +120,22 @@ def _all_accepted(estimates: list[WindEstimate], n: int, outages: tuple) -> Fed:
 _IDENTITY = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
 
 
-def rotated_variances(counts: list[int], mean: Array, scatter: Array) -> tuple[Array, list[list[float]]]:
-    """For k windows with sample counts ``counts``, means ``mean`` (k, 3) m/s and scatters
-    about the mean ``scatter`` (k, 3, 3) (m/s)^2: the rotation to each mean wind (k, 3, 3)
-    (:func:`rotation_to_mean_wind`) and the variances along its axes, diag(R C R^T) with C the
-    scatter / (count - 1) (k lists of 3, (m/s)^2): the operations of
-    :meth:`WindEstimator._estimate_from`, window by window (one matrix product each), so the
-    same bits. Windows of fewer than 3 samples get the identity and variances not to be used."""
+def window_statistics(acc: Array, ref: Array) -> tuple[list[int], Array, Array, list[list[float]]]:
+    """What :meth:`WindEstimator._estimate_from` takes from each of k windows, at once: from
+    their sums ``acc`` (k, WIDTH) about the reference velocities ``ref`` ((3,) or (k, 3), m/s)
+    the counts, the means (k, 3) m/s (:func:`moorwatch.model.wind.window.stacked_moments`), the
+    rotation to each mean wind (k, 3, 3) (:func:`rotation_to_mean_wind`) and the variances along
+    its axes, diag(R C R^T) with C the scatter / (count - 1) (k lists of 3, (m/s)^2): the
+    operations of :meth:`RunningWindow.moments` and ``_estimate_from``, window by window (one
+    matrix product each), so the same bits. Windows of fewer than 3 samples get the identity
+    and values not to be used (:meth:`WindEstimator._estimate_with` does not)."""
+    counts, mean, scatter = stacked_moments(acc, ref)
     with np.errstate(divide="ignore", invalid="ignore"):
         cov = scatter / (np.array(counts, dtype=float) - 1.0)[:, None, None]
         rot = np.array([rotation_rows(*mu) if c >= 3 else _IDENTITY for mu, c in zip(mean.tolist(), counts,
                                                                                      strict=True)])
         var = (np.matmul(rot, cov) * rot).sum(axis=2).tolist()
-    return rot, var
+    return counts, mean, rot, var
 
 
 class WindEstimator:
@@ -680,19 +683,11 @@ class WindEstimator:
                 return None
         # ---- the queries' values, all at once ---------------------------------------------------
         acc = np.cumsum(np.vstack([main.acc, *deltas]), axis=0)  # acc[i]: the sums after i steps
-        counts: list[int] = []
         if queried:
             q_acc = acc[[p for _, _, p, _ in queried]]
             for depth in range(max(len(ex) for *_, ex in queried)):  # the newer intervals, subtracted in order
                 q_acc = q_acc - np.array([ex[depth] if len(ex) > depth else np.zeros(WIDTH) for *_, ex in queried])
-            n = q_acc[:, 0]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                dm = q_acc[:, 1:4] / n[:, None]
-                mean = bins_.ref + dm
-                scatter = q_acc[:, 4:].reshape(-1, 3, 3) - n[:, None, None] * (dm[:, :, None] * dm[:, None, :])
-            # as RunningWindow.moments: no samples where the count is not positive
-            counts = [0 if ni <= 0 else int(round(ni)) for ni in n.tolist()]
-            rot, var = rotated_variances(counts, mean, scatter)
+            counts, mean, rot, var = window_statistics(q_acc, bins_.ref)
         # ---- the state after, as one at a time leaves it -----------------------------------------
         main.acc, main.first, main._queries = acc[-1].copy(), first, queries
         if spike_rows:
@@ -718,9 +713,8 @@ class WindEstimator:
         self._published_upto = pub
         # ---- the updates, in order, and each message's Fed --------------------------------------
         per_message: list[list[WindEstimate]] = [[] for _ in range(k, e)]
-        for i, ((j, b, _, _), cnt) in enumerate(zip(queried, counts, strict=True)):
-            per_message[j - k].append(self._estimate_with(b, cnt, mean[i], rot[i].copy(), var[i]) if cnt >= 3
-                                      else self._estimate_with(b, cnt, mean[i], None, None))
+        for i, (j, b, _, _) in enumerate(queried):
+            per_message[j - k].append(self._estimate_with(b, counts[i], mean[i], rot[i].copy(), var[i]))
         for j in range(k, e):
             out.append(Fed(per_message[j - k], np.zeros(hi[j] - lo[j], dtype=np.int8)))
         return e
@@ -880,7 +874,7 @@ class WindEstimator:
         """The update at the end of interval ``last_bin`` from its window's count ``n``, mean
         (3,) m/s and scatter about the mean (3, 3) (m/s)^2 (:meth:`RunningWindow.query`)."""
         if n < 3:
-            return self._estimate_with(last_bin, n, mean, None, None)
+            return self._estimate_with(last_bin, n, mean, None, None)  # no data: nothing to rotate
         cov = scatter / (n - 1)
         r = rotation_to_mean_wind(mean)
         # variances along the rotated axes: diag(R C R^T), row by row
@@ -890,9 +884,9 @@ class WindEstimator:
     def _estimate_with(self, last_bin: int, n: int, mean: Array, r: Array | None, var: list[float] | None
                        ) -> WindEstimate:
         """:meth:`_estimate_from` from the count, the mean (3,) m/s, the rotation to the mean
-        wind ``r`` (3, 3) and the variances along its axes ``var`` (3 floats, (m/s)^2; both
-        None where n < 3), however they were computed (site by site, or across sites by
-        :func:`moorwatch.model.wind.sites.feed_sites`, the same operations)."""
+        wind ``r`` (3, 3) and the variances along its axes ``var`` (3 floats, (m/s)^2; neither
+        read where n < 3: an update without data), however they were computed (window by window,
+        or stacked by :func:`window_statistics`, the same operations)."""
         end_ns = (last_bin + 1) * self.cadence_ns
         start_ns = end_ns - self.window_ns
         expected = self.window_ns / NS * self.rate_hz
@@ -909,7 +903,7 @@ class WindEstimator:
             flags.append("gap")  # the window holds an outage of gap_s or more (estimator.outages)
         if self._reset_bin is not None and last_bin - self.n_bins < self._reset_bin:
             flags.append("clock_reset")  # the window began after the sensor's clock jumped back
-        if r is None or var is None:
+        if n < 3 or r is None or var is None:
             return WindEstimate(
                 site=self.site, time_ns=end_ns, start_ns=start_ns, mean_speed_m_s=math.nan, direction_deg=math.nan,
                 sigma_u_m_s=math.nan, sigma_v_m_s=math.nan, sigma_w_m_s=None, turbulence_intensity=math.nan,

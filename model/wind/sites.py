@@ -10,7 +10,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from moorwatch.model.timebase import NS
-from moorwatch.model.wind.estimator import Fed, WindEstimator, rotated_variances
+from moorwatch.model.wind.estimator import Fed, WindEstimator, window_statistics
 from moorwatch.model.wind.samples import SampleBatch
 from moorwatch.model.wind.window import WIDTH
 
@@ -169,23 +169,14 @@ def _estimates(ests: list[WindEstimator], due: list[tuple[int, int, np.ndarray]]
     got: dict[int, list | BaseException] = {}
     if not due:
         return got
-    acc = np.array([a for _, _, a in due])  # (k, WIDTH)
-    n = acc[:, 0]
-    with np.errstate(divide="ignore", invalid="ignore"):  # the windows with no samples are not used
-        dm = acc[:, 1:4] / n[:, None]
-        mean = np.array([ests[j]._bins.ref for j, _, _ in due]) + dm  # (k, 3) m/s
-        scatter = acc[:, 4:].reshape(-1, 3, 3) - n[:, None, None] * (dm[:, :, None] * dm[:, None, :])
-        counts = [int(round(c)) if c > 0 else 0 for c in n.tolist()]
-    rot, var = rotated_variances(counts, mean, scatter)
+    refs = np.array([ests[j]._bins.ref for j, _, _ in due])  # (k, 3) m/s
+    counts, mean, rot, var = window_statistics(np.array([a for _, _, a in due]), refs)
     for i, (j, b, _) in enumerate(due):
         mine = got.setdefault(j, [])
         if isinstance(mine, BaseException):
             continue
         try:
-            if counts[i] < 3:
-                mine.append(ests[j]._estimate_with(b, counts[i], mean[i], None, None))
-            else:
-                mine.append(ests[j]._estimate_with(b, counts[i], mean[i], rot[i].copy(), var[i]))
+            mine.append(ests[j]._estimate_with(b, counts[i], mean[i], rot[i].copy(), var[i]))
         except Exception as exc:  # noqa: BLE001 - as in feed_sites
             got[j] = exc
     return got

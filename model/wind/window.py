@@ -60,6 +60,19 @@ class IntervalBins:
                 win.acc += row
 
 
+def stacked_moments(acc: Array, ref: Array) -> tuple[list[int], Array, Array]:
+    """:meth:`RunningWindow.moments` of k windows at once, the same operations element by
+    element: ``acc`` (k, WIDTH) their sums about the reference velocities ``ref`` ((3,) or
+    (k, 3), m/s). Returns the counts (k ints, 0 where not positive), the means (k, 3) m/s and
+    the scatters about them (k, 3, 3) (m/s)^2, not to be used where the count is 0."""
+    n = acc[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dm = acc[:, 1:4] / n[:, None]
+        mean = ref + dm
+        scatter = acc[:, 4:].reshape(-1, 3, 3) - n[:, None, None] * (dm[:, :, None] * dm[:, None, :])
+    return [0 if c <= 0 else int(round(c)) for c in n.tolist()], mean, scatter
+
+
 class RunningWindow:
     """Running sums over intervals [first, newest] of a :class:`IntervalBins`, so that a window costs
     O(1) per update: intervals are added as their samples arrive and subtracted as they leave.

@@ -747,15 +747,12 @@ class LoadsBatch:
 
     def data(self, k: int) -> dict:
         """Update k's loads message as plain values, in LoadsMessage's field order."""
-        if self._lists is not None:
-            lists, r = self._lists, k
-        elif self._asked < 8:  # the first few: from their own rows
+        if self._lists is None and self._asked < 8:  # the first few: from their own rows
             self._asked += 1
-            lists, r = self._columns(k), 0
-        else:  # many (a sink that reads every update's): the whole batch's at once
+            return self._row_data(k)
+        if self._lists is None:  # many (a sink that reads every update's): the whole batch's at once
             self._lists = self._columns()
-            lists, r = self._lists, k
-        return self._data_of(k, lists, r)
+        return self._data_of(k, self._lists, k)
 
     def _row_data(self, k: int) -> dict:
         """:meth:`data` from update k's own rows (what it does for the first few asked for)."""
