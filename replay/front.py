@@ -54,7 +54,7 @@ from moorwatch.replay.sources import (
     moorwatch_inputs,
 )
 from moorwatch.service.pipeline.inputs import SiteInput, accepted_span, estimate_inputs
-from moorwatch.service.pipeline.protocol import SAMPLES, EncodedSamples
+from moorwatch.service.pipeline.protocol import SAMPLES, EncodedSamples, WireSamples
 
 log = logging.getLogger("moorwatch.replay")
 
@@ -193,6 +193,9 @@ def _handover(samples: list, fed: Any, keep: bool) -> Any:
     """What crosses to the parent of an input's samples: where every one was accepted, their
     count, span and (``keep``: a sink writes them) JSON; else the objects."""
     if samples and fed is not None and not isinstance(fed, BaseException) and not fed.verdicts.any():
+        if isinstance(samples, WireSamples):  # as decoded: the JSON and the first time from the structs
+            return EncodedSamples(len(samples), samples.json() if keep else None, samples.raw[0].time_ns,
+                                  accepted_span(samples, ()))
         return EncodedSamples(len(samples), SAMPLES.dump_json(samples, exclude_none=True) if keep else None,
                               samples[0].time_ns, accepted_span(samples, ()))
     return samples

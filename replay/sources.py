@@ -25,7 +25,7 @@ from moorwatch.model.timebase import NS
 from moorwatch.model.wind import REASONS
 from moorwatch.replay.errors import LogError
 from moorwatch.replay.reader import Record
-from moorwatch.service.pipeline.protocol import SAMPLES, SilenceMessage, SonicSample
+from moorwatch.service.pipeline.protocol import SAMPLES, SilenceMessage, SonicSample, decode_wind_record
 
 ESTIMATOR_REASONS = frozenset(REASONS)
 
@@ -147,9 +147,13 @@ def _one(rec: Record, site: str, kind: str, pending: dict, flush) -> Iterator[In
         yield RejectInput(site, d.get("reason", "?"), d.get("detail", ""), d.get("time_ns"),
                           None if payload is None else payload.encode(), recv, int(d.get("count", 1)))
     elif kind == "wind" and rec.schema == "moorwatch.WindRecord":
-        d = _WindRecord.model_validate_json(rec.data)  # one call for the record (2.3 times faster than per sample)
-        recv = rec.log_time if d.received_ns is None else d.received_ns
-        samples = d.samples
+        fast = decode_wind_record(rec.data)  # one call for the record, by msgspec
+        if fast is not None:
+            samples, received = fast
+        else:  # NaN in a sample, or something wrong: pydantic says what
+            d = _WindRecord.model_validate_json(rec.data)
+            samples, received = d.samples, d.received_ns
+        recv = rec.log_time if received is None else received
         group = pending.get(site)
         if group is not None and group[0] != recv:
             done = flush(site)

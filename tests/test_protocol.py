@@ -1,4 +1,5 @@
-"""The wind message parser: the one-pass fast path gives exactly what the general path gives."""
+"""The wind message parser: the one-pass fast paths (msgspec's, pydantic's) give exactly what
+the general path gives."""
 
 from __future__ import annotations
 
@@ -9,7 +10,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from moorwatch.service.pipeline.protocol import RejectedInput, parse_wind, parse_wind_general
+from moorwatch.service.pipeline.protocol import (
+    SAMPLES,
+    RejectedInput,
+    WireSamples,
+    _WindBlock,
+    decode_wind_record,
+    parse_wind,
+    parse_wind_general,
+)
 
 NUMBERS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**20, 10**20),
                     st.sampled_from(["1.5", "x", "", "NaN"]), st.booleans(), st.none())
@@ -60,6 +69,65 @@ def outcome(parse, payload: bytes):
 @given(messages())
 def test_fast_path_equals_general_path(payload):
     assert outcome(parse_wind, payload) == outcome(parse_wind_general, payload)
+
+
+def _pydantic_fast(payload: bytes):
+    """The pydantic one-pass path alone (what parse_wind takes where msgspec does not)."""
+    try:
+        block = _WindBlock.model_validate_json(payload)
+    except Exception:  # noqa: BLE001 - not this path's message
+        return None
+    return block.sensor, list(block.samples)
+
+
+@settings(max_examples=400, deadline=None)
+@given(messages())
+def test_msgspec_takes_a_subset_of_pydantics_fast_path_to_the_same_values_and_json(payload):
+    """What msgspec's path takes, pydantic's takes too, to the same samples, and the JSON the
+    log holds reads back to them (the same keys as pydantic writes, every value to the bit;
+    msgspec writes 1e16 where pydantic writes 1e+16); what it does not take goes on to
+    pydantic."""
+    try:
+        from moorwatch.service.pipeline.protocol import _WIRE_BLOCK
+        wire = _WIRE_BLOCK.decode(payload)
+    except Exception:  # noqa: BLE001 - msgspec refused it: parse_wind goes on (the test above covers it)
+        return
+    got = _pydantic_fast(payload)
+    assert got is not None, payload
+    samples = WireSamples(wire.samples)
+    assert wire.sensor == got[0]
+    assert [repr(s) for s in samples] == [repr(s) for s in got[1]]
+    theirs = SAMPLES.dump_json(got[1], exclude_none=True)
+    assert [list(d) for d in json.loads(samples.json())] == [list(d) for d in json.loads(theirs)]
+    assert [repr(s) for s in SAMPLES.validate_json(samples.json())] == [repr(s) for s in got[1]]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.fixed_dictionaries(
+    {"time_ns": st.integers(0, 2**63 - 1), "u_m_s": st.floats(allow_nan=False, allow_infinity=False),
+     "v_m_s": st.floats(allow_nan=False, allow_infinity=False), "w_m_s": st.floats(width=32, allow_nan=False,
+                                                                                   allow_infinity=False)},
+    optional={"temperature_k": st.floats(allow_nan=False, allow_infinity=False),
+              "diagnostic": st.integers(0, 2**63 - 1), "valid": st.booleans()}), min_size=1, max_size=8))
+def test_msgspec_reads_every_finite_block_exactly(samples):
+    """Every block of finite samples takes msgspec's path (a WireSamples), to every bit of every
+    value; a logged wind record of them reads back the same way."""
+    payload = json.dumps({"v": 1, "samples": samples}).encode()
+    _, good, bad = parse_wind(payload)
+    assert isinstance(good, WireSamples) and not bad
+    assert [s.model_dump(exclude_none=True) for s in good] == samples
+    assert [repr(s) for s in good] == [repr(s) for s in SAMPLES.validate_python(samples)]
+    back = decode_wind_record(b'{"site": "a", "received_ns": 7, "samples": ' + good.json() + b"}")
+    assert back is not None and back[1] == 7 and back[0] == good
+
+
+def test_wire_samples_pickle_and_compare_as_their_samples():
+    import pickle
+
+    _, good, _ = parse_wind(b'{"samples": [{"time_ns": 5, "u_m_s": 1.5, "v_m_s": 0, "w_m_s": -2e-300}]}')
+    assert isinstance(good, WireSamples)
+    again = pickle.loads(pickle.dumps(good))
+    assert again == good == list(good) and len(again) == 1 and again[0].w_m_s == -2e-300
 
 
 def test_usual_block_takes_the_fast_path_and_keeps_every_value():

@@ -13,22 +13,29 @@ import numpy as np
 
 from moorwatch.model.wind import Fed, SampleBatch, WindEstimator
 from moorwatch.model.wind.sites import feed_sites
-from moorwatch.service.pipeline.protocol import EncodedSamples, SonicSample
+from moorwatch.service.pipeline.protocol import EncodedSamples, SonicSample, WireSamples
 
 _TIME_NS = operator.attrgetter("time_ns")
 _FIELDS = operator.attrgetter("time_ns", "u_m_s", "v_m_s", "w_m_s", "temperature_k", "diagnostic", "valid")
 
 
-def to_batch(samples: list[SonicSample]) -> SampleBatch:
+def to_batch(samples: Sequence[SonicSample]) -> SampleBatch:
     """Valid wire samples as the estimator's :class:`moorwatch.model.wind.SampleBatch`."""
     if not samples:
         return SampleBatch.of([], [], [], [])
-    return _batch_of(_columns(samples))
+    return _batch_of(_columns(_plain(samples)))
 
 
-def _columns(samples: list[SonicSample]) -> tuple[tuple, ...]:
-    """The seven fields of every sample (n > 0), a tuple per field, in one pass (attrgetter and
-    zip in C, no per-sample tuple built in Python)."""
+def _plain(samples: Sequence[SonicSample]) -> Sequence:
+    """Objects with the samples' fields as attributes: the decoded structs of
+    :class:`WireSamples` (no SonicSample made), else the samples themselves."""
+    return samples.raw if isinstance(samples, WireSamples) else samples
+
+
+def _columns(samples: Sequence) -> tuple[tuple, ...]:
+    """The seven fields of every sample (n > 0; SonicSample objects or the structs of
+    :func:`_plain`), a tuple per field, in one pass (attrgetter and zip in C, no per-sample
+    tuple built in Python)."""
     return tuple(zip(*map(_FIELDS, samples), strict=True))
 
 
@@ -49,7 +56,7 @@ def _batch_of(columns: tuple[tuple, ...]) -> SampleBatch:
                        np.array(w, dtype=float), temp, diag, valid)
 
 
-def to_blocks(messages: list[list[SonicSample]]) -> tuple[SampleBatch, list[int]] | None:
+def to_blocks(messages: list[Sequence[SonicSample]]) -> tuple[SampleBatch, list[int]] | None:
     """Several messages' valid wire samples as one :class:`moorwatch.model.wind.SampleBatch`
     and the bounds of each message in it (message k: samples ``bounds[k]:bounds[k + 1]``), for
     :meth:`moorwatch.model.wind.WindEstimator.feed_blocks`, with what :func:`to_batch` gives
@@ -57,7 +64,7 @@ def to_blocks(messages: list[list[SonicSample]]) -> tuple[SampleBatch, list[int]
     missing temperature is NaN there, but only within a message that has one, and NaN fails the
     temperature check: where some samples have a temperature and some do not, None (each
     message through :func:`to_batch`)."""
-    flat = [s for msg in messages for s in msg]
+    flat = [s for msg in messages for s in _plain(msg)]
     if not flat:
         return None
     columns = _columns(flat)
@@ -134,11 +141,11 @@ def accepted_span(samples: Sequence[SonicSample], verdicts: Sequence[str]) -> tu
     if isinstance(samples, EncodedSamples):  # every one accepted (how it is made)
         return samples.span
     if any(verdicts):
-        times = [s.time_ns for s, v in zip(samples, verdicts, strict=True) if not v]
+        times = [s.time_ns for s, v in zip(_plain(samples), verdicts, strict=True) if not v]
         if not times:
             return None
     else:
         if not samples:
             return None
-        times = list(map(_TIME_NS, samples))
+        times = list(map(_TIME_NS, _plain(samples)))
     return min(times), max(times)

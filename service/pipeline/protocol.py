@@ -15,6 +15,7 @@ import math
 from collections.abc import Callable, Iterator, Sequence
 from typing import Annotated, Any, ClassVar, Generic, Literal, TypeVar
 
+import msgspec
 import pydantic_core
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
@@ -378,9 +379,10 @@ SAMPLES = TypeAdapter(list[SonicSample])
 
 class EncodedSamples(Sequence[SonicSample]):
     """A message's valid samples, every one accepted by the estimator (so finite), held as
-    their JSON: ``json`` the bytes of ``SAMPLES.dump_json(samples, exclude_none=True)`` (exact
-    for finite numbers), with their count ``n``, the first sample's time ``first_ns`` and the
-    ``span`` (earliest, latest) of their times (ns). What the replay's front process
+    their JSON: ``json`` the bytes of ``SAMPLES.dump_json(samples, exclude_none=True)``, or of
+    :meth:`WireSamples.json` (either exact for finite numbers), with their count ``n``, the
+    first sample's time ``first_ns`` and the ``span`` (earliest, latest) of their times (ns).
+    What the replay's front process
     (:mod:`moorwatch.replay.front`) hands over instead of the objects: the sinks that log the
     samples take the JSON as it is, and the objects are made from it (validated again, the same
     values) only where something reads them. ``json`` None: not kept (no sink wanted the
@@ -416,6 +418,108 @@ class EncodedSamples(Sequence[SonicSample]):
         return EncodedSamples, (self.n, self.json, self.first_ns, self.span)
 
 
+class _WireSample(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_defaults=True, gc=False):
+    """:class:`SonicSample` as msgspec decodes it, for the fast path of :func:`parse_wind` and of
+    replay's reading of wind records (:class:`WireSamples`). It takes a subset of what
+    SonicSample takes, to the same values: standard JSON only (no NaN or Infinity token, no
+    number beyond a double's range), an integer for an int, a number for a float, true or false
+    for the flag, no unknown field. Anything else fails it and takes pydantic's path, which
+    says what is wrong (tests/test_protocol.py checks the two on generated messages). Encoded,
+    its JSON is what ``SAMPLES.dump_json([sample], exclude_none=True)`` writes (the same keys
+    in the same order, None left out, the shortest digits that read back to the bit) but for
+    an exponent's form (1e16 where pydantic writes 1e+16)."""
+
+    time_ns: Annotated[int, msgspec.Meta(ge=0, le=INT64_MAX)]
+    u_m_s: float
+    v_m_s: float
+    w_m_s: float
+    temperature_k: float | None = None
+    diagnostic: Annotated[int, msgspec.Meta(ge=0, le=INT64_MAX)] | None = None
+    valid: bool | None = None
+
+
+class _WireBlock(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """:class:`_WindBlock` as msgspec decodes it (see :class:`_WireSample`)."""
+
+    v: Annotated[int, msgspec.Meta(ge=1, le=1)] = VERSION
+    sensor: str | None = None
+    samples: Annotated[list[_WireSample], msgspec.Meta(min_length=1, max_length=MAX_SAMPLES)]
+
+
+class _WireRecord(msgspec.Struct, frozen=True):
+    """A logged ``moorwatch.WindRecord`` as msgspec decodes it (see :class:`_WireSample`; its
+    other fields, such as the site, left out)."""
+
+    samples: list[_WireSample]
+    received_ns: int | None = None
+
+
+_WIRE_BLOCK = msgspec.json.Decoder(_WireBlock)
+_WIRE_RECORD = msgspec.json.Decoder(_WireRecord)
+_WIRE_ENCODER = msgspec.json.Encoder()
+
+
+class WireSamples(Sequence[SonicSample]):
+    """A message's valid samples as the fast path decoded them: ``raw``, :class:`_WireSample`
+    structs (time ns, velocities m/s, temperature K, diagnostic word, flag, as SonicSample's).
+    The estimator's arrays are made from them
+    (:func:`moorwatch.service.pipeline.inputs.to_batch`) and the MCAP log's JSON encoded from
+    them (:meth:`json`), neither through a pydantic object; an item read is the
+    :class:`SonicSample` (validated once, from that JSON: the same values)."""
+
+    __slots__ = ("raw", "_json", "_items")
+
+    def __init__(self, raw: list[_WireSample]):
+        self.raw = raw
+        self._json: bytes | None = None
+        self._items: list[SonicSample] | None = None
+
+    def json(self) -> bytes:
+        """The samples' JSON, as :class:`_WireSample` says (encoded once)."""
+        if self._json is None:
+            self._json = _WIRE_ENCODER.encode(self.raw)
+        return self._json
+
+    def items(self) -> list[SonicSample]:
+        """The samples as :class:`SonicSample` objects (made on first use)."""
+        if self._items is None:
+            self._items = SAMPLES.validate_json(self.json())
+        return self._items
+
+    def __len__(self) -> int:
+        return len(self.raw)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        return self.items()[i]
+
+    def __iter__(self) -> Iterator[SonicSample]:
+        return iter(self.items())
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, Sequence) and not isinstance(other, (str, bytes)):
+            return list(self) == list(other)
+        return NotImplemented
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        return f"WireSamples(n={len(self.raw)})"
+
+    def __reduce__(self):
+        return WireSamples, (self.raw,)
+
+
+def decode_wind_record(data: bytes) -> tuple[WireSamples, int | None] | None:
+    """A logged wind record's samples and receive time (ns since the Unix epoch, None where the
+    record has none) on the fast path of :class:`_WireSample`; None where that path does not
+    take it (the caller then validates it with pydantic, which says what is wrong)."""
+    try:
+        rec = _WIRE_RECORD.decode(data)
+    except msgspec.MsgspecError:
+        return None
+    return WireSamples(rec.samples), rec.received_ns
+
+
 class _WindBlock(_Input):
     """The usual wind message, samples typed, for the one-pass fast path of :func:`parse_wind`."""
 
@@ -424,18 +528,26 @@ class _WindBlock(_Input):
     samples: list[SonicSample] = Field(min_length=1, max_length=MAX_SAMPLES)
 
 
-def parse_wind(payload: bytes) -> tuple[str | None, list[SonicSample], list[tuple[int, str]]]:
+def parse_wind(payload: bytes) -> tuple[str | None, Sequence[SonicSample], list[tuple[int, str]]]:
     """Decode a wind message. Returns the sensor name (or None), the valid samples and, for
     each invalid sample, (index, detail) (the detail '' past the first
     :data:`EXPLAINED_SAMPLES`). Raises :class:`RejectedInput` for a message that is
     unusable as a whole (too large, not JSON, wrong envelope).
 
-    A well-formed block is parsed and validated in one pass (pydantic's JSON parser); anything
-    else takes the general path (:func:`parse_wind_general`), which gives the same result for
-    it and finds out which sample is wrong and why (tests/test_protocol.py checks the two
-    against each other on generated messages)."""
+    A well-formed block in standard JSON is parsed and validated in one pass by msgspec
+    (:class:`_WireSample`; the valid samples then as :class:`WireSamples`), one with NaN or
+    infinities in one pass by pydantic's JSON parser; anything else takes the general path
+    (:func:`parse_wind_general`), which gives the same result for it and finds out which
+    sample is wrong and why (tests/test_protocol.py checks the three against each other on
+    generated messages)."""
     if len(payload) > MAX_MESSAGE_BYTES:
         raise RejectedInput("oversized", f"message of {len(payload)} bytes, expected at most {MAX_MESSAGE_BYTES}")
+    try:  # the usual block, in standard JSON: msgspec, 4 times as fast as pydantic's parser
+        wire = _WIRE_BLOCK.decode(payload)
+    except msgspec.MsgspecError:
+        pass
+    else:
+        return wire.sensor, WireSamples(wire.samples), []
     try:
         block = _WindBlock.model_validate_json(payload)
     except ValidationError:

@@ -25,6 +25,7 @@ from moorwatch.service.pipeline.protocol import (
     EstimateMessage,
     LoadsMessage,
     SonicSample,
+    WireSamples,
     schemas,
 )
 from moorwatch.service.pipeline.scene import SCENE_UPDATE_SCHEMA, SceneState, scene_update
@@ -176,6 +177,8 @@ class McapSink:
         # the samples are finite (the estimator accepted them): pydantic's JSON is exact
         if isinstance(samples, EncodedSamples) and samples.json is not None:  # that JSON, made by the replay's front
             enc, first = samples.json, samples.first_ns
+        elif isinstance(samples, WireSamples):  # as decoded: the same JSON, from the structs
+            enc, first = samples.json(), samples.raw[0].time_ns
         else:
             enc, first = SAMPLES.dump_json(samples, exclude_none=True), samples[0].time_ns
         body = b'{"site": ' + json.dumps(site).encode() + b', "received_ns": ' + str(int(recv_ns)).encode() + \
