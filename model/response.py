@@ -67,7 +67,7 @@ def frequency_grid(omega_modes_rad_s: Array, zeta_modes: Array, omega_min_rad_s:
     # the auxiliary points on which N(w) is integrated: a log grid and a sinh cluster per peak
     # (each feature of rho resolved), merged where closer than a relative 1e-9
     base = _log_grid(omega_min_rad_s, omega_max_rad_s, n_base)
-    pts = w[:, None] + b[:, None] * np.sinh(a[:, None] * np.linspace(-1.0, 1.0, n_peak))  # (peaks, n_peak)
+    pts = w[:, None] + b[:, None] * np.sinh(a[:, None] * _unit_steps(n_peak))  # (peaks, n_peak)
     x = np.sort(np.concatenate([base, pts[(pts > omega_min_rad_s) & (pts < omega_max_rad_s)],
                                 [omega_min_rad_s, omega_max_rad_s]]))
     x = x[np.concatenate([[True], np.diff(x) > 1e-9 * x[1:]])]
@@ -87,6 +87,14 @@ def frequency_grid(omega_modes_rad_s: Array, zeta_modes: Array, omega_min_rad_s:
     grid = np.interp(np.linspace(0.0, n_of_x[-1], n + 1), n_of_x, x)
     grid[[0, -1]] = omega_min_rad_s, omega_max_rad_s  # the ends exact
     return grid
+
+
+@functools.lru_cache(maxsize=16)
+def _unit_steps(n: int) -> Array:
+    """``np.linspace(-1, 1, n)`` (read-only: shared between calls)."""
+    g = np.linspace(-1.0, 1.0, n)
+    g.flags.writeable = False
+    return g
 
 
 @functools.lru_cache(maxsize=16)

@@ -180,3 +180,10 @@ def test_a_batch_of_loads_messages_encodes_to_each_validated_message_byte_for_by
     assert rows[:n] == rows[n:2 * n] == rows[2 * n:]
     for k in range(3 * n):
         assert big.validity(k) == {c["component"]: c["linear_valid"] for c in big.data(k)["components"]}
+    # and each component alone (what an alert reads) is the data's entry, NaN and None included
+    fresh = LoadsBatch(batch_pipes, estimates, winds, static, cols, central, band_lo, band_hi, arr(2e4), has, limits)
+    for k in range(n):
+        for c in batch.data(k)["components"]:
+            assert repr(batch.component(k, c["component"])) == repr(c)
+            assert repr(fresh.component(k, c["component"])) == repr(fresh.data(k)["components"][
+                batch_pipes[k].component_index[c["component"]]])

@@ -223,16 +223,28 @@ class MessageRecord(Generic[M]):
 class LoadsRecord(MessageRecord[LoadsMessage]):
     """A :class:`LoadsMessage` as a :class:`MessageRecord` (nine components' dicts cost about 25
     us, their validation 26 us, their JSON 20 us: none of it where nothing reads them).
-    ``validity``: what gives :meth:`valid_by_component` without the data, if anything."""
+    ``validity``: what gives :meth:`valid_by_component` without the data, if anything;
+    ``component``: what gives :meth:`component` without the data (a component's name in, its
+    dict out), if anything."""
 
-    __slots__ = ("_validity",)
+    __slots__ = ("_validity", "_component")
     model = LoadsMessage
 
     def __init__(self, data: dict[str, Any] | None = None, *, site: str | None = None, time_ns: int | None = None,
                  source: Callable[[], dict[str, Any]] | None = None, encoder: Callable[[], bytes] | None = None,
-                 validity: Callable[[], dict[str, bool]] | None = None):
+                 validity: Callable[[], dict[str, bool]] | None = None,
+                 component: Callable[[str], dict[str, Any]] | None = None):
         super().__init__(data, site=site, time_ns=time_ns, source=source, encoder=encoder)
         self._validity = validity
+        self._component = component
+
+    def component(self, name: str) -> dict[str, Any] | None:
+        """The component ``name``'s entry of the data's ``components`` (a :class:`ComponentLoad`'s
+        fields as plain values; None where the message has no such component), from the data
+        where it is made, else without it."""
+        if self._data is None and self._component is not None:
+            return self._component(name)
+        return next((c for c in self.data["components"] if c["component"] == name), None)
 
     def valid_by_component(self) -> dict[str, bool]:
         """Each component's ``linear_valid`` by its name (what the scene colours by), from the

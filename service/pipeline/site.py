@@ -167,6 +167,7 @@ class SitePipeline:
             raise ConfigError(f"site {s.site!r}: limits name components {unknown} that the model does not "
                               f"have; expected some of {names}")
         self.components = names
+        self.component_index = {n: i for i, n in enumerate(names)}
         tension = dict(zip(names, s.structure.output_tension_only.tolist(), strict=True))
         o = len(names)
         self.conditions = s.rules or default_rules(s.site, s.structure, s.limits)
@@ -266,7 +267,6 @@ class SitePipeline:
         if not transitions:
             return []
         site = self.settings.site
-        comps = {c["component"]: c for c in loads.data["components"]} if loads is not None else {}
         states = self.bank.states
         out = []
         # criticals first: where a condition's warning and critical change in the same update, a
@@ -275,7 +275,8 @@ class SitePipeline:
         for t in sorted(transitions, key=lambda t: t.rule.severity != "critical"):
             crit = self._critical_of.get(t.identity)
             inh = crit is not None and inhibited(t.rule.severity, states[crit].state)
-            msg = alert_message(site, t, comps.get(t.rule.component), self.settings.exposure_s, inhibited=inh)
+            comp = loads.component(t.rule.component) if loads is not None else None
+            msg = alert_message(site, t, comp, self.settings.exposure_s, inhibited=inh)
             out.append(self._silenced(msg) if self.silences else msg)
         return out
 
@@ -620,7 +621,8 @@ def loads_records(pipes: list[SitePipeline], estimates: list[WindEstimate], wind
     read (:class:`LoadsBatch`)."""
     batch = LoadsBatch(pipes, estimates, winds, static, cols, central, band_lo, band_hi, emax, has, limits)
     return [LoadsRecord(site=p.settings.site, time_ns=e.time_ns, source=functools.partial(batch.data, k),
-                        encoder=functools.partial(batch.json, k), validity=functools.partial(batch.validity, k))
+                        encoder=functools.partial(batch.json, k), validity=functools.partial(batch.validity, k),
+                        component=functools.partial(batch.component, k))
             for k, (p, e) in enumerate(zip(pipes, estimates, strict=True))]
 
 
@@ -740,6 +742,32 @@ class LoadsBatch:
         return (static[rows].tolist(), cols.rms[rows].tolist(), cols.design[rows].tolist(),
                 cols.upcrossing_rate_hz[rows].tolist(), limit, p_over, p_slack, now_over, now_slack,
                 emax[rows].tolist(), cols.linear_valid[rows].tolist(), *bands)
+
+    def component(self, k: int, name: str) -> dict:
+        """Update k's component ``name`` as :meth:`data` holds it (the same plain values), from
+        the arrays alone: what an alert message reads of its component (its band, limit, unit
+        and validity), without the other components' dicts."""
+        static, cols, central, band_lo, band_hi, emax, has, limits = self._arrays
+        p = self.pipes[k]
+        i = p.component_index[name]
+        over, line = bool(has[k, i]), bool(p.tension[i])
+        st, rms, ok = float(static[k, i]), float(cols.rms[k, i]), bool(cols.linear_valid[k, i])
+        units = p.settings.structure.output_units
+
+        def band(j: int) -> tuple[float, float] | None:
+            return (float(band_lo[j][k, i]), float(band_hi[j][k, i])) if (over if j % 2 == 0 else line) else None
+
+        return {"component": name, "unit": units[i], "static": st, "rms": rms, "design": float(cols.design[k, i]),
+                "upcrossing_rate_hz": float(cols.upcrossing_rate_hz[k, i]),
+                "limit": float(limits[k, i]) if over else None,
+                "p_overload": float(central[0][k, i]) if over else None,
+                "p_slack": float(central[1][k, i]) if line else None,
+                "p_overload_now": float(central[2][k, i]) if over else None,
+                "p_slack_now": float(central[3][k, i]) if line else None,
+                "expected_max": float(emax[k, i]), "linear_valid": ok,
+                "validity": None if ok else _validity(st, rms, units[i], p.settings.k_design),
+                "p_overload_band": band(0), "p_slack_band": band(1), "p_overload_now_band": band(2),
+                "p_slack_now_band": band(3)}
 
     def validity(self, k: int) -> dict[str, bool]:
         """Update k's ``linear_valid`` by component (what :meth:`data` holds), from the arrays."""
