@@ -15,13 +15,16 @@ rerun at every update, compared component by component.
 ``--case foreign``: a log of another recorder instead, one sample per message on /anemometer
 (ROS-like JSON, fields mapped by --fields), replayed with --topic; ``--case sites``: a log of
 ``--sites`` sites (default 20) at once, whose figure is the aggregate rate (site-seconds per
-wall second). ``--baseline DIR`` runs every phase a second time with the code of another
-checkout (its own .venv), printed beside. ``--study N``: a study of N copies of the generated
-own log (``moorwatch study``) one after another in one process (the baseline), then on a Dask
-LocalCluster of 1 and of 2 workers, side by side.
+wall second); with ``--against LOG`` (a one-site log, e.g. the own case's ``--keep``) the two
+replays alternate ``--rounds`` times in fresh processes, each's rate (accepted samples / 20 Hz
+per wall second) beside the other's in the same run. ``--baseline DIR`` runs every phase a
+second time with the code of another checkout (its own .venv), printed beside. ``--study N``:
+a study of N copies of the generated own log (``moorwatch study``) one after another in one
+process (the baseline), then on a Dask LocalCluster of 1 and of 2 workers, side by side.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_replay.py [--hours 24] [--check-minutes 20]
         [--case own|foreign|sites] [--sites 20] [--baseline /tmp/before] [--study 4 --hours 2]
+        [--case sites --against /tmp/day.mcap --rounds 3]
 """
 
 from __future__ import annotations
@@ -247,6 +250,24 @@ def study_bench(log: Path, copies: int, hours: float, tmp: Path) -> None:
               f"{'' if got == ref else '  (study DIFFERS)'}", flush=True)
 
 
+def alternate(sites_log: Path, one_log: Path, rounds: int, n_sites: int) -> None:
+    """``--against``: the many-site log and a one-site log replayed in turn, ``rounds`` times,
+    each in a fresh process; the rate of each is site-seconds of event time (accepted samples
+    at 20 Hz) per wall second, and the ratio is of the two medians."""
+    import statistics
+
+    print(f"alternating with a one-site log ({one_log}), {rounds} rounds, site-seconds per wall second:")
+    rates: dict[str, list[float]] = {"sites": [], "one": []}
+    for k in range(rounds):
+        for name, log in (("sites", sites_log), ("one", one_log)):
+            r = run_phase("replay", log)
+            rates[name].append(r["samples"] / 20.0 / r["wall_s"])
+        print(f"  round {k + 1}: {n_sites} sites {rates['sites'][-1]:8,.0f}   one site {rates['one'][-1]:8,.0f}",
+              flush=True)
+    a, b = statistics.median(rates["sites"]), statistics.median(rates["one"])
+    print(f"  median: {n_sites} sites {a:,.0f}, one site {b:,.0f}: {a / b:.2f} of one site's rate")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hours", type=float, default=None, help="event hours (default 24, foreign 3, sites 1)")
@@ -256,6 +277,8 @@ def main() -> None:
     ap.add_argument("--baseline", type=Path, help="another checkout whose code runs each phase too")
     ap.add_argument("--keep", type=Path, help="keep the generated log here (and reuse it if present)")
     ap.add_argument("--study", type=int, metavar="N", help="a study of N copies of the own log on Dask")
+    ap.add_argument("--against", type=Path, help="--case sites: a one-site log replayed in alternation")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds of --against (default 3)")
     ap.add_argument("--phase", help=argparse.SUPPRESS)
     ap.add_argument("--log", help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
@@ -304,6 +327,8 @@ def main() -> None:
             child = f"{r['front_rss_mb']:9.0f}" if r.get("front_rss_mb") else f"{'-':>9s}"
             print(f"{name:28s} {r['wall_s']:8.1f} {gen['event_s'] / r['wall_s']:12,.0f} {r['wall_s'] / raw:7.1f} "
                   f"{r['maxrss_mb']:12.0f} {child} {r['samples']:9d} {r.get('loads', 0):7d} {r.get('alerts', 0):7d}")
+        if args.case == "sites" and args.against:
+            alternate(log, args.against, args.rounds, args.sites)
         if args.case == "own" and args.check_minutes > 0:
             c = check(log, args.check_minutes)
             print(f"shortcut vs exact rerun over {c['updates']} updates ({c['wall_s']:.0f} s): largest relative "
