@@ -218,13 +218,24 @@ def complex_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array
     system, A = [[0, I], [-Lambda, -Phi^T C Phi]], is diagonalised once (A V = V diag(mu),
     :func:`complex_modes`, or ``modes`` when the caller has them); then
 
-        H(w) = sum_k (Q Phi psi_k) (psi_k^T Phi^T P) / (a_k (i w - mu_k))  (+ residual),
+        H(w) = sum_k g_k / (i w - mu_k)  (+ residual),  g_k = (Q Phi psi_k) (psi_k^T Phi^T P) / a_k,
 
     psi_k the displacement half of V's column k and a_k = psi_k^T (2 mu_k I + Phi^T C Phi)
     psi_k. Lambda and Phi^T C Phi are symmetric, so the left eigenvector of mu_k is
     [(mu_k I + Phi^T C Phi) psi_k; psi_k] and a_k its product with V's column: V^-1 B without
     a solve (Tisseur and Meerbergen, 'The quadratic eigenvalue problem', SIAM Review 2001,
     3.4). Equal to :func:`coupled_modal_frf` to rounding while no two poles nearly coincide.
+
+    A is real, so its complex poles come in conjugate pairs with conjugate g_k, and each pair's
+    two terms are one real-coefficient term over the pair's real quadratic,
+
+        g/(i w - mu) + conj(g)/(i w - conj mu) = (2 Re(g) i w - 2 Re(g conj mu)) / d(w),
+        d(w) = |mu|^2 - w^2 + 2 i w s,  s = -Re mu,
+
+    (a real pole's g is real: g (-mu - i w) / (w^2 + mu^2)). So H is a real matrix of
+    coefficients (n_out n_in, 2m) times a complex one of functions of w (2m, n_w), each
+    function's 1/d formed in real arithmetic: one real product of half the complex one's
+    operations.
 
     The result has the module's shape (n_w, n_out, n_in), with frequency the fastest-varying
     axis in memory (a transposed view): element-wise work over frequency, as the analysis
@@ -234,13 +245,37 @@ def complex_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array
     mu, v = modes if modes is not None else complex_modes(omega_n, modal_damping)
     psi = v[:nm]  # (m, 2m)
     a = 2.0 * mu * np.einsum("ij,ij->j", psi, psi) + np.einsum("ij,ij->j", psi, modal_damping @ psi)
-    vin = (psi.T @ pi) / a[:, None]  # (2m, n_in): V^-1 B by the left eigenvectors
-    vout = qo @ psi  # (n_out, 2m)
+    up = np.flatnonzero(mu.imag > 0)  # one pole of each conjugate pair
+    real = np.flatnonzero(mu.imag == 0)
+    sel = np.concatenate([up, real])
+    vin = (psi[:, sel].T @ pi) / a[sel, None]  # (K, n_in): V^-1 B by the left eigenvectors
+    vout = qo @ psi[:, sel]  # (n_out, K)
+    g = (vout[:, None, :] * vin.T[None, :, :]).reshape(-1, sel.size)  # (n_out n_in, K)
+    nu, nr = up.size, real.size
+    mu_up, mu_re = mu[up], mu[real].real
+    coef = np.empty((g.shape[0], 2 * nu + nr))
+    coef[:, :nu] = 2.0 * g[:, :nu].real  # times i w / d
+    coef[:, nu : 2 * nu] = -2.0 * (g[:, :nu] * mu_up.conj()).real  # times 1 / d
+    coef[:, 2 * nu :] = g[:, nu:].real  # times 1 / (i w - mu), a real pole
     w = np.asarray(omega_rad_s, float)
-    poles = np.subtract(1j * w[None, :], mu[:, None])  # (2m, n_w): 1 / (i w - mu_k), in place
-    np.reciprocal(poles, out=poles)
-    g = (vout[:, None, :] * vin.T[None, :, :]).reshape(-1, 2 * nm)  # (n_out n_in, 2m)
-    out = (g @ poles).reshape(qo.shape[0], pi.shape[1], w.size)
+    fn = np.empty((2 * nu + nr, w.size), complex)
+    fv = fn.view(float)  # (K', 2 n_w): real and imaginary parts interleaved
+    re = (mu_up.real**2 + mu_up.imag**2)[:, None] - w * w  # Re d (nu, n_w)
+    im = (-2.0 * mu_up.real)[:, None] * w  # Im d
+    den = re * re
+    den += im * im
+    np.reciprocal(den, out=den)
+    re *= den  # Re(1/d) = Re d / |d|^2
+    im *= den  # -Im(1/d)
+    fv[nu : 2 * nu, 0::2] = re
+    np.negative(im, out=fv[nu : 2 * nu, 1::2])
+    np.multiply(im, w, out=fv[:nu, 0::2])  # i w / d = w (-Im(1/d)) + i w Re(1/d)
+    np.multiply(re, w, out=fv[:nu, 1::2])
+    if nr:
+        dr = 1.0 / (w * w + (mu_re**2)[:, None])  # (nr, n_w)
+        np.multiply(-mu_re[:, None], dr, out=fv[2 * nu :, 0::2])
+        np.multiply(-w, dr, out=fv[2 * nu :, 1::2])
+    out = (coef @ fv).view(complex).reshape(qo.shape[0], pi.shape[1], w.size)
     if residual is not None:
         out += residual[:, :, None]  # in place: the product is a new array
     return out.transpose(2, 0, 1)

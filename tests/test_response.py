@@ -41,6 +41,29 @@ def test_single_dof_under_white_noise_matches_closed_form(chain):
         math.pi * s0 / (2 * m * c), rel=2e-3)
 
 
+def test_complex_modes_with_overdamped_and_light_modes_equal_direct_solve(chain):
+    """An overdamped mode (two real poles) beside a lightly damped one (a conjugate pair): the
+    complex-mode sum's real-pole terms and its conjugate-pair terms, each against the direct
+    solve and the coupled modal method, over a grid through both."""
+    s = prepare(spec_of(chain(masses_kg=(2.0, 1.0), springs_n_m=(800.0, 300.0, 0.0),
+                              damping=[(0, 400.0), (1, 0.4)])))
+    lam, phi = np.linalg.eigh(np.linalg.inv(np.linalg.cholesky(s.m)) @ s.k_struct
+                              @ np.linalg.inv(np.linalg.cholesky(s.m)).T)
+    phi = np.linalg.solve(np.linalg.cholesky(s.m).T, phi)  # M-normalised
+    cm = phi.T @ s.c_struct @ phi
+    mu, _ = rsp.complex_modes(np.sqrt(lam), cm)
+    assert np.count_nonzero(mu.imag == 0) == 2 and np.count_nonzero(mu.imag > 0) == 1
+    w = np.geomspace(1e-2, 1e3, 400)
+    p = np.eye(2)
+    q = np.vstack([np.eye(2), s.output_rows])
+    h_dir = rsp.direct_frf(s.k_struct, s.m, s.c_struct, p, q, w)
+    h_cpl = rsp.coupled_modal_frf(np.sqrt(lam), cm, phi, p, q, w)
+    h_cx = rsp.complex_modal_frf(np.sqrt(lam), cm, phi, p, q, w)
+    scale = np.abs(h_dir).max(axis=(0, 1), keepdims=True)
+    assert np.max(np.abs(h_cx - h_dir) / scale) < 1e-10
+    assert np.max(np.abs(h_cx - h_cpl) / scale) < 1e-10
+
+
 @pytest.fixture(scope="module")
 def system(default_structure):
     s = default_structure
