@@ -17,7 +17,9 @@ that drifts into new speeds (one site's does) then computes no table node inside
 
 ``--mcap``: the worker writes the MCAP log as ``serve`` does too (its default sink: every record
 encoded by the worker and handed to the writer's child process, the scene of every site's
-structure kept up to date), so that the figure is serve's worker's whole cost per update.
+structure kept up to date), so that the figure is serve's worker's whole cost per update (a
+baseline from before the writer's child process: its MCAP sink as its serve ran it, in the
+worker's process).
 
 Printed per site update: the median burst's CPU and the lowest (the machine's interference only
 ever adds). ``--baseline DIR``: the same measurement with another checkout's code (its own
@@ -235,8 +237,11 @@ def measure(args) -> None:
         from moorwatch.service.pipeline.sinks import McapSink
 
         mcap_dir = tempfile.TemporaryDirectory()
-        sinks.append(McapSink(Path(mcap_dir.name) / "burst.mcap", background=True,
-                              structures={s: p.settings.structure for s, p in pipes.items()}))
+        path, structures = Path(mcap_dir.name) / "burst.mcap", {s: p.settings.structure for s, p in pipes.items()}
+        try:
+            sinks.append(McapSink(path, background=True, structures=structures))
+        except TypeError:  # a baseline from before background writing: its serve wrote the log in the worker
+            sinks.append(McapSink(path, structures=structures))
     mon = Monitor(pipes, sinks)
     rng = np.random.default_rng(1)
     total = fill + args.bursts * (2 if args.stages else 1)
