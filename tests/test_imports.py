@@ -93,6 +93,29 @@ def test_the_background_mcap_writer_starts_on_mcap_alone():
     assert _graph()["moorwatch.service.pipeline.mcapfile"] == set()
 
 
+def test_the_replay_front_process_imports_no_scipy():
+    """The replay's front process (the scan, the records' validation, every site's estimator)
+    imports none of scipy: scipy.fft alone is 25 MB of resident memory and 0.19 s, which the
+    replay's two processes together cannot spare under issue 15's 150 MB."""
+    code = (
+        "import sys\n"
+        "import numpy as np\n"
+        "import moorwatch.replay.front\n"
+        "from moorwatch.model.wind import NS, SampleBatch, WindEstimator\n"
+        "est = WindEstimator('s', 20.0, window_s=60.0, scale_every_s=30.0)\n"
+        "rng, t0, scales = np.random.default_rng(1), 1_800_000_000 * NS, 0\n"
+        "for k in range(240):  # four minutes of one-second blocks: estimates and integral scales\n"
+        "    t = t0 + (k * 20 + np.arange(20)) * (NS // 20)\n"
+        "    u = 10.0 + np.cumsum(rng.standard_normal(20)) * 0.1\n"
+        "    v, w = rng.standard_normal(20) * 0.3, rng.standard_normal(20) * 0.2\n"
+        "    fed = est.feed(SampleBatch(t.astype(np.int64), u, v, w))\n"
+        "    scales += sum(e.integral_time_s is not None for e in fed.estimates)\n"
+        "print(scales > 0, sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "True []"
+
+
 def test_every_package_is_installed_under_the_one_import_name():
     """pyproject.toml lists every folder with an __init__.py as moorwatch.<folder path>, so that
     a wheel holds them all and nothing else."""

@@ -308,3 +308,41 @@ def test_an_outage_is_kept_and_flagged_while_a_window_holds_it():
     flagged = [e for e in out if "gap" in e.flags]
     assert flagged and all(e.start_ns < b and e.time_ns > a for e in flagged)
     assert "gap" not in out[-1].flags
+
+
+def test_next_fast_len_is_scipys_for_real_transforms():
+    """The integral scales' FFT length (numpy's FFT, so that the replay's front process need not
+    import scipy) is scipy.fft.next_fast_len(n, real=True): the smallest 2^a 3^b 5^c >= n."""
+    import scipy.fft
+
+    from moorwatch.model.wind.scales import next_fast_len
+
+    ns = [*range(1, 5000), *np.random.default_rng(3).integers(5000, 10**7, 400).tolist(), 2**40 + 1]
+    assert [next_fast_len(n) for n in ns] == [scipy.fft.next_fast_len(n, real=True) for n in ns]
+
+
+def test_the_integral_scale_is_the_direct_sums_autocorrelation():
+    """The FFT's autocorrelation (zero-padded to next_fast_len, gaps excluded pair by pair) is the
+    direct sum over pairs, on a record with gaps: the integral time from either the same to
+    rounding."""
+    from moorwatch.model.wind.scales import integral_scale
+
+    rng = np.random.default_rng(5)
+    m, rate = 3000, 20.0
+    x = np.convolve(rng.standard_normal(m + 40), np.exp(-np.arange(40) / 8.0), "valid")[:m]
+    have = np.ones(m, bool)
+    have[700:760] = have[2000:2013] = False
+    idx = np.flatnonzero(have)
+    t = (idx * (NS / rate)).astype(np.int64)
+    xyz = np.column_stack([x[idx], np.zeros(idx.size), np.zeros(idx.size)])
+    got = integral_scale(t, xyz, np.eye(3), 10.0, rate, m / rate)
+    # the reference: the mean over the samples present, each lag's products over the pairs present
+    d = np.where(have, x - x[have].mean(), 0.0)
+    h = have.astype(float)
+    lags = np.arange(m // 2)
+    acf = np.array([d[: m - k] @ d[k:] / max(h[: m - k] @ h[k:], 1.0) for k in lags])
+    acf /= acf[0]
+    k0 = int(np.flatnonzero(acf <= 0.0)[0])
+    want = float(np.trapezoid(acf[: k0 + 1], dx=1.0 / rate))
+    assert got[0] == pytest.approx(want, rel=1e-12)
+    assert got[1] == pytest.approx(10.0 * want, rel=1e-12)

@@ -5,11 +5,29 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.fft
 from numpy.typing import NDArray
 
 from moorwatch.model.timebase import NS
 from moorwatch.model.wind.samples import Array
+
+
+def next_fast_len(n: int) -> int:
+    """The smallest 2^a 3^b 5^c >= ``n`` (n >= 1): a length whose real FFT pocketfft does fast,
+    as ``scipy.fft.next_fast_len(n, real=True)`` gives it (tests/test_wind.py compares them).
+    numpy's FFT (pocketfft too: the same transforms to the bit) instead of scipy's: importing
+    scipy.fft costs 25 MB of resident memory and 0.19 s, in the replay's front process, which
+    needs nothing else of scipy."""
+    best = 1 << max(n - 1, 0).bit_length()  # the power of two
+    p5 = 1
+    while p5 < best:
+        p35 = p5
+        while p35 < best:
+            # the smallest power of two that takes p35 to n or beyond
+            q = p35 << max(0, (-(-n // p35) - 1).bit_length())
+            best = min(best, q)
+            p35 *= 3
+        p5 *= 5
+    return best
 
 
 def integral_scale(t: NDArray[np.int64], xyz: Array, rotation: Array, speed_m_s: float, rate_hz: float,
@@ -33,14 +51,14 @@ def integral_scale(t: NDArray[np.int64], xyz: Array, rotation: Array, speed_m_s:
     have[idx] = 1.0
     x -= (x * have).sum() / have.sum() * have
     maxlag = m // 2
-    nfft = scipy.fft.next_fast_len(m + maxlag, real=True)  # no wrap-around up to maxlag
-    fx = scipy.fft.rfft(x, nfft)
-    num = scipy.fft.irfft(fx * np.conj(fx), nfft)[:maxlag]
+    nfft = next_fast_len(m + maxlag)  # no wrap-around up to maxlag
+    fx = np.fft.rfft(x, nfft)
+    num = np.fft.irfft(fx * np.conj(fx), nfft)[:maxlag]
     if len(t) == m:  # no gaps: the number of pairs at lag k is m - k
         pairs = m - np.arange(maxlag, dtype=float)
     else:
-        fh = scipy.fft.rfft(have, nfft)
-        pairs = scipy.fft.irfft(fh * np.conj(fh), nfft)[:maxlag]
+        fh = np.fft.rfft(have, nfft)
+        pairs = np.fft.irfft(fh * np.conj(fh), nfft)[:maxlag]
     acf = num / np.maximum(pairs, 1.0)
     acf = acf / acf[0]
     below = np.flatnonzero(acf <= 0.0)
