@@ -243,13 +243,13 @@ def complex_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array
     qo, pi = _modal_io(phi, p, q)
     nm = omega_n.size
     mu, v = modes if modes is not None else complex_modes(omega_n, modal_damping)
-    psi = v[:nm]  # (m, 2m)
-    a = 2.0 * mu * np.einsum("ij,ij->j", psi, psi) + np.einsum("ij,ij->j", psi, modal_damping @ psi)
     up = np.flatnonzero(mu.imag > 0)  # one pole of each conjugate pair
     real = np.flatnonzero(mu.imag == 0)
     sel = np.concatenate([up, real])
-    vin = (psi[:, sel].T @ pi) / a[sel, None]  # (K, n_in): V^-1 B by the left eigenvectors
-    vout = qo @ psi[:, sel]  # (n_out, K)
+    psi = v[:nm, sel]  # (m, K): the displacement half of the poles summed
+    a = 2.0 * mu[sel] * np.einsum("ij,ij->j", psi, psi) + np.einsum("ij,ij->j", psi, modal_damping @ psi)
+    vin = (psi.T @ pi) / a[:, None]  # (K, n_in): V^-1 B by the left eigenvectors
+    vout = qo @ psi  # (n_out, K)
     g = (vout[:, None, :] * vin.T[None, :, :]).reshape(-1, sel.size)  # (n_out n_in, K)
     nu, nr = up.size, real.size
     mu_up, mu_re = mu[up], mu[real].real
