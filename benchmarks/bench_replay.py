@@ -8,7 +8,10 @@ peak resident memory is its own:
   replay   `replay` with no output sink (estimates, loads, probabilities and alerts computed);
   replay+  the same writing the replay's own MCAP log (the `--out` case).
 "peak RSS MB" is the replaying process's; "child MB" the peak of the replay's front process
-(the scan and the estimators on the other core: moorwatch.replay.front), where one ran.
+(the scan and the estimators on the other core: moorwatch.replay.front), where one ran; "all
+RSS" and "all PSS" the peaks of the sums over the phase's processes (the replay and its
+children, sampled every 0.1 s) of their resident memory and of their proportional share of it
+(PSS: a shared library's pages counted once, divided among the processes that map them).
 Then the shortcut's accuracy: a slice replayed with the response table and with the exact
 rerun at every update, compared component by component.
 
@@ -160,9 +163,14 @@ def phase(name: str, log: str, out: str | None) -> dict:
         from moorwatch.service.pipeline.sinks import McapSink
 
         sinks = []
-        if out:  # as `replay --out` writes it: in a child process, where the code has one
+        if out:  # as `replay --out` writes it (in a child process or in this one, as that code decides)
             try:
-                sinks = [McapSink(out, background=True)]
+                from moorwatch.replay.run import out_in_child
+            except ImportError:  # a baseline from before the choice: a child process where it has one
+                def out_in_child(paths, speed):
+                    return True
+            try:
+                sinks = [McapSink(out, background=out_in_child([log], None))]
             except TypeError:  # a baseline from before background writing
                 sinks = [McapSink(out)]
         r = replay([log], sinks)
@@ -182,12 +190,54 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def _tree(pid: int) -> list[int]:
+    """``pid`` and its descendants (/proc's children lists)."""
+    out = [pid]
+    try:
+        for task in os.listdir(f"/proc/{pid}/task"):
+            for child in Path(f"/proc/{pid}/task/{task}/children").read_text().split():
+                out += _tree(int(child))
+    except OSError:
+        pass
+    return out
+
+
+def _resident_mb(pid: int) -> tuple[float, float]:
+    """A process's resident memory and its proportional share (PSS: each shared page divided
+    among the processes that map it), MB; zeros once it has gone."""
+    rss = pss = 0.0
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Rss:"):
+                rss = int(line.split()[1]) / 1024
+            elif line.startswith("Pss:"):
+                pss = int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return rss, pss
+
+
 def run_phase(name: str, log: Path, out: Path | None = None, code: Path | None = None) -> dict:
-    """One phase in a fresh process: this checkout's code, or that of ``code`` (its .venv)."""
+    """One phase in a fresh process: this checkout's code, or that of ``code`` (its .venv).
+    Every 0.1 s the phase's process tree (the replay, its front's child, a writer's child) is
+    sampled: ``tree_rss_mb`` is the largest sum of their resident memory (shared libraries
+    counted in each), ``tree_pss_mb`` of their proportional shares (counted once: what the
+    machine holds for them)."""
     python = str(code / ".venv" / "bin" / "python") if code else sys.executable
     cmd = [python, __file__, "--phase", name, "--log", str(log)] + (["--out", str(out)] if out else [])
-    p = subprocess.run(cmd, capture_output=True, text=True, cwd=code or ROOT, check=True)
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    with tempfile.TemporaryFile("w+") as so, tempfile.TemporaryFile("w+") as se:
+        p = subprocess.Popen(cmd, stdout=so, stderr=se, text=True, cwd=code or ROOT)
+        rss = pss = 0.0
+        while p.poll() is None:
+            both = [_resident_mb(pid) for pid in _tree(p.pid)]
+            rss, pss = max(rss, sum(r for r, _ in both)), max(pss, sum(q for _, q in both))
+            time.sleep(0.1)
+        so.seek(0)
+        se.seek(0)
+        if p.returncode:
+            raise subprocess.CalledProcessError(p.returncode, cmd, so.read(), se.read())
+        res = json.loads(so.read().strip().splitlines()[-1])
+    return {**res, "tree_rss_mb": rss, "tree_pss_mb": pss}
 
 
 def check(log: Path, minutes: float) -> dict:
@@ -321,12 +371,13 @@ def main() -> None:
               f"(generated in {t_gen:.0f} s)")
         rate = "site-s per s" if args.case == "sites" else "x real time"
         print(f"{'':28s} {'wall s':>8s} {rate:>12s} {'vs raw':>7s} {'peak RSS MB':>12s} {'child MB':>9s} "
-              f"{'samples':>9s} {'loads':>7s} {'alerts':>7s}")
+              f"{'all RSS':>8s} {'all PSS':>8s} {'samples':>9s} {'loads':>7s} {'alerts':>7s}")
         raw = rows[0][1]["wall_s"]
         for name, r in rows:
             child = f"{r['front_rss_mb']:9.0f}" if r.get("front_rss_mb") else f"{'-':>9s}"
             print(f"{name:28s} {r['wall_s']:8.1f} {gen['event_s'] / r['wall_s']:12,.0f} {r['wall_s'] / raw:7.1f} "
-                  f"{r['maxrss_mb']:12.0f} {child} {r['samples']:9d} {r.get('loads', 0):7d} {r.get('alerts', 0):7d}")
+                  f"{r['maxrss_mb']:12.0f} {child} {r['tree_rss_mb']:8.0f} {r['tree_pss_mb']:8.0f} "
+                  f"{r['samples']:9d} {r.get('loads', 0):7d} {r.get('alerts', 0):7d}")
         if args.case == "sites" and args.against:
             alternate(log, args.against, args.rounds, args.sites)
         if args.case == "own" and args.check_minutes > 0:

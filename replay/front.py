@@ -16,7 +16,7 @@ the same code on the same inputs in the same order, in two processes instead of 
 
 The child is a new interpreter (``python -c``, as the MCAP writer's: not a fork, not
 multiprocessing's spawn). It sends from a thread of its own, through a queue of at most
-``SEND_AHEAD`` messages (a full queue holds it: the back-pressure), so that it scans and
+``SEND_AHEAD`` messages and ``SEND_AHEAD_BYTES`` (a full queue holds it: the back-pressure), so that it scans and
 estimates on while the parent computes. A message whose every sample passed every check
 crosses as its samples' count, span and the JSON the log's wind record will hold
 (:class:`EncodedSamples`: the JSON made only where a sink writes the samples); anything else
@@ -69,6 +69,10 @@ FRONT_MIN_BYTES = 2_000_000
 ESTIMATE_SITES = 8
 #: messages (parent batches) the child may have sent ahead of the parent
 SEND_AHEAD = 48
+#: and their pickled bytes at most (one message is always let through): with the samples' JSON
+#: for an output log a message of 128 one-second blocks is about 0.4 MB, and 48 of them held
+#: 19 MB more of the child's memory than without it, for no speed
+SEND_AHEAD_BYTES = 4 << 20
 
 
 def iter_inputs(paths: list[Path], scans: list[Scan], topic: str | None, site: str | None,
@@ -214,13 +218,16 @@ class _Relay(logging.Handler):
 
 class _Sender:
     """The child's messages to the parent, each pickled by the caller and written by a thread of
-    its own, at most :data:`SEND_AHEAD` messages ahead: the child scans and estimates on while
-    the parent takes what it sent (a socket's buffer holds a few batches only). A write that
-    fails (the parent gone) ends the writing; what follows is dropped and :meth:`send` raises."""
+    its own, at most :data:`SEND_AHEAD` messages and :data:`SEND_AHEAD_BYTES` ahead: the child
+    scans and estimates on while the parent takes what it sent (a socket's buffer holds a few
+    batches only). A write that fails (the parent gone) ends the writing; what follows is
+    dropped and :meth:`send` raises."""
 
     def __init__(self, conn: Connection):
         self.conn = conn
-        self.queue: queue.Queue = queue.Queue(maxsize=SEND_AHEAD)
+        self.queue: queue.Queue = queue.Queue()  # bounded by _room: messages and bytes
+        self._room = threading.Condition()
+        self._ahead = [0, 0]  # messages and bytes pickled and not yet written
         self.error: OSError | None = None
         self.thread = threading.Thread(target=self._write, name="replay-front-sender", daemon=True)
         self.thread.start()
@@ -228,7 +235,14 @@ class _Sender:
     def send(self, obj: Any) -> None:
         if self.error is not None:
             raise self.error
-        self.queue.put(ForkingPickler.dumps(obj))
+        data = ForkingPickler.dumps(obj)
+        size = len(data)
+        with self._room:
+            while self._ahead[0] and (self._ahead[0] >= SEND_AHEAD or self._ahead[1] + size > SEND_AHEAD_BYTES):
+                self._room.wait()
+            self._ahead[0] += 1
+            self._ahead[1] += size
+        self.queue.put(data)
 
     def _write(self) -> None:
         while True:
@@ -239,7 +253,11 @@ class _Sender:
                 try:
                     self.conn.send_bytes(data)
                 except OSError as exc:
-                    self.error = exc  # and go on taking the queue, so that no put waits for ever
+                    self.error = exc  # and go on taking the queue, so that no send waits for ever
+            with self._room:
+                self._ahead[0] -= 1
+                self._ahead[1] -= len(data)
+                self._room.notify()
 
     def close(self) -> None:
         self.queue.put(None)

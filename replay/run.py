@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import time
 from collections import Counter, deque
@@ -293,6 +294,29 @@ class _Counter(NullSink):
 BATCH = 128
 
 
+def front_in_child(paths: list[str | Path], speed: float | None) -> bool:
+    """Whether :func:`replay` runs its front (the scan and the estimators) in a child process
+    by default: an unpaced replay of logs of at least ``FRONT_MIN_BYTES`` in all."""
+    total = 0
+    for p in paths:
+        try:
+            total += Path(p).stat().st_size
+        except OSError:
+            pass  # replay() reports it
+    return speed is None and total >= FRONT_MIN_BYTES
+
+
+def out_in_child(paths: list[str | Path], speed: float | None) -> bool:
+    """Whether a replay's own MCAP log (``replay --out``) is written by a child process of its
+    own (:class:`~moorwatch.service.pipeline.sinks.McapSink`'s ``background``): only where a
+    core is free for it. A long replay keeps two busy (its front's child and the loads); on two
+    cores a writer's process beside them competed with both for the same CPU (the day's replay
+    with ``--out``: 20.3 to 21.8 s with it, 19.8 to 23.1 s in process, alternating) and held 27 MB
+    more resident memory (181 against 154 MB in the three and the two processes). The log is
+    the same either way."""
+    return len(os.sched_getaffinity(0)) > (2 if front_in_child(paths, speed) else 1)
+
+
 class Pacer:
     """Paces a replay against the wall clock: ``speed`` recorded seconds per wall second (None:
     as fast as possible), by the inputs' recorded receive times (a sensor's clock, however
@@ -372,7 +396,7 @@ def replay(paths: list[str | Path], sinks: list, config: ServiceConfig | None = 
     pacer = Pacer(speed)
     last_report = 0.0
     if front is None:
-        front = speed is None and total >= FRONT_MIN_BYTES
+        front = front_in_child(files, speed)
     child = Front() if front else None
 
     def account(inputs: list[SiteInput], results: list) -> None:

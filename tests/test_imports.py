@@ -161,3 +161,19 @@ def test_replay_and_the_pipeline_import_with_zenoh_and_rerun_unimportable():
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_the_replay_command_imports_neither_zenoh_nor_rich_off_a_terminal(tmp_path):
+    """`moorwatch replay` (and --out) runs without Zenoh's import (3.6 MB of resident memory;
+    the live commands' module is not imported for it) and, where stderr is no terminal, without
+    rich's (6 MB), whose progress bar would draw nothing there."""
+    code = (
+        "import sys\n"
+        "from moorwatch.service.cli.main import main\n"
+        f"rc = main(['replay', {str(ROOT / 'tests' / 'data' / 'golden.mcap')!r}, '--out', {str(tmp_path / 'o.mcap')!r}])\n"
+        "print(rc, sorted({m.split('.')[0] for m in sys.modules} & {'zenoh', 'rich', 'rerun'}))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "0 []"
+    assert (tmp_path / "o.mcap").stat().st_size > 0

@@ -192,3 +192,51 @@ def test_a_long_unpaced_replay_takes_the_child_and_a_paced_one_does_not(tmp_path
     monkeypatch.setattr(run_mod, "FRONT_MIN_BYTES", GOLDEN.stat().st_size + 1)
     replay([GOLDEN], [])
     assert len(started) == 1
+
+
+def test_the_output_log_takes_a_process_of_its_own_only_where_a_core_is_free(monkeypatch):
+    """out_in_child: the long unpaced replay keeps two cores busy (its front's child and the
+    loads), so its output log's writer gets a child process only from three cores up; a replay
+    without the front's child, from two."""
+    monkeypatch.setattr(run_mod, "FRONT_MIN_BYTES", GOLDEN.stat().st_size)
+    for cores, long_unpaced, paced in ((1, False, False), (2, False, True), (3, True, True), (8, True, True)):
+        monkeypatch.setattr(run_mod.os, "sched_getaffinity", lambda pid, n=cores: set(range(n)))
+        assert run_mod.out_in_child([GOLDEN], None) is long_unpaced, cores
+        assert run_mod.out_in_child([GOLDEN], 10.0) is paced, cores
+    assert run_mod.front_in_child([GOLDEN, GOLDEN.with_name("no-such.mcap")], None)
+
+
+def test_the_child_sends_at_most_its_bytes_ahead_and_everything_in_order(monkeypatch):
+    """The front child's sender holds the child once the messages it has not yet written pass
+    SEND_AHEAD_BYTES (a message larger than that alone still goes), and the parent then
+    receives every message, in order."""
+    import socket
+    import threading
+    import time
+    from multiprocessing.connection import Connection
+
+    monkeypatch.setattr(front_mod, "SEND_AHEAD_BYTES", 200_000)
+    mine, theirs = socket.socketpair()
+    reader = Connection(mine.detach())
+    sender = front_mod._Sender(Connection(theirs.detach()))
+    blob = bytes(60_000)
+    sent: list[int] = []
+
+    def send_all():
+        for i in range(40):
+            sender.send((i, blob))
+            sent.append(i)
+        sender.send((40, bytes(1_000_000)))  # larger than the bound: sent once the queue is empty
+        sent.append(40)
+
+    t = threading.Thread(target=send_all, daemon=True)
+    t.start()
+    time.sleep(0.5)  # the parent reads nothing: the socket's buffer and the bytes ahead fill
+    held = len(sent)
+    assert held < 40 and t.is_alive()
+    assert sender._ahead[1] <= 200_000
+    got = [reader.recv()[0] for _ in range(41)]
+    t.join(timeout=10)
+    sender.close()
+    assert got == list(range(41)) and sent == list(range(41))
+    reader.close()

@@ -332,7 +332,12 @@ def main(argv: list[str] | None = None) -> int:
             from moorwatch.service.cli.calibrate import run
 
             return run(args)
-        from moorwatch.service.cli import commands
+        if args.command in ("replay", "compare", "report", "study"):
+            from moorwatch.service.cli import replay as rc
+
+            return {"replay": rc.run_replay, "compare": rc.run_compare, "report": rc.run_report,
+                    "study": rc.run_study}[args.command](args)
+        from moorwatch.service.cli import commands  # the live ones: Zenoh's import (a replay needs none)
 
         if args.command == "serve":
             if args.workers is not None:
@@ -368,11 +373,6 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "demo":
             commands.demo(args.out, args.speed)
             return 0
-        if args.command in ("replay", "compare", "report", "study"):
-            from moorwatch.service.cli import replay as rc
-
-            return {"replay": rc.run_replay, "compare": rc.run_compare, "report": rc.run_report,
-                    "study": rc.run_study}[args.command](args)
         if args.command == "layout":
             return _layout(args)
         if args.command == "recover":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import threading
@@ -10,7 +11,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from moorwatch.model.timebase import NS
-from moorwatch.replay.run import check_recorded_models, recorded_config, replay, replay_metadata
+from moorwatch.replay.run import check_recorded_models, out_in_child, recorded_config, replay, replay_metadata
 from moorwatch.replay.sources import FieldMapping, WindInput
 from moorwatch.service.cli.errors import UsageError
 
@@ -35,11 +36,14 @@ def parse_time(text: str | None) -> int | None:
 
 
 def _progress_bar():
+    """rich's progress bar on a terminal and its update callback; (a null context, None)
+    elsewhere, where rich would draw nothing (and its import is 6 MB of a replay's memory)."""
+    if not sys.stderr.isatty():
+        return contextlib.nullcontext(), None
     from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
 
     bar = Progress(TextColumn("replay"), BarColumn(), TaskProgressColumn(), TextColumn("{task.fields[rate]}"),
-                   TextColumn("event {task.fields[event]}"), TimeRemainingColumn(), transient=False,
-                   disable=not sys.stderr.isatty())
+                   TextColumn("event {task.fields[event]}"), TimeRemainingColumn(), transient=False)
     task = bar.add_task("replay", total=1, rate="", event="-")
     t0 = time.perf_counter()
     first: list[int] = []
@@ -104,7 +108,8 @@ def run_replay(args) -> int:
 
             eff = ServiceConfig(sites=[SiteConfig(id=args.site[0] if args.site else "replay")])
         sinks.append(McapSink(args.out, metadata=replay_metadata(eff, models, files), log_time="event",
-                              structures={s: st.structure for s, st in settings.items()}, background=True))
+                              structures={s: st.structure for s, st in settings.items()},
+                              background=out_in_child(files, speed)))
     if args.rerun:
         from moorwatch.service.pipeline.config import rerun_override
         from moorwatch.service.rerun_sink import RerunSink, open_recording
