@@ -183,10 +183,12 @@ def coupled_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array
 
 
 def complex_modes(omega_n: Array, modal_damping: Array) -> tuple[CArray, CArray]:
-    """The complex modes of the coupled modal system: the eigenvalues mu (2m,) (1/s) and
-    eigenvectors V (2m, 2m) of its first-order form A = [[0, I], [-Lambda, -Phi^T C Phi]]
-    (``omega_n`` (m,) rad/s, ``modal_damping`` (m, m) 1/s). A pole mu = -s + i w_d puts a peak
-    of half-width s (rad/s) at w_d in every response."""
+    """The complex modes of the coupled modal system: the eigenvalues mu (2m,) (1/s) of its
+    first-order form A = [[0, I], [-Lambda, -Phi^T C Phi]] (``omega_n`` (m,) rad/s,
+    ``modal_damping`` (m, m) 1/s), and the displacement halves Psi (m, K) of the eigenvectors
+    of the poles :func:`complex_modal_frf` sums: one of each conjugate pair (the pole of positive
+    imaginary part), then the real poles, each in LAPACK's order (:func:`summed_poles`). A pole
+    mu = -s + i w_d puts a peak of half-width s (rad/s) at w_d in every response."""
     nm = omega_n.size
     a = np.zeros((2 * nm, 2 * nm))
     a[:nm, nm:] = np.eye(nm)
@@ -196,11 +198,20 @@ def complex_modes(omega_n: Array, modal_damping: Array) -> tuple[CArray, CArray]
     if info != 0:
         raise np.linalg.LinAlgError(f"dgeev: info = {info} (the QR algorithm did not converge)")
     mu = wr + 1j * wi
-    v = vr.astype(complex)
-    up = np.flatnonzero(wi > 0)  # a conjugate pair: columns j, j + 1 hold Re v and Im v
-    v[:, up] += 1j * vr[:, up + 1]
-    v[:, up + 1] = v[:, up].conj()
-    return mu, v
+    up, real = summed_poles(mu)
+    # a conjugate pair's columns j, j + 1 hold Re v and Im v; only the displacement half is used
+    psi = np.empty((nm, up.size + real.size), complex)
+    psi.real[:, : up.size] = vr[:nm, up]
+    psi.imag[:, : up.size] = vr[:nm, up + 1]
+    psi.real[:, up.size :] = vr[:nm, real]
+    psi.imag[:, up.size :] = 0.0
+    return mu, psi
+
+
+def summed_poles(mu: CArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """The indices into ``mu`` of the poles :func:`complex_modal_frf` sums: those of positive
+    imaginary part (one of each conjugate pair), and the real ones."""
+    return np.flatnonzero(mu.imag > 0), np.flatnonzero(mu.imag == 0)
 
 
 def pole_peaks(mu: CArray) -> tuple[Array, Array]:
@@ -216,7 +227,8 @@ def complex_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array
                       modes: tuple[CArray, CArray] | None = None) -> CArray:
     """Coupled modal method by complex modes: the first-order form x' = A x + B f of the modal
     system, A = [[0, I], [-Lambda, -Phi^T C Phi]], is diagonalised once (A V = V diag(mu),
-    :func:`complex_modes`, or ``modes`` when the caller has them); then
+    :func:`complex_modes`' poles and displacement halves, or ``modes`` when the caller has
+    them); then
 
         H(w) = sum_k g_k / (i w - mu_k)  (+ residual),  g_k = (Q Phi psi_k) (psi_k^T Phi^T P) / a_k,
 
@@ -241,12 +253,9 @@ def complex_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array
     axis in memory (a transposed view): element-wise work over frequency, as the analysis
     does, then runs along contiguous memory."""
     qo, pi = _modal_io(phi, p, q)
-    nm = omega_n.size
-    mu, v = modes if modes is not None else complex_modes(omega_n, modal_damping)
-    up = np.flatnonzero(mu.imag > 0)  # one pole of each conjugate pair
-    real = np.flatnonzero(mu.imag == 0)
+    mu, psi = modes if modes is not None else complex_modes(omega_n, modal_damping)  # psi (m, K)
+    up, real = summed_poles(mu)  # one pole of each conjugate pair, then the real ones: psi's columns
     sel = np.concatenate([up, real])
-    psi = v[:nm, sel]  # (m, K): the displacement half of the poles summed
     a = 2.0 * mu[sel] * np.einsum("ij,ij->j", psi, psi) + np.einsum("ij,ij->j", psi, modal_damping @ psi)
     vin = (psi.T @ pi) / a[:, None]  # (K, n_in): V^-1 B by the left eigenvectors
     vout = qo @ psi  # (n_out, K)
