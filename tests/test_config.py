@@ -20,6 +20,40 @@ def test_defaults_and_toml_and_environment(tmp_path, monkeypatch):
     assert load_config(f).zenoh.prefix == "fleet"
 
 
+def test_the_environment_wins_over_the_file_and_a_commands_options_over_both(tmp_path, monkeypatch):
+    """docs/operations.md: a MOORWATCH_ variable wins over the file (the file's other keys of
+    the same table stay); a command's own options (load_config's overrides) over both."""
+    f = tmp_path / "c.toml"
+    f.write_text('[zenoh]\nprefix = "from-file"\nmode = "peer"\n[[sites]]\nid = "north"\n')
+    monkeypatch.setenv("MOORWATCH_ZENOH__PREFIX", "from-env")
+    cfg = load_config(f)
+    assert (cfg.zenoh.prefix, cfg.zenoh.mode, cfg.sites[0].id) == ("from-env", "peer", "north")
+    cfg = load_config(f, zenoh={"prefix": "from-option"})
+    assert (cfg.zenoh.prefix, cfg.zenoh.mode) == ("from-option", "peer")
+    monkeypatch.setenv("MOORWATCH_SITES", '[{"id": "south"}, {"id": "east"}]')  # a list: replaced whole
+    assert [s.id for s in load_config(f).sites] == ["south", "east"]
+
+
+@pytest.mark.parametrize("name,value,needle", [
+    ("MOORWATCH_ZENOH__MODE", "router2", r"zenoh.mode: .*'client' or 'peer' \(got 'router2'\)"),
+    ("MOORWATCH_SITES", "[not json", "MOORWATCH_ variables: .*\"sites\""),
+])
+def test_a_bad_environment_variable_names_the_field(monkeypatch, name, value, needle):
+    monkeypatch.setenv(name, value)
+    with pytest.raises(ConfigError, match=needle):
+        load_config(None)
+
+
+def test_a_configuration_read_back_from_a_log_takes_nothing_from_the_environment(monkeypatch):
+    """A replay reruns the configuration its log recorded (ServiceConfig's JSON), not the
+    replaying machine's MOORWATCH_ variables."""
+    from moorwatch.service.pipeline.config import ServiceConfig
+
+    text = load_config(None, zenoh={"prefix": "recorded"}).model_dump_json()
+    monkeypatch.setenv("MOORWATCH_ZENOH__PREFIX", "here")
+    assert ServiceConfig.model_validate_json(text).zenoh.prefix == "recorded"
+
+
 @pytest.mark.parametrize("text,needle", [
     ('[zenoh]\nmode = "router2"\n', "zenoh.mode"),
     ('[[sites]]\nid = "a"\nrate_hz = -1\n', "rate_hz"),

@@ -165,14 +165,15 @@ def test_replay_and_the_pipeline_import_with_zenoh_and_rerun_unimportable():
 
 def test_the_replay_command_imports_neither_zenoh_nor_rich_off_a_terminal(tmp_path):
     """`moorwatch replay` (and --out) runs without Zenoh's import (3.6 MB of resident memory;
-    the live commands' module is not imported for it) and, where stderr is no terminal, without
-    rich's (6 MB), whose progress bar would draw nothing there."""
+    the live commands' module is not imported for it), without pydantic-settings' (14 MB with
+    asyncio: a log's recorded configuration reads nothing from the environment) and, where
+    stderr is no terminal, without rich's (6 MB), whose progress bar would draw nothing there."""
     log, out_log = str(ROOT / "tests" / "data" / "golden.mcap"), str(tmp_path / "o.mcap")
     code = (
         "import sys\n"
         "from moorwatch.service.cli.main import main\n"
         f"rc = main(['replay', {log!r}, '--out', {out_log!r}])\n"
-        "print(rc, sorted({m.split('.')[0] for m in sys.modules} & {'zenoh', 'rich', 'rerun'}))\n"
+        "print(rc, sorted({m.split('.')[0] for m in sys.modules} & {'zenoh', 'rich', 'rerun', 'pydantic_settings'}))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr

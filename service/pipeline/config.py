@@ -1,17 +1,24 @@
 """Service configuration: TOML file plus environment variables (pydantic-settings).
 
-Precedence: environment variables (``MOORWATCH_`` prefix, nested with ``__``, for example
+Precedence (:func:`load_config`): a command's own options, then environment variables
+(``MOORWATCH_`` prefix, nested with ``__``, for example
 ``MOORWATCH_ZENOH__ENDPOINTS='["tcp/10.0.0.2:7447"]'``), then the TOML file, then defaults.
 Unknown keys are rejected at every level. See docs/operations.md for the reference.
+
+:class:`ServiceConfig` itself is a plain pydantic model: a configuration read back from a log
+(a replay's) takes nothing from the environment, and pydantic-settings (14 MB of resident
+memory with the asyncio it imports) is imported only where :func:`load_config` reads the
+environment.
 """
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
-from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from moorwatch.model.rules import Limit, RuleSettings, check_limits
 from moorwatch.service.pipeline.errors import ConfigError
@@ -155,8 +162,11 @@ class FleetConfig(_Strict):
         return name or "moorwatch"
 
 
-class ServiceConfig(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="MOORWATCH_", env_nested_delimiter="__", extra="forbid")
+class ServiceConfig(BaseModel):
+    """The whole configuration (see the module's docstring; :func:`load_config` reads it)."""
+
+    # what pydantic-settings' BaseSettings gave it: defaults validated, unknown keys rejected
+    model_config = ConfigDict(extra="forbid", validate_default=True, arbitrary_types_allowed=True)
 
     sites: list[SiteConfig] = [SiteConfig(id="site-a")]
     zenoh: ZenohConfig = ZenohConfig()
@@ -166,10 +176,41 @@ class ServiceConfig(BaseSettings):
     metrics: MetricsConfig = MetricsConfig()
     fleet: FleetConfig = FleetConfig()
 
-    @classmethod
-    def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
-                                   file_secret_settings) -> tuple[PydanticBaseSettingsSource, ...]:
-        return (init_settings, env_settings)
+
+#: the environment variables' prefix and nesting (``MOORWATCH_ZENOH__PREFIX``: zenoh.prefix)
+ENV_PREFIX, ENV_NESTING = "MOORWATCH_", "__"
+
+
+@functools.cache
+def _environment_source() -> Callable[[], dict[str, Any]]:
+    """pydantic-settings' reader of :class:`ServiceConfig`'s fields from the environment
+    (imported on first use): the values set, as nested dicts; :class:`ConfigError` for a
+    variable that does not parse."""
+    from pydantic_settings import BaseSettings, EnvSettingsSource, SettingsConfigDict, SettingsError
+
+    class FromEnvironment(BaseSettings, ServiceConfig):  # ServiceConfig's fields, read by BaseSettings
+        model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, env_nested_delimiter=ENV_NESTING, extra="forbid")
+
+    def read() -> dict[str, Any]:
+        try:
+            return EnvSettingsSource(FromEnvironment)()
+        except SettingsError as exc:  # a variable that does not parse (JSON of a list or table)
+            raise ConfigError(f"configuration: the environment's {ENV_PREFIX} variables: {exc}") from exc
+
+    return read
+
+
+def _merged(*layers: dict[str, Any]) -> dict[str, Any]:
+    """The layers' keys, each later one's over the earlier ones', tables merged key by key
+    (a list or a value replaces the earlier one whole)."""
+    out: dict[str, Any] = {}
+    for layer in layers:
+        for key, value in layer.items():
+            if isinstance(value, dict) and isinstance(out.get(key), dict):
+                out[key] = _merged(out[key], value)
+            else:
+                out[key] = value
+    return out
 
 
 def explain(exc: ValidationError, model: type[BaseModel] | None = None) -> str:
@@ -218,12 +259,14 @@ def _fields_at(model: type[BaseModel], loc: tuple) -> list[str]:
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> ServiceConfig:
-    """Read a configuration file (TOML) and the environment. Raises :class:`ModelError` with the
-    field, the value and what was expected."""
+    """Read a configuration file (TOML) and the environment: ``overrides`` (a command's own
+    options, by top-level key) over the environment's ``MOORWATCH_`` variables over the file
+    over the defaults, tables merged key by key. Raises :class:`ConfigError` with the field,
+    the value and what was expected."""
     data: dict[str, Any] = {}
     if path is not None:
         data = read_toml(path, "configuration file")
-    data.update(overrides)
+    data = _merged(data, _environment_source()(), overrides)
     try:
         cfg = ServiceConfig(**data)
     except ValidationError as exc:
