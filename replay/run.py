@@ -314,7 +314,14 @@ def out_in_child(paths: list[str | Path], speed: float | None) -> bool:
     with ``--out``: 20.3 to 21.8 s with it, 19.8 to 23.1 s in process, alternating) and holds 27 MB
     more resident memory (181 against 154 MB in the three and the two processes; docs/performance.md,
     "Replay"). The log is the same either way."""
-    return len(os.sched_getaffinity(0)) > (2 if front_in_child(paths, speed) else 1)
+    return usable_cores() > (2 if front_in_child(paths, speed) else 1)
+
+
+def usable_cores() -> int:
+    """The cores this process may run on: its CPU affinity where the system has one (Linux),
+    else the machine's count (macOS, Windows)."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)
 
 
 class Pacer:

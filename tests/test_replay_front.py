@@ -204,6 +204,9 @@ def test_the_output_log_takes_a_process_of_its_own_only_where_a_core_is_free(mon
         assert run_mod.out_in_child([GOLDEN], None) is long_unpaced, cores
         assert run_mod.out_in_child([GOLDEN], 10.0) is paced, cores
     assert run_mod.front_in_child([GOLDEN, GOLDEN.with_name("no-such.mcap")], None)
+    monkeypatch.delattr(run_mod.os, "sched_getaffinity")  # a system without CPU affinity (macOS)
+    monkeypatch.setattr(run_mod.os, "cpu_count", lambda: 4)
+    assert run_mod.usable_cores() == 4 and run_mod.out_in_child([GOLDEN], None)
 
 
 def test_the_child_sends_at_most_its_bytes_ahead_and_everything_in_order(monkeypatch):
