@@ -71,8 +71,9 @@ ESTIMATE_SITES = 8
 SEND_AHEAD = 48
 #: and their pickled bytes at most (one message is always let through): with the samples' JSON
 #: for an output log a message of 128 one-second blocks is about 0.4 MB, and 48 of them held
-#: 19 MB more of the child's memory than without it, for no speed. Five such messages are some
-#: 60 ms of the parent's work, more than a response-table node (4 ms) holds it up
+#: 15 MB more of the child's memory (73 against 58 MB at this bound), for no speed. Five such
+#: messages are about 75 ms of the parent's work (some 0.12 ms an input: docs/performance.md's
+#: profile of a day's replay), far more than a response-table node (4 ms) holds it up
 SEND_AHEAD_BYTES = 2 << 20
 
 

@@ -311,9 +311,9 @@ def out_in_child(paths: list[str | Path], speed: float | None) -> bool:
     own (:class:`~moorwatch.service.pipeline.sinks.McapSink`'s ``background``): only where a
     core is free for it. A long replay keeps two busy (its front's child and the loads); on two
     cores a writer's process beside them competes with both for the same CPU (the day's replay
-    with ``--out``: 20.3 to 21.8 s with it, 19.8 to 23.1 s in process, alternating) and holds 27 MB
-    more resident memory (181 against 154 MB in the three and the two processes; docs/performance.md,
-    "Replay"). The log is the same either way."""
+    with ``--out`` on 0aa425c: 20.3 to 21.8 s with it, 19.8 to 23.1 s in process, alternating)
+    and holds 27 MB more resident memory (181 against 154 MB in the three and the two processes;
+    docs/performance.md, "Replay", has the current figures). The log is the same either way."""
     return usable_cores() > (2 if front_in_child(paths, speed) else 1)
 
 

@@ -14,7 +14,6 @@ environment.
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -182,22 +181,26 @@ ENV_PREFIX, ENV_NESTING = "MOORWATCH_", "__"
 
 
 @functools.cache
-def _environment_source() -> Callable[[], dict[str, Any]]:
-    """pydantic-settings' reader of :class:`ServiceConfig`'s fields from the environment
-    (imported on first use): the values set, as nested dicts; :class:`ConfigError` for a
-    variable that does not parse."""
-    from pydantic_settings import BaseSettings, EnvSettingsSource, SettingsConfigDict, SettingsError
+def _settings_class() -> type:
+    """:class:`ServiceConfig`'s fields as a pydantic-settings class that reads the ``MOORWATCH_``
+    variables (made, and pydantic-settings imported, on first use)."""
+    from pydantic_settings import BaseSettings, SettingsConfigDict
 
-    class FromEnvironment(BaseSettings, ServiceConfig):  # ServiceConfig's fields, read by BaseSettings
+    class FromEnvironment(BaseSettings, ServiceConfig):
         model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, env_nested_delimiter=ENV_NESTING, extra="forbid")
 
-    def read() -> dict[str, Any]:
-        try:
-            return EnvSettingsSource(FromEnvironment)()
-        except SettingsError as exc:  # a variable that does not parse (JSON of a list or table)
-            raise ConfigError(f"configuration: the environment's {ENV_PREFIX} variables: {exc}") from exc
+    return FromEnvironment
 
-    return read
+
+def _environment() -> dict[str, Any]:
+    """The configuration's values the environment sets, as nested dicts (pydantic-settings'
+    reader); :class:`ConfigError` for a variable that does not parse."""
+    from pydantic_settings import EnvSettingsSource, SettingsError
+
+    try:
+        return EnvSettingsSource(_settings_class())()
+    except SettingsError as exc:  # a variable that does not parse (JSON of a list or table)
+        raise ConfigError(f"configuration: the environment's {ENV_PREFIX} variables: {exc}") from exc
 
 
 def _merged(*layers: dict[str, Any]) -> dict[str, Any]:
@@ -266,7 +269,7 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> ServiceConf
     data: dict[str, Any] = {}
     if path is not None:
         data = read_toml(path, "configuration file")
-    data = _merged(data, _environment_source()(), overrides)
+    data = _merged(data, _environment(), overrides)
     try:
         cfg = ServiceConfig(**data)
     except ValidationError as exc:
