@@ -245,18 +245,61 @@ def _solve_static(k: Array, f: Array, structure: Structure) -> Array:
         raise ModelError(f"the static stiffness matrix is singular: {exc}") from exc
 
 
-def static_solution(structure: Structure, speed_m_s: float, max_iter: int = 50) -> tuple[StaticSolution, Array]:
+# The static iteration at speed U starts from the static tensions at four speeds of a fixed
+# ladder, i TENSION_NODE_STEP_M_S (the two below U and the two above, or the lowest four), by
+# Lagrange's cubic in U^2 (the aerodynamic loads grow with U^2): 6e-9 of the tensions from 0.3
+# to 59 m/s on the default model, where the pretensions are 0.5 off above 15 m/s. That saves
+# two or three of the iteration's five steps. The nodes are solved once per structure, from the
+# pretensions, when first needed (Structure.static_tension_nodes); any start converges to the
+# same tensions (to the iteration's tolerance, 1e-10 of them).
+TENSION_NODE_STEP_M_S = 5.0
+
+
+def _tension_node(structure: Structure, i: int) -> Array | None:
+    """The static tensions (t,) N at node i (speed i ``TENSION_NODE_STEP_M_S``), solved from the
+    pretensions once per structure; None where that static solution fails."""
+    nodes = structure.static_tension_nodes
+    if i not in nodes:
+        try:
+            nodes[i] = static_solution(structure, i * TENSION_NODE_STEP_M_S, start=structure.pretension_n)[0].tensions_n
+        except (ModelError, np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+            nodes[i] = None
+    return nodes[i]
+
+
+def tension_start(structure: Structure, speed_m_s: float) -> Array:
+    """Where :func:`static_solution` starts its iteration at ``speed_m_s`` (m/s): the static
+    tensions (t,) N of the four nodes around it (see ``TENSION_NODE_STEP_M_S``) interpolated
+    by Lagrange's cubic in U^2; the pretensions where a node has none. A new array."""
+    u = abs(speed_m_s)
+    if not structure.pretension_n.size or not math.isfinite(u):
+        return structure.pretension_n.copy()
+    first = max(int(u // TENSION_NODE_STEP_M_S) - 1, 0)
+    idx = range(first, first + 4)
+    ys = [_tension_node(structure, i) for i in idx]
+    if any(y is None for y in ys):
+        return structure.pretension_n.copy()
+    xs = [(i * TENSION_NODE_STEP_M_S) ** 2 for i in idx]
+    x = u * u
+    weights = [math.prod([(x - xs[b]) / (xs[a] - xs[b]) for b in range(4) if b != a]) for a in range(4)]
+    return np.dot(weights, ys)
+
+
+def static_solution(structure: Structure, speed_m_s: float, max_iter: int = 50,
+                    start: Array | None = None) -> tuple[StaticSolution, Array]:
     """Static state and the tangent stiffness K(U) at it.
 
     Loads: weight (+Z), gross lift (-Z at the centre of buoyancy), pretension, and the steady
     aerodynamic forces q S (cx0, cz0) and moment q S L cm0 at the centre of pressure,
     q = rho U^2/2. The lines' tensions T = T0 + (EA/L) n . du set their geometric stiffness;
-    the pair is iterated to a fixed point (a few iterations: T/L is small against EA/L)."""
+    the pair is iterated to a fixed point (a few iterations: T/L is small against EA/L), from
+    the tensions ``start`` (t,) N, by default :func:`tension_start`'s."""
     rho = structure.spec.aero.air_density_kg_m3
     q = 0.5 * rho * speed_m_s**2
     f = structure.load_static_fixed + q * structure.load_per_q
-    tensions = structure.pretension_n.copy()
-    k0 = stiffness_at(structure, speed_m_s, tensions)
+    tensions = tension_start(structure, speed_m_s) if start is None else np.array(start, float)
+    t0 = tensions
+    k0 = stiffness_at(structure, speed_m_s, t0)
     try:  # one factorisation (K is positive definite for a constrained, tensioned model)
         chol = None if _free_weathervane(k0, structure) else dense.cholesky(k0)
     except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
@@ -271,7 +314,7 @@ def static_solution(structure: Structure, speed_m_s: float, max_iter: int = 50) 
         if done:
             break
         # modified Newton while it contracts as it should (a few iterations), else exact solves
-        u = _refine_static(chol, k0, tensions - structure.pretension_n, structure, f, u) \
+        u = _refine_static(chol, k0, tensions - t0, structure, f, u) \
             if chol is not None and it <= 10 else None
         if u is None:  # no first factor, or it is too far from K(T): solve afresh
             u = _solve_static(stiffness_at(structure, speed_m_s, tensions), f, structure)

@@ -130,6 +130,14 @@ class Structure:
         return np.flatnonzero(nz)
 
     @cached_property
+    def static_tension_nodes(self) -> dict[int, Array | None]:
+        """The static tensions (t,) at the speeds i ``TENSION_NODE_STEP_M_S`` (node i), filled
+        in as the analysis needs them (:func:`moorwatch.model.analysis.tension_start`); None for
+        a node whose static solution failed. Only where the static iteration starts: any start
+        converges to the same tensions."""
+        return {}
+
+    @cached_property
     def response_io(self) -> tuple[Array, Array]:
         """The analysis's input and output matrices, made once: P (n, 4) the three gust loads'
         columns and the bearing's unit moment, Q (o + 1 + 3, n) the outputs' rows, the bearing's

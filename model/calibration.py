@@ -574,7 +574,7 @@ def fit(problem: Problem, start: dict[str, float] | None = None, *, global_searc
 
 
 def random_search(problem: Problem, start: dict[str, float] | None = None, *, evaluations: int = 10_000,
-                  seed: int = 1, description_weight: float = 1.0,
+                  seed: int = 1, description_weight: float = 1.0, start_x: Array | None = None,
                   progress: Callable[[str, int, float], None] | None = None) -> FitResult:
     """A seeded (1+1) random search from ``start``: ``evaluations`` trials, each moving one to
     four parameters (at most all) at random by a normal step whose standard deviation is a
@@ -585,14 +585,22 @@ def random_search(problem: Problem, start: dict[str, float] | None = None, *, ev
     veering pair), least squares has no slope to follow and the priors' pull can outweigh
     them; a weight above 1 lets the search trade the soft priors for the acceptance criteria.
     Deterministic for a seed. The returned ``cost`` is the weighted one; ``jacobian`` is
-    empty."""
+    empty. ``start_x`` (parameters,): the start in solver coordinates instead of ``start``, as
+    a fit returns it (its ``x``): the values' round trip through 10^x and log10 can move a
+    log-scaled coordinate by an ulp, and the search would then start from a point a little
+    worse (or better) than the fit's."""
     lo, hi = problem.bounds()
     values = _start_values(problem, start)
     if not (evaluations >= 0 and math.isfinite(description_weight) and description_weight > 0):
         raise CalibrationError(f"random search: evaluations = {evaluations!r}, description_weight = "
                                f"{description_weight!r}: expected evaluations >= 0 and a weight > 0")
     w = np.array([description_weight if "description" in label else 1.0 for label in problem.residual_labels()])
-    x = problem.encode(values)
+    if start_x is not None:
+        x = np.asarray(start_x, float).copy()
+        if x.shape != lo.shape:
+            raise CalibrationError(f"start_x: shape {x.shape}, expected ({lo.size},), one per parameter")
+    else:
+        x = problem.encode(values)
     r = problem.residuals(x) * w
     cost = 0.5 * float(r @ r)
     rng = np.random.default_rng(seed)

@@ -137,6 +137,12 @@ def test_the_random_search_lowers_the_cost_the_same_way_for_a_seed(base):
     assert c.values == a.values
     with pytest.raises(CalibrationError, match="description_weight = 0.0"):
         random_search(problem, evaluations=10, description_weight=0.0)
+    # from a point in solver coordinates exactly (a fit's x), not from its values re-encoded
+    # (log10(10^x) can move it by an ulp): no trial, the same point and cost
+    here = random_search(problem, start_x=a.x, evaluations=0)
+    assert np.array_equal(here.x, a.x) and here.cost == a.cost
+    with pytest.raises(CalibrationError, match=r"start_x: shape \(2,\), expected \(3,\)"):
+        random_search(problem, start_x=a.x[:2], evaluations=0)
     with pytest.raises(CalibrationError, match="unknown parameters"):
         random_search(problem, {"nope": 1.0}, evaluations=1)
 

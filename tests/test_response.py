@@ -304,3 +304,47 @@ def test_stiffness_and_static_products_over_the_nonzeros_equal_the_dense_sums(de
     # the terms' sizes (K is ill-conditioned, 1e9: compare residuals, not the steps themselves)
     size = np.abs(k0) @ np.abs(du) + np.abs(f) + np.abs(k_t) @ np.abs(u)
     assert np.all(np.abs(k0 @ du - (f - k_t @ u)) <= 1e-14 * size)  # 7.6e-16 measured; 5.6e-5 without G
+
+
+@pytest.mark.parametrize("speed", [0.3, 7.1, 18.4, 33.3, 58.0])
+def test_static_iteration_from_the_tension_ladder_reaches_the_fixed_point_of_the_pretension_start(
+        default_structure, speed):
+    """The static iteration starts from the tensions of the ladder's nodes interpolated in U^2
+    (analysis.tension_start), not from the pretensions: the start is within 1e-7 of the converged
+    tensions (6e-9 measured over 0.3 to 59 m/s), takes fewer steps, and ends where the pretension
+    start ends (both to the iteration's 1e-10), at a state that solves K(T) u = f with
+    T = T0 + R u (checked against the dense sums)."""
+    from moorwatch.model.analysis import stiffness_at, tension_start
+
+    s = default_structure
+    st, _ = static_solution(s, speed)
+    ref, _ = static_solution(s, speed, start=s.pretension_n)
+    scale = 1.0 + np.abs(ref.tensions_n).max()
+    assert np.abs(tension_start(s, speed) - ref.tensions_n).max() <= 1e-7 * scale
+    assert st.iterations < ref.iterations
+    assert np.abs(st.tensions_n - ref.tensions_n).max() <= 1e-9 * scale
+    np.testing.assert_allclose(st.outputs, ref.outputs, rtol=0, atol=1e-9 * np.abs(ref.outputs).max())
+    # the fixed point itself: the tensions of the displacement, and equilibrium under them
+    tensions_of_u = s.pretension_n + s.truss_rows @ st.displacement
+    np.testing.assert_allclose(st.tensions_n, tensions_of_u, rtol=0, atol=1e-9 * scale)
+    q = 0.5 * s.spec.aero.air_density_kg_m3 * speed**2
+    f = s.load_static_fixed + q * s.load_per_q
+    k = s.k_struct + np.tensordot(st.tensions_n, s.geometric, axes=1) + speed**2 * s.weathercock
+    # norm-wise, 1e-16 measured (some rows hold only rounding: 1e-10 of 1e-8 N m on the boom tip's rx)
+    assert np.abs(k @ st.displacement - f).max() <= 1e-14 * (np.abs(k) @ np.abs(st.displacement) + np.abs(f)).max()
+    np.testing.assert_allclose(stiffness_at(s, speed, st.tensions_n), k, rtol=0, atol=1e-15 * np.abs(k).max())
+
+
+def test_tension_start_falls_back_to_the_pretensions_where_a_node_has_no_static_solution(default_structure):
+    """A node whose static solution failed (None in Structure.static_tension_nodes) leaves the
+    start at the pretensions, and the iteration still converges to the same state."""
+    import dataclasses
+
+    from moorwatch.model.analysis import TENSION_NODE_STEP_M_S, tension_start
+
+    s = dataclasses.replace(default_structure)  # its own node cache
+    s.static_tension_nodes[int(21.0 // TENSION_NODE_STEP_M_S) + 1] = None
+    np.testing.assert_array_equal(tension_start(s, 21.0), s.pretension_n)
+    got, _ = static_solution(s, 21.0)
+    ref, _ = static_solution(default_structure, 21.0)
+    np.testing.assert_allclose(got.outputs, ref.outputs, rtol=0, atol=1e-9 * np.abs(ref.outputs).max())

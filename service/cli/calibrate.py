@@ -162,7 +162,7 @@ def run(args) -> int:
         result = fit(problem, global_search=args.global_search, seed=args.seed, popsize=args.popsize,
                      generations=args.generations, max_evaluations=args.max_evaluations, progress=progress)
         if args.search:  # from the least squares' point, for what it cannot follow (mode descriptions)
-            result = random_search(problem, result.values, evaluations=args.search, seed=args.seed,
+            result = random_search(problem, start_x=result.x, evaluations=args.search, seed=args.seed,
                                    description_weight=args.description_weight, progress=progress)
     ident = identifiability(problem, result)
     targets = fit_rows(problem, result)
