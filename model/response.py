@@ -74,14 +74,16 @@ def frequency_grid(omega_modes_rad_s: Array, zeta_modes: Array, omega_min_rad_s:
     # N(x): the base's part exactly, the peaks' by trapezoids on the auxiliary points
     n_of_x = (n_base - 1) * np.log(x / omega_min_rad_s) / np.log(omega_max_rad_s / omega_min_rad_s)
     if w.size:
-        d2 = np.subtract.outer(x, w)  # (n_aux, peaks), then each density term in place
-        np.square(d2, out=d2)
-        near = d2 + b * b
-        d2 += reach * reach
-        for t in (near, d2):
-            np.sqrt(t, out=t)
-            np.reciprocal(t, out=t)
-        rho = near @ k - d2 @ k
+        # (2, n_aux, peaks): d^2 + b^2 and d^2 + R^2, then each density term in place, in one
+        # call per operation (np.divide(1, t): numpy's reciprocal is not vectorised, twice the time)
+        t = np.empty((2, x.size, w.size))
+        np.subtract.outer(x, w, out=t[1])
+        np.square(t[1], out=t[1])
+        np.add(t[1], b * b, out=t[0])
+        t[1] += reach * reach
+        np.sqrt(t, out=t)
+        np.divide(1.0, t, out=t)
+        rho = t[0] @ k - t[1] @ k
         n_of_x[1:] += np.cumsum(0.5 * (rho[1:] + rho[:-1]) * np.diff(x))
     n = max(int(np.ceil(n_of_x[-1] - 1e-9)), 2)
     grid = np.interp(np.linspace(0.0, n_of_x[-1], n + 1), n_of_x, x)
@@ -247,7 +249,7 @@ def complex_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array
     (a real pole's g is real: g (-mu - i w) / (w^2 + mu^2)). So H is a real matrix of
     coefficients (n_out n_in, 2m) times a complex one of functions of w (2m, n_w), each
     function's 1/d formed in real arithmetic: one real product of half the complex one's
-    operations.
+    operations. The residual (real) is one more column of coefficients, times the function 1.
 
     The result has the module's shape (n_w, n_out, n_in), with frequency the fastest-varying
     axis in memory (a transposed view): element-wise work over frequency, as the analysis
@@ -261,19 +263,24 @@ def complex_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array
     vout = qo @ psi  # (n_out, K)
     g = (vout[:, None, :] * vin.T[None, :, :]).reshape(-1, sel.size)  # (n_out n_in, K)
     nu, nr = up.size, real.size
+    nk = 2 * nu + nr  # the functions of w, then a constant one for the residual
     mu_up, mu_re = mu[up], mu[real].real
-    coef = np.empty((g.shape[0], 2 * nu + nr))
+    coef = np.empty((g.shape[0], nk + (residual is not None)))
     coef[:, :nu] = 2.0 * g[:, :nu].real  # times i w / d
     coef[:, nu : 2 * nu] = -2.0 * (g[:, :nu] * mu_up.conj()).real  # times 1 / d
-    coef[:, 2 * nu :] = g[:, nu:].real  # times 1 / (i w - mu), a real pole
+    coef[:, 2 * nu : nk] = g[:, nu:].real  # times 1 / (i w - mu), a real pole
     w = np.asarray(omega_rad_s, float)
-    fn = np.empty((2 * nu + nr, w.size), complex)
+    fn = np.empty((coef.shape[1], w.size), complex)
     fv = fn.view(float)  # (K', 2 n_w): real and imaginary parts interleaved
+    if residual is not None:  # its (real) columns times 1: added inside the product, not after
+        coef[:, nk] = residual.reshape(-1)
+        fv[nk, 0::2] = 1.0
+        fv[nk, 1::2] = 0.0
     re = (mu_up.real**2 + mu_up.imag**2)[:, None] - w * w  # Re d (nu, n_w)
     im = (-2.0 * mu_up.real)[:, None] * w  # Im d
     den = re * re
     den += im * im
-    np.reciprocal(den, out=den)
+    np.divide(1.0, den, out=den)  # (not np.reciprocal: numpy does not vectorise it)
     re *= den  # Re(1/d) = Re d / |d|^2
     im *= den  # -Im(1/d)
     fv[nu : 2 * nu, 0::2] = re
@@ -282,11 +289,9 @@ def complex_modal_frf(omega_n: Array, modal_damping: Array, phi: Array, p: Array
     np.multiply(re, w, out=fv[:nu, 1::2])
     if nr:
         dr = 1.0 / (w * w + (mu_re**2)[:, None])  # (nr, n_w)
-        np.multiply(-mu_re[:, None], dr, out=fv[2 * nu :, 0::2])
-        np.multiply(-w, dr, out=fv[2 * nu :, 1::2])
+        np.multiply(-mu_re[:, None], dr, out=fv[2 * nu : nk, 0::2])
+        np.multiply(-w, dr, out=fv[2 * nu : nk, 1::2])
     out = (coef @ fv).view(complex).reshape(qo.shape[0], pi.shape[1], w.size)
-    if residual is not None:
-        out += residual[:, :, None]  # in place: the product is a new array
     return out.transpose(2, 0, 1)
 
 
@@ -359,11 +364,17 @@ def damper_spectra(h0: CArray, omega_rad_s: Array, input_spectra: Array, out_b: 
     ``input_spectra`` (n_s, n_w), uncorrelated, the first n_s columns of ``h0``; the damper's
     DOF is output row ``out_b`` and input column ``in_b`` (a unit load on it), as
     :func:`with_bearing_friction` takes them."""
-    hi = h0[:, :, : input_spectra.shape[0]]
-    hb = h0[:, out_b, : input_spectra.shape[0]]  # (n_w, n_s)
-    plain = np.einsum("woi,iw->ow", hi.real**2 + hi.imag**2, input_spectra)
-    cross = np.einsum("woi,wi->ow", hi.conj(), hb * input_spectra.T)
-    return DamperSpectra(np.asarray(omega_rad_s, float), plain, cross, out_b, h0[:, :, in_b].T, h0[:, out_b, in_b])
+    ns = input_spectra.shape[0]
+    # over (n_out, n_in, n_w), frequency fastest: contiguous for complex_modal_frf's result
+    hc = h0.transpose(1, 2, 0)
+    hi = hc[:, :ns]
+    mag = hi.real**2
+    mag += hi.imag**2
+    mag *= input_spectra
+    x = hi.conj()
+    x *= hc[out_b, :ns] * input_spectra
+    return DamperSpectra(np.asarray(omega_rad_s, float), mag.sum(axis=1), x.sum(axis=1), out_b, hc[:, in_b],
+                         hc[out_b, in_b])
 
 
 def output_spectra(h: CArray, input_spectra: Array) -> Array:
