@@ -34,9 +34,12 @@ Array = NDArray[np.float64]
 METHODS: tuple[str, ...] = ("complex", "coupled", "uncoupled", "direct")
 
 
-def prepare(spec: ModelSpec) -> Structure:
-    """Assemble a model once; the result is reused by every :func:`analyze` call."""
-    return assemble(spec)
+def prepare(spec: ModelSpec, *, tension_ladder: bool = True) -> Structure:
+    """Assemble a model once; the result is reused by every :func:`analyze` call.
+    ``tension_ladder``: start the static iterations from the ladder of static tensions
+    (:func:`tension_start`; :attr:`Structure.tension_ladder`), for a structure analysed at many
+    wind states; False for one analysed at one or two."""
+    return assemble(spec, tension_ladder)
 
 
 @dataclass(frozen=True)
@@ -247,12 +250,13 @@ def _solve_static(k: Array, f: Array, structure: Structure) -> Array:
 
 # The static iteration at speed U starts from the static tensions at four speeds of a fixed
 # ladder, i TENSION_NODE_STEP_M_S (the two below U and the two above, or the lowest four), by
-# Lagrange's cubic in U^2 (the aerodynamic loads grow with U^2): 6e-9 of the tensions from 0.3
-# to 59 m/s on the default model, where the pretensions are 0.5 off above 15 m/s. That saves
-# two or three of the iteration's five steps. The nodes are solved once per structure, from the
-# pretensions, when first needed (Structure.static_tension_nodes); any start converges to the
-# same tensions (to the iteration's tolerance, 1e-10 of them).
-TENSION_NODE_STEP_M_S = 5.0
+# Lagrange's cubic in U^2 (the aerodynamic loads grow with U^2): 3.4e-11 of the tensions from
+# 0.3 to 59 m/s on the default model, where the pretensions are 0.5 off above 15 m/s; within
+# the iteration's tolerance (1e-10), so that its first step ends it (five steps from the
+# pretensions), and the start's K(T) and its factor serve the modes too. The nodes are solved
+# once per structure, from the pretensions, when first needed (Structure.static_tension_nodes;
+# 20 ms for all of them to 60 m/s); any start converges to the same state, to the tolerance.
+TENSION_NODE_STEP_M_S = 1.25
 
 
 def _tension_node(structure: Structure, i: int) -> Array | None:
@@ -270,9 +274,10 @@ def _tension_node(structure: Structure, i: int) -> Array | None:
 def tension_start(structure: Structure, speed_m_s: float) -> Array:
     """Where :func:`static_solution` starts its iteration at ``speed_m_s`` (m/s): the static
     tensions (t,) N of the four nodes around it (see ``TENSION_NODE_STEP_M_S``) interpolated
-    by Lagrange's cubic in U^2; the pretensions where a node has none. A new array."""
+    by Lagrange's cubic in U^2; the pretensions where a node has none or the structure has no
+    ladder (:attr:`Structure.tension_ladder`). A new array."""
     u = abs(speed_m_s)
-    if not structure.pretension_n.size or not math.isfinite(u):
+    if not (structure.tension_ladder and structure.pretension_n.size and math.isfinite(u)):
         return structure.pretension_n.copy()
     first = max(int(u // TENSION_NODE_STEP_M_S) - 1, 0)
     idx = range(first, first + 4)
@@ -293,7 +298,17 @@ def static_solution(structure: Structure, speed_m_s: float, max_iter: int = 50,
     aerodynamic forces q S (cx0, cz0) and moment q S L cm0 at the centre of pressure,
     q = rho U^2/2. The lines' tensions T = T0 + (EA/L) n . du set their geometric stiffness;
     the pair is iterated to a fixed point (a few iterations: T/L is small against EA/L), from
-    the tensions ``start`` (t,) N, by default :func:`tension_start`'s."""
+    the tensions ``start`` (t,) N, by default :func:`tension_start`'s. Where the start is
+    already the fixed point (the first step's tensions within the tolerance of it), the state
+    is the start's tensions and the displacement that solves K(start) u = f exactly."""
+    sol, k, _ = _static_state(structure, speed_m_s, max_iter, start)
+    return sol, k
+
+
+def _static_state(structure: Structure, speed_m_s: float, max_iter: int = 50,
+                  start: Array | None = None) -> tuple[StaticSolution, Array, tuple | None]:
+    """:func:`static_solution`, and the Cholesky factor of its K(U) where it has one (None
+    otherwise): the factor of the start's stiffness when the start was the fixed point."""
     rho = structure.spec.aero.air_density_kg_m3
     q = 0.5 * rho * speed_m_s**2
     f = structure.load_static_fixed + q * structure.load_per_q
@@ -310,6 +325,9 @@ def static_solution(structure: Structure, speed_m_s: float, max_iter: int = 50,
         new = structure.pretension_n + structure.truss_rows @ u
         # (the arrays' own max: np.max's wrapper costs more than these few tensions' reduction)
         done = not new.size or np.abs(new - tensions).max() <= 1e-10 * (1.0 + np.abs(new).max())
+        if done and it == 1:  # the start is the fixed point: K(start) u = f holds exactly
+            outputs = structure.output_offset + structure.output_rows @ u
+            return StaticSolution(speed_m_s, u, tensions, outputs, it), k0, chol
         tensions = new
         if done:
             break
@@ -320,7 +338,7 @@ def static_solution(structure: Structure, speed_m_s: float, max_iter: int = 50,
             u = _solve_static(stiffness_at(structure, speed_m_s, tensions), f, structure)
     k = stiffness_at(structure, speed_m_s, tensions)
     outputs = structure.output_offset + structure.output_rows @ u
-    return StaticSolution(speed_m_s, u, tensions, outputs, it), k
+    return StaticSolution(speed_m_s, u, tensions, outputs, it), k, None
 
 
 def coulomb_gain(torque_n_m: float) -> float:
@@ -407,11 +425,10 @@ def analyze(structure: Structure, wind: WindState, method: Method = "complex", *
         )
     spec = structure.spec
     u0 = wind.mean_speed_m_s
-    static, k = static_solution(structure, u0)
+    static, k, k_chol = _static_state(structure, u0)
     c0 = damping_at(structure, u0)
-    k_chol = None
     if n_modes is None:  # the modes below omega_max only: subspace iteration (Eq. 3)
-        modes0, k_chol = low_modes_of(structure, k, c0, omega_max_rad_s, describe_modes)
+        modes0, k_chol = low_modes_of(structure, k, c0, omega_max_rad_s, describe_modes, k_chol)
         if modes0.omega_rad_s.size < min(structure.n, max(report_modes, describe_modes)):
             modes0 = modes_of(structure, k, c0, describe_modes, refine_below_rad_s=omega_max_rad_s)
             k_chol = None

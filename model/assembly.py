@@ -84,6 +84,12 @@ class Structure:
     hull_mass_6: Array
     hull_cb_offset_m: Array
     beam_groups: tuple[tuple[str, Array, Array], ...]
+    #: whether the static iteration starts from the ladder of static tensions
+    #: (:attr:`static_tension_nodes`, :func:`moorwatch.model.analysis.tension_start`), or from
+    #: the pretensions: the ladder costs four static solutions at first, so it pays for a
+    #: structure analysed at many wind states (the live pipeline's tables, a sweep), not for one
+    #: analysed at one or two (a calibration's candidate models)
+    tension_ladder: bool = True
 
     @property
     def n(self) -> int:
@@ -455,11 +461,11 @@ def _hull(spec: ModelSpec, fr: _Frame, sel: NDArray[np.intp]) -> tuple[str | Non
     return hull_master, hull_q, hull_m6
 
 
-def assemble(spec: ModelSpec) -> Structure:
+def assemble(spec: ModelSpec, tension_ladder: bool = True) -> Structure:
     """Assemble the model's constrained matrices, element family by family (masses, lines,
     beams, springs and dampers, aerodynamics), then drop the DOFs with neither stiffness nor
     mass. Raises :class:`ModelError` on a model that cannot be assembled (a massless free DOF,
-    say)."""
+    say). ``tension_ladder``: see :attr:`Structure.tension_ladder`."""
     fr = _constraints(spec)
     nq = fr.nq
     mx = _Matrices(np.zeros((nq, nq)), np.zeros((nq, nq)), np.zeros((nq, nq)))
@@ -529,4 +535,5 @@ def assemble(spec: ModelSpec) -> Structure:
         hull_mass_6=hull_m6,
         hull_cb_offset_m=(fr.pos[cb] - fr.pos[hull_master]) if hull_master else np.zeros(3),
         beam_groups=tuple((bid, kl, tte[:, sel]) for bid, kl, tte in beam_groups),
+        tension_ladder=tension_ladder,
     )

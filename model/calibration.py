@@ -400,7 +400,8 @@ class Problem:
         """Every target's model value at ``values`` (raises :class:`ModelError` for a model that
         cannot be analysed)."""
         self.evaluations += 1
-        structure: Structure = prepare(self.spec(values))
+        # analysed at the targets' one or two wind states: no ladder of static tensions
+        structure: Structure = prepare(self.spec(values), tension_ladder=False)
         t = self.targets
         need = max((m.number for m in t.modes), default=0)
         if self.separation is not None:  # the next mode above the last target too

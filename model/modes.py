@@ -184,7 +184,8 @@ def _count_below(k: Array, m: Array, shift: float) -> int | None:
 
 
 def subspace_modes(k: Array, m: Array, start: Array, omega_max_rad_s: float, tol: float = SUBSPACE_TOL,
-                   max_iter: int = SUBSPACE_MAX_ITER) -> tuple[Array, Array, tuple | None] | None:
+                   max_iter: int = SUBSPACE_MAX_ITER, k_chol: tuple | None = None
+                   ) -> tuple[Array, Array, tuple | None] | None:
     """The modes of (K, M) below ``omega_max_rad_s`` (and any further ones of the subspace as
     well converged) by subspace iteration with Rayleigh-Ritz (Bathe, 'Finite Element
     Procedures', 11.6): from X = ``start`` (n, q), Y = (K + s M)^-1 M X, then the Ritz pairs
@@ -195,15 +196,20 @@ def subspace_modes(k: Array, m: Array, start: Array, omega_max_rad_s: float, tol
     is checked by Sylvester's inertia (:func:`_count_below`), so that no mode the start basis
     misses is lost.
 
+    ``k_chol``: the Cholesky factor of K (:func:`moorwatch.model.dense.cholesky`) when the
+    caller has it.
+
     Returns (lam (r,) ascending in rad^2/s^2, phi (n, r) mass-normalised, the Cholesky factor of
     K or None), or None when the subspace cannot hold every mode below the cut-off or does not
     converge (use :func:`solve_modes` then)."""
     q = start.shape[1]
     shift = 0.0
-    try:
-        chol = dense.cholesky(k)
-    except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
-        chol = None
+    chol = k_chol
+    if chol is None:
+        try:
+            chol = dense.cholesky(k)
+        except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+            chol = None
     fac = chol
     if fac is None:
         shift = 1.0
@@ -246,15 +252,16 @@ def subspace_modes(k: Array, m: Array, start: Array, omega_max_rad_s: float, tol
 
 
 def low_modes_of(structure: Structure, k: Array, c: Array, omega_max_rad_s: float = 200.0,
-                 n_describe: int = 16) -> tuple[Modes, tuple | None]:
+                 n_describe: int = 16, k_chol: tuple | None = None) -> tuple[Modes, tuple | None]:
     """The modes below ``omega_max_rad_s`` (and further converged ones of the subspace) by
     :func:`subspace_modes` from the structure's start basis (``Structure.mode_basis``), as
     :func:`modes_of` gives them (the same frequencies to 3e-8, tests/test_modes.py), without the
     full eigensolution; falls back to :func:`modes_of` (every mode) where the subspace does not
     hold them.
     Returns the modes and the Cholesky factor of ``k`` (None when K is singular or when it fell
-    back), for a static solve with the same K."""
-    got = subspace_modes(k, structure.m, structure.mode_basis, omega_max_rad_s)
+    back), for a static solve with the same K. ``k_chol``: that factor when the caller has it
+    (the static solution's)."""
+    got = subspace_modes(k, structure.m, structure.mode_basis, omega_max_rad_s, k_chol=k_chol)
     if got is None:
         return modes_of(structure, k, c, n_describe, refine_below_rad_s=omega_max_rad_s), None
     lam, phi, chol = got

@@ -347,7 +347,7 @@ def build(p: dict[str, float]) -> dict:
 
 def evaluate(p: dict[str, float], describe: int = 0):
     spec = parse_model_dict(build(p), "aerostat_50m")
-    return analyze(prepare(spec), WIND, "complex", describe_modes=describe)
+    return analyze(prepare(spec, tension_ladder=False), WIND, "complex", describe_modes=describe)  # one wind state
 
 
 def problem(start: dict[str, float], hinge: float | None, toward: float = 1.0,
@@ -399,7 +399,8 @@ def options_table(p: dict[str, float]) -> str:
     for label, aero in variants:
         model = build(p)
         model["aero"].update(aero)
-        res = analyze(prepare(parse_model_dict(model, "aerostat_50m")), WIND, "complex", describe_modes=0)
+        res = analyze(prepare(parse_model_dict(model, "aerostat_50m"), tension_ladder=False), WIND, "complex",
+                      describe_modes=0)
         names = [ld.component for ld in res.loads]
         rows.append((label, [ld.rms for ld in res.loads]))
     base = rows[0][1]

@@ -310,8 +310,8 @@ def test_stiffness_and_static_products_over_the_nonzeros_equal_the_dense_sums(de
 def test_static_iteration_from_the_tension_ladder_reaches_the_fixed_point_of_the_pretension_start(
         default_structure, speed):
     """The static iteration starts from the tensions of the ladder's nodes interpolated in U^2
-    (analysis.tension_start), not from the pretensions: the start is within 1e-7 of the converged
-    tensions (6e-9 measured over 0.3 to 59 m/s), takes fewer steps, and ends where the pretension
+    (analysis.tension_start), not from the pretensions: the start is within 1e-10 of the converged
+    tensions (3.4e-11 measured over 0.3 to 59 m/s), takes fewer steps, and ends where the pretension
     start ends (both to the iteration's 1e-10), at a state that solves K(T) u = f with
     T = T0 + R u (checked against the dense sums)."""
     from moorwatch.model.analysis import stiffness_at, tension_start
@@ -320,8 +320,8 @@ def test_static_iteration_from_the_tension_ladder_reaches_the_fixed_point_of_the
     st, _ = static_solution(s, speed)
     ref, _ = static_solution(s, speed, start=s.pretension_n)
     scale = 1.0 + np.abs(ref.tensions_n).max()
-    assert np.abs(tension_start(s, speed) - ref.tensions_n).max() <= 1e-7 * scale
-    assert st.iterations < ref.iterations
+    assert np.abs(tension_start(s, speed) - ref.tensions_n).max() <= 1e-10 * scale
+    assert st.iterations == 1 < ref.iterations  # the start is the fixed point: its first check ends it
     assert np.abs(st.tensions_n - ref.tensions_n).max() <= 1e-9 * scale
     np.testing.assert_allclose(st.outputs, ref.outputs, rtol=0, atol=1e-9 * np.abs(ref.outputs).max())
     # the fixed point itself: the tensions of the displacement, and equilibrium under them
@@ -347,4 +347,21 @@ def test_tension_start_falls_back_to_the_pretensions_where_a_node_has_no_static_
     np.testing.assert_array_equal(tension_start(s, 21.0), s.pretension_n)
     got, _ = static_solution(s, 21.0)
     ref, _ = static_solution(default_structure, 21.0)
+    np.testing.assert_allclose(got.outputs, ref.outputs, rtol=0, atol=1e-9 * np.abs(ref.outputs).max())
+
+
+def test_a_structure_without_the_tension_ladder_starts_from_the_pretensions_and_solves_no_nodes():
+    """prepare(spec, tension_ladder=False) (a calibration's candidate models, analysed at one
+    or two wind states): the static iteration starts from the pretensions, solves no node of
+    the ladder, and ends where the ladder's start ends, to the iteration's tolerance."""
+    from moorwatch.model.analysis import tension_start
+    from moorwatch.service.pipeline.modelfile import load_model
+
+    spec = load_model(None)
+    plain, ladder = prepare(spec, tension_ladder=False), prepare(spec)
+    np.testing.assert_array_equal(tension_start(plain, 21.0), plain.pretension_n)
+    got, _ = static_solution(plain, 21.0)
+    ref, _ = static_solution(ladder, 21.0)
+    assert plain.static_tension_nodes == {} and ladder.static_tension_nodes
+    assert got.iterations > ref.iterations
     np.testing.assert_allclose(got.outputs, ref.outputs, rtol=0, atol=1e-9 * np.abs(ref.outputs).max())
