@@ -7,6 +7,10 @@ same run, and the largest relative RMS difference from the direct solve over all
 ``--baseline DIR`` runs the same measurements with another checkout's code (its own .venv) in
 the same run, alternating with this code's, and prints each beside the other; with it each
 speed's time is the best of ``--rounds`` runs of each code (the median is then over speeds).
+Then both codes' default method once more in one process, speed by speed in turn (the other
+checkout's ``model/`` loaded as a package of its own beside this one, on this interpreter's
+numpy and scipy): the machine's slow and fast spells then fall on both alike, and their ratio
+holds to about half a percent where whole runs in turn differ by several.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_model.py [--repeats N] [--baseline DIR]
 """
@@ -14,11 +18,15 @@ speed's time is the best of ``--rounds`` runs of each code (the median is then o
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
+import math
 import os
+import shutil
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -80,6 +88,51 @@ def service_grid(structure, speeds: list[float]) -> dict:
         table.evaluate(WindState(u, 0.075 * u))  # its nodes computed, so that the queries below only query
     query = median_ms(lambda u: table.evaluate(WindState(u * 1.0003, 0.075 * u)), speeds * 5)
     return {"grid": f"{gp} + {pp} per mode", "exact": exact, "node": node, "query": query}
+
+
+def load_core_of(root: Path, name: str = "_baseline") -> str:
+    """``root``'s ``model/`` (the numerical core: it imports nothing of the package outside
+    it) copied into a temporary directory as the package ``name``.model, its imports of
+    ``moorwatch.model`` renamed to match, that directory put first on ``sys.path``: the other
+    code's core importable in this process beside this code's. Returns the package name."""
+    tmp = Path(tempfile.mkdtemp(prefix="bench-model-"))
+    atexit.register(shutil.rmtree, tmp, ignore_errors=True)
+    shutil.copytree(root / "model", tmp / name / "model")
+    (tmp / name / "__init__.py").write_text("")
+    for f in (tmp / name).rglob("*.py"):
+        f.write_text(f.read_text().replace("moorwatch.model", f"{name}.model"))
+    sys.path.insert(0, str(tmp))
+    return name
+
+
+def interleaved(root: Path, repeats: int, rounds: int) -> tuple[float, float]:
+    """The default method's median time (s) over the speeds, each speed's best of ``rounds``,
+    of this code and of ``root``'s core, both in this process: each speed analysed by one code
+    and then the other (the order swapped every round), each code on its own structure of the
+    same model file (``model/data/aerostat_50m.toml`` of this checkout, parsed by each code)."""
+    import importlib
+
+    text = (Path(__file__).resolve().parents[1] / "model" / "data" / "aerostat_50m.toml").read_text()
+    codes = []
+    for pkg in ("moorwatch", load_core_of(root, f"_baseline_{len(sys.path)}")):  # a new name per load
+        an = importlib.import_module(f"{pkg}.model.analysis")
+        tb = importlib.import_module(f"{pkg}.model.turbulence")
+        sp = importlib.import_module(f"{pkg}.model.spec")
+        structure = an.prepare(sp.parse_model_toml(text, "aerostat_50m"))
+        an.analyze(structure, tb.WindState(19.9, 1.5), "complex", describe_modes=0)  # warm-up
+        codes.append((an, tb, structure))
+    speeds = speeds_of(repeats)
+    best = [[math.inf] * len(speeds) for _ in codes]
+    for r in range(rounds):
+        order = list(enumerate(codes)) if r % 2 == 0 else list(enumerate(codes))[::-1]
+        for j, u in enumerate(speeds):
+            for i, (an, tb, structure) in order:
+                wind = tb.WindState(u, 0.075 * u)
+                t0 = time.perf_counter()
+                an.analyze(structure, wind, "complex", describe_modes=0)
+                best[i][j] = min(best[i][j], time.perf_counter() - t0)
+    this, other = (statistics.median(b) for b in best)
+    return this, other
 
 
 def run_worker(script: str | Path, root: Path | None, args: list[str]) -> dict:
@@ -164,6 +217,10 @@ def main() -> None:
         a = statistics.median(merged["this"]["methods"]["complex"]["times"])
         b = statistics.median(merged["baseline"]["methods"]["complex"]["times"])
         print(f"complex: this / baseline = {a / b:.3f}")
+        rounds = max(2 * args.rounds, 10)
+        x, y = interleaved(args.baseline, args.repeats, rounds)
+        print(f"complex, both in one process, speed by speed in turn ({rounds} rounds, each speed's best): "
+              f"this {x * 1e3:.2f} ms, baseline {y * 1e3:.2f} ms, this / baseline = {x / y:.3f}")
 
 
 if __name__ == "__main__":
