@@ -90,13 +90,15 @@ def service_grid(structure, speeds: list[float]) -> dict:
     return {"grid": f"{gp} + {pp} per mode", "exact": exact, "node": node, "query": query}
 
 
-def load_core_of(root: Path, name: str = "_baseline") -> str:
+def load_core_of(root: Path) -> str:
     """``root``'s ``model/`` (the numerical core: it imports nothing of the package outside
-    it) copied into a temporary directory as the package ``name``.model, its imports of
-    ``moorwatch.model`` renamed to match, that directory put first on ``sys.path``: the other
-    code's core importable in this process beside this code's. Returns the package name."""
-    tmp = Path(tempfile.mkdtemp(prefix="bench-model-"))
+    it) copied into a temporary directory as the package <name>.model, a name of its own for
+    each call, its imports of ``moorwatch.model`` renamed to match, that directory put first on
+    ``sys.path``: the other code's core importable in this process beside this code's. Returns
+    the package name."""
+    tmp = Path(tempfile.mkdtemp(prefix="bench_model_"))
     atexit.register(shutil.rmtree, tmp, ignore_errors=True)
+    name = tmp.name  # unique: a second load would otherwise find the first one's modules
     shutil.copytree(root / "model", tmp / name / "model")
     (tmp / name / "__init__.py").write_text("")
     for f in (tmp / name).rglob("*.py"):
@@ -114,7 +116,7 @@ def interleaved(root: Path, repeats: int, rounds: int) -> tuple[float, float]:
 
     text = (Path(__file__).resolve().parents[1] / "model" / "data" / "aerostat_50m.toml").read_text()
     codes = []
-    for pkg in ("moorwatch", load_core_of(root, f"_baseline_{len(sys.path)}")):  # a new name per load
+    for pkg in ("moorwatch", load_core_of(root)):
         an = importlib.import_module(f"{pkg}.model.analysis")
         tb = importlib.import_module(f"{pkg}.model.turbulence")
         sp = importlib.import_module(f"{pkg}.model.spec")

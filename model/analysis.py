@@ -252,7 +252,7 @@ def _solve_static(k: Array, f: Array, structure: Structure) -> Array:
 # ladder, i TENSION_NODE_STEP_M_S (the two below U and the two above, or the lowest four), by
 # Lagrange's cubic in U^2 (the aerodynamic loads grow with U^2): 3.4e-11 of the tensions from
 # 0.3 to 59 m/s on the default model, where the pretensions are 0.5 off above 15 m/s; within
-# the iteration's tolerance (1e-10), so that its first step ends it (five steps from the
+# the iteration's tolerance (1e-10), so that its first step ends it (five to seven from the
 # pretensions), and the start's K(T) and its factor serve the modes too. The nodes are solved
 # once per structure, from the pretensions, when first needed (Structure.static_tension_nodes;
 # 20 ms for all of them to 60 m/s); any start converges to the same state, to the tolerance.
