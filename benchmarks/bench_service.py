@@ -9,10 +9,13 @@ ones each site at its own phase within the second (free-running loggers). Latenc
 first sample makes an update due to receiving that update's loads message. "Sustained" means
 nothing dropped and the worker keeps up (its queue, by its status queryable, ends the run
 empty, and every update's loads arrive). The baseline is raw Zenoh in the same run: the same
-blocks from the same publishers to one plain subscriber.
+blocks from the same publishers to one plain subscriber. ``--relay`` adds a third row,
+benchmarks/relay.py: a process of the service's shape (a subscriber handing each message to a
+worker thread through a queue, a put of a loads message's size back through the router) that
+computes nothing, the floor of any service in Python on this path.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_service.py [--sites 25,50,100,200] [--seconds 20]
-        [--workers 1,2 [--replicas 1]]
+        [--arrivals burst,staggered] [--relay] [--workers 1,2 [--replicas 1]]
 
 ``--workers``: run the service as a fleet, ``serve --workers N`` (N instance processes sharing the
 sites, ``--replicas`` holders per site; 1: each site computed once, the way to use N cores),
@@ -116,8 +119,20 @@ def pct(xs: list[float], p: float) -> float:
     return float(np.percentile(xs, p)) if xs else float("nan")
 
 
+def start_relay(endpoint: str) -> subprocess.Popen:
+    """benchmarks/relay.py in its own process: the service's shape with none of its work."""
+    proc = subprocess.Popen([sys.executable, str(ROOT / "benchmarks" / "relay.py"), endpoint], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    line = proc.stdout.readline()
+    if "relaying" not in line:
+        raise RuntimeError(f"the relay did not start: {line}")
+    return proc
+
+
 def run(n_sites: int, seconds: int, baseline: bool, stagger: bool = False, workers: int | None = None,
-        replicas: int = 1) -> dict:
+        replicas: int = 1, relay: bool = False) -> dict:
+    """One run: raw Zenoh (``baseline``), the relay (``relay``: benchmarks/relay.py) or the
+    service (``workers``: as a fleet)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     recs = records(n_sites, seconds)
     sites = sorted(recs)
@@ -150,7 +165,9 @@ def run(n_sites: int, seconds: int, baseline: bool, stagger: bool = False, worke
             zenoh.open(zenoh_config("client", [endpoint])) as tx, \
             zenoh.open(zenoh_config("client", [endpoint])) as rx, \
             tempfile.TemporaryDirectory() as tmp:
-        proc = None if baseline else start_service(Path(tmp), sites, endpoint, workers, replicas)
+        proc = (None if baseline else start_relay(endpoint) if relay
+                else start_service(Path(tmp), sites, endpoint, workers, replicas))
+        service = proc is not None and not relay
         fleet = workers is not None
         try:
             if proc is not None and fleet:  # every site held before anything is sent
@@ -164,7 +181,7 @@ def run(n_sites: int, seconds: int, baseline: bool, stagger: bool = False, worke
                 for s in sites:
                     sent_at[(s, k)] = time.monotonic()
                     pubs[s].put(recs[s][k])
-                if proc is not None and k % 5 == 4:
+                if service and k % 5 == 4:
                     wait_status(rx, lambda st, k=k: st["counts"]["received"] + st["counts"]["dropped"]
                                 >= (k + 1) * n_sites * (replicas if fleet else 1) and st["counts"]["backlog"] == 0,
                                 fleet=fleet)
@@ -184,7 +201,7 @@ def run(n_sites: int, seconds: int, baseline: bool, stagger: bool = False, worke
                     pubs[s].put(recs[s][k])
             time.sleep(2.0)
             backlog = dropped = 0
-            if proc is not None:
+            if service:
                 st = wait_status(rx, lambda st: True, fleet=fleet)
                 backlog, dropped = st["counts"]["backlog"], st["counts"]["dropped"]
             sub.undeclare()
@@ -208,6 +225,9 @@ def main() -> None:
     ap.add_argument("--workers", help="fleets of these many instances (comma-separated, e.g. 1,2) instead of one "
                     "plain service")
     ap.add_argument("--replicas", type=int, default=1, help="holders per site in a fleet (default 1)")
+    ap.add_argument("--relay", action="store_true", help="also run benchmarks/relay.py: a process with the "
+                    "service's shape (subscriber, queue, worker thread, a put of a loads message's size) and "
+                    "none of its work, the floor of any service in Python on this path")
     args = ap.parse_args()
     counts = [int(x) for x in args.sites.split(",")]
     kinds: list[int | None] = [None] if not args.workers else [int(x) for x in args.workers.split(",")]
@@ -215,10 +235,11 @@ def main() -> None:
           f"{'p50 ms':>8} {'p99 ms':>8}  sustained")
     for arrivals in args.arrivals.split(","):
         for n in counts:
-            for kind in ["raw", *kinds]:
+            for kind in ["raw", *(["relay"] if args.relay else []), *kinds]:
                 r = run(n, args.seconds, kind == "raw", arrivals == "staggered",
-                        None if kind == "raw" else kind, args.replicas)
-                name = ("raw zenoh" if kind == "raw" else "moorwatch" if kind is None
+                        None if kind in ("raw", "relay") else kind, args.replicas, kind == "relay")
+                name = ("raw zenoh" if kind == "raw" else "python relay" if kind == "relay"
+                        else "moorwatch" if kind is None
                         else f"{kind} worker{'s' if kind > 1 else ''}")
                 print(f"{name:14} {arrivals:>9} {r['sites']:6d} {r['received']:9d} {r['expected']:7d} "
                       f"{r['backlog']:8d} {r['dropped']:8d} {r['p50_ms']:8.1f} {r['p99_ms']:8.1f}  {r['sustained']}",
