@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import scipy.special
@@ -146,27 +146,92 @@ def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
         dist = np.where(up, level - mean, mean - level)
         r = dist / np.sqrt(m0)  # +-inf (or nan) where there is no fluctuation: handled last
         nu0 = rice_rate_hz(m0, m2) if nu0_hz is None else nu0_hz
-        half_r2 = 0.5 * r * r
-        e = np.exp(-half_r2)
         if method == "poisson":
-            eta = nu0 * e  # Rice (1944)
+            eta = nu0 * np.exp(-0.5 * r * r)  # Rice (1944)
         else:  # Vanmarcke (1975), single barrier, q_e = q^b, bounded by the mean-crossing rate
             q = vanmarcke_q(m0, m1, m2) if q is None else q
-            clump = -np.expm1(-math.sqrt(2.0 * math.pi) * q**BANDWIDTH_EXPONENT * r)
-            # fmin: at r -> 0+ the ratio is 0/0 (nan) and the bound nu0 applies
-            eta = np.fmin(nu0 * e * clump / -np.expm1(-half_r2), nu0)
+            eta = _single_barrier_rate(r, nu0, q**BANDWIDTH_EXPONENT)[0]
         # a level on the near side of the mean: the mean-crossing rate (see exceedance_probability)
         eta = np.where(r > 0, eta, nu0)
-        # 1 - Phi(r) exp(-eta T), written as Phi(-r) + Phi(r) (1 - exp(-eta T)) so that a small
-        # probability keeps its digits (1 - (1 - p) rounds every p below 1.1e-16 to a multiple
-        # of it, and a band taken in probit space from such a p jumps from 1e-300 to 1)
-        a = scipy.special.ndtr(r)
-        p = scipy.special.ndtr(-r) + a * -np.expm1(-eta * ex) if survival is not True else None
-        q = a * np.exp(-eta * ex) if survival else None
-    if not (m0 > 0).all():  # no fluctuation: the level is crossed only if already beyond it
+        t = -eta * ex
+        p, q = _one_sided(scipy.special.ndtr(-r) if survival is not True else None, scipy.special.ndtr(r),
+                          -np.expm1(t) if survival is not True else None, np.exp(t) if survival else None)
+    p, q = _one_sided_still(p, q, m0, dist)
+    return _pick(p, q, survival)
+
+
+#: sqrt(pi/2): Vanmarcke's x = sqrt(pi/2) q_e r, so that his clump factor is 1 - exp(-2 x)
+_SQRT_HALF_PI = math.sqrt(0.5 * math.pi)
+
+
+def _single_barrier_rate(r, nu0, qe) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Vanmarcke's (1975) single-barrier rate (Hz) at reduced levels ``r`` > 0 (arrays that
+    broadcast with ``nu0`` Hz and ``qe`` = q^b), nu0 exp(-r^2/2) (1 - exp(-2 x)) / (1 -
+    exp(-r^2/2)) with x = sqrt(pi/2) q_e r, bounded by nu0 (fmin: at r -> 0+ the ratio is 0/0,
+    nan, and the bound applies); and x. Element-wise: the one definition, for the one- and the
+    two-sided probabilities."""
+    half = 0.5 * r * r
+    x = _SQRT_HALF_PI * qe * r
+    return np.fmin(nu0 * np.exp(-half) * -np.expm1(-2.0 * x) / -np.expm1(-half), nu0), x
+
+
+def _one_sided(below, above, grow, keep):
+    """A single barrier's (P, 1 - P) from Phi(-r) (``below``), Phi(r) (``above``) and, each
+    where wanted (else None), ``grow`` = 1 - exp(-eta T) and ``keep`` = exp(-eta T):
+    1 - Phi(r) exp(-eta T) written as Phi(-r) + Phi(r) (1 - exp(-eta T)), so that a small
+    probability keeps its digits (1 - (1 - p) rounds every p below 1.1e-16 to a multiple of it,
+    and a band taken in probit space from such a p jumps from 1e-300 to 1)."""
+    return (None if grow is None else below + above * grow), (None if keep is None else above * keep)
+
+
+def _one_sided_still(p, q, m0, dist, live: bool | None = None):
+    """Where there is no fluctuation (m0 <= 0) the level is crossed only if already beyond it
+    (``dist`` <= 0: the level's distance on the side of the mean); ``live``: whether m0 > 0
+    everywhere, when the caller knows."""
+    if not ((m0 > 0).all() if live is None else live):
         p = None if p is None else np.where(m0 > 0, p, np.where(dist > 0, 0.0, 1.0))
         q = None if q is None else np.where(m0 > 0, q, np.where(dist > 0, 1.0, 0.0))
-    return _pick(p, q, survival)
+    return p, q
+
+
+def _two_barrier_rate(r_u, r_l, x_u, x_l, single_u, single_l, nu0, q):
+    """The double-barrier rate (Hz) of :func:`two_sided_exceedance_probabilities` from each
+    barrier's reduced level, x and single-barrier rate (:func:`_single_barrier_rate`): each
+    single rate divided by 1 + exp(-x_b) s_b (1 - q)^2, the mean-crossing rate on the near side
+    of the mean, the two added."""
+    one = (1.0 - q) ** 2  # how much the up- and down-crossings share one envelope
+
+    def rate(r, other, x, single):
+        reach = one * np.exp(-0.5 * np.maximum(other * other - r * r, 0.0))
+        return np.where(r > 0, single / (1.0 + np.exp(-x) * reach), nu0)
+
+    return rate(r_u, r_l, x_u, single_u) + rate(r_l, r_u, x_l, single_l)
+
+
+def _two_sided(r_u, r_l, tail_u, tail_l, cdf_u, cdf_l, grow, keep):
+    """The band's (P, 1 - P) from the reduced levels, the tails beyond each barrier
+    Phi(-r_u), Phi(-r_l), and (for 1 - P) Phi(r_u), Phi(r_l); ``grow`` = 1 - exp(-eta T) and
+    ``keep`` = exp(-eta T) each where wanted (else None). 1 - A exp(-eta T) with A = 1 -
+    outside, as outside + A (1 - exp(-eta T)): a small probability keeps its digits (see
+    :func:`_one_sided`); 1 - P = A exp(-eta T) with A itself from the two tails where the
+    mean is beyond a barrier (A small, no 1 - x)."""
+    outside = np.clip(tail_u + tail_l, 0.0, 1.0)
+    p = None if grow is None else outside + (1.0 - outside) * grow
+    q = None
+    if keep is not None:
+        inside = np.where(r_u < 0, cdf_u - tail_l, np.where(r_l < 0, cdf_l - tail_u, 1.0 - outside))
+        q = np.clip(inside, 0.0, 1.0) * keep
+    return p, q
+
+
+def _two_sided_still(p, q, m0, mean, hi, lo, live: bool | None = None):
+    """Where there is no fluctuation (m0 <= 0) the band is left only if the mean is outside it;
+    ``live`` as :func:`_one_sided_still` takes it."""
+    if not ((m0 > 0).all() if live is None else live):
+        inside_band = (mean < hi) & (mean > lo)
+        p = None if p is None else np.where(m0 > 0, p, np.where(inside_band, 0.0, 1.0))
+        q = None if q is None else np.where(m0 > 0, q, np.where(inside_band, 1.0, 0.0))
+    return p, q
 
 
 def _pick(p, q, survival):
@@ -215,32 +280,76 @@ def two_sided_exceedance_probabilities(mean, m0, m1, m2, upper_level, lower_leve
         else:
             q = vanmarcke_q(m0, m1, m2) if q is None else q
             qe = q**BANDWIDTH_EXPONENT
-            one = (1.0 - q) ** 2  # how much the up- and down-crossings share one envelope
-
-            def rate(r: np.ndarray, other: np.ndarray) -> np.ndarray:
-                half = 0.5 * r * r
-                x = math.sqrt(0.5 * math.pi) * qe * r
-                single = np.fmin(nu0 * np.exp(-half) * -np.expm1(-2.0 * x) / -np.expm1(-half), nu0)
-                reach = one * np.exp(-0.5 * np.maximum(other * other - r * r, 0.0))
-                return np.where(r > 0, single / (1.0 + np.exp(-x) * reach), nu0)
-
-            eta = rate(r_u, r_l) + rate(r_l, r_u)
-        # 1 - A exp(-eta T) with A = 1 - outside, as outside + A (1 - exp(-eta T)): a small
-        # probability keeps its digits (see exceedance_probabilities)
+            (single_u, x_u), (single_l, x_l) = _single_barrier_rate(r_u, nu0, qe), _single_barrier_rate(r_l, nu0, qe)
+            eta = _two_barrier_rate(r_u, r_l, x_u, x_l, single_u, single_l, nu0, q)
         tail_u, tail_l = scipy.special.ndtr(-r_u), scipy.special.ndtr(-r_l)  # beyond each barrier
-        outside = np.clip(tail_u + tail_l, 0.0, 1.0)
-        p = outside + (1.0 - outside) * -np.expm1(-eta * ex) if survival is not True else None
-        q = None
-        if survival:
-            # A itself from the two tails where the mean is beyond a barrier (A small, no 1 - x)
-            inside = np.where(r_u < 0, scipy.special.ndtr(r_u) - tail_l,
-                              np.where(r_l < 0, scipy.special.ndtr(r_l) - tail_u, 1.0 - outside))
-            q = np.clip(inside, 0.0, 1.0) * np.exp(-eta * ex)
-    if not (m0 > 0).all():  # no fluctuation: exceeded only if already outside the band
-        inside_band = (mean < hi) & (mean > lo)
-        p = None if p is None else np.where(m0 > 0, p, np.where(inside_band, 0.0, 1.0))
-        q = None if q is None else np.where(m0 > 0, q, np.where(inside_band, 1.0, 0.0))
+        t = -eta * ex
+        cdf_u, cdf_l = (scipy.special.ndtr(r_u), scipy.special.ndtr(r_l)) if survival else (None, None)
+        p, q = _two_sided(r_u, r_l, tail_u, tail_l, cdf_u, cdf_l, -np.expm1(t) if survival is not True else None,
+                          np.exp(t) if survival else None)
+    p, q = _two_sided_still(p, q, m0, mean, hi, lo)
     return _pick(p, q, survival)
+
+
+class LimitProbabilities(NamedTuple):
+    """:func:`limit_and_slack_probabilities`'s arrays, each of the broadcast shape."""
+
+    #: |load| beyond the limit at least once within the exposure (two-sided), and 1 - that
+    over: NDArray[np.float64]
+    not_over: NDArray[np.float64]
+    #: the load below zero at least once within the exposure (a line's slack), and 1 - that
+    slack: NDArray[np.float64]
+    not_slack: NDArray[np.float64]
+    #: point-in-time: beyond +limit, below +limit, beyond -limit (above it), below -limit,
+    #: above zero and below zero
+    above_limit: NDArray[np.float64]
+    below_limit: NDArray[np.float64]
+    above_minus_limit: NDArray[np.float64]
+    below_minus_limit: NDArray[np.float64]
+    above_zero: NDArray[np.float64]
+    below_zero: NDArray[np.float64]
+
+
+def limit_and_slack_probabilities(mean, m0, m1, m2, limit, exposure_s, *, nu0_hz=None, q=None) -> LimitProbabilities:
+    """Every probability a load with a limit (|load| <= ``limit``) and a floor (a line's tension
+    >= 0) is published with, from one evaluation ('vanmarcke'): what
+    ``two_sided_exceedance_probabilities(mean, m0, m1, m2, limit, -limit, exposure_s,
+    survival="both")``, ``exceedance_probabilities(mean, m0, m1, m2, 0.0, exposure_s, False,
+    survival="both")`` and ``point_probabilities_both(mean, m0, level)`` at the levels limit,
+    -limit and 0 give, to the bit (tests/test_exceedance.py), with the three barriers' reduced
+    levels through each function once. Arrays broadcast together (``limit`` in the load's
+    units, ``exposure_s`` s), element-wise only; ``nu0_hz``, ``q`` as
+    :func:`exceedance_probabilities` takes them."""
+    ex = _exposure_and_method(exposure_s, "vanmarcke")
+    mean, m0, m1, m2, hi = np.broadcast_arrays(*(np.asarray(a, float) for a in (mean, m0, m1, m2, limit)))
+    lo = -hi
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        # the reduced levels of the upper and lower barriers of the band and of the floor, (3, ...):
+        # (hi - mean)/sigma and (mean - lo)/sigma as the two-sided function's, (mean - 0)/sigma
+        # as the one-sided function's (mean - 0.0 is mean, bit for bit)
+        r = np.array([hi - mean, mean - lo, mean]) / np.sqrt(m0)
+        nu0 = rice_rate_hz(m0, m2) if nu0_hz is None else nu0_hz
+        q = vanmarcke_q(m0, m1, m2) if q is None else q
+        single, x = _single_barrier_rate(r, nu0, q**BANDWIDTH_EXPONENT)
+        eta_band = _two_barrier_rate(r[0], r[1], x[0], x[1], single[0], single[1], nu0, q)
+        eta_floor = np.where(r[2] > 0, single[2], nu0)
+        t = -np.array([eta_band, eta_floor]) * ex
+        grow, keep = -np.expm1(t), np.exp(t)
+        below, above = scipy.special.ndtr(-r), scipy.special.ndtr(r)  # Phi(-r), Phi(r) of each barrier
+        p_band, q_band = _two_sided(r[0], r[1], below[0], below[1], above[0], above[1], grow[0], keep[0])
+        p_floor, q_floor = _one_sided(below[2], above[2], grow[1], keep[1])
+    live = bool((m0 > 0).all())
+    p_band, q_band = _two_sided_still(p_band, q_band, m0, mean, hi, lo, live)
+    p_floor, q_floor = _one_sided_still(p_floor, q_floor, m0, mean, live)
+    over, not_over, slack, not_slack = np.clip(np.array([p_band, q_band, p_floor, q_floor]), 0.0, 1.0)
+    if live:
+        # point_probabilities_both's r at a level is (level - mean)/sigma: r[0] at +limit, and at
+        # -limit and 0 the negatives of r[1] and r[2] (but a zero's sign, where Phi(+-0) = 1/2)
+        pts = (below[0], above[0], above[1], below[1], above[2], below[2])
+    else:  # no fluctuation somewhere: point_probabilities_both's own cases
+        (a_hi, a_lo, a_0), (b_hi, b_lo, b_0) = point_probabilities_both(mean, m0, np.array([hi, lo, np.zeros_like(hi)]))
+        pts = (a_hi, b_hi, a_lo, b_lo, a_0, b_0)
+    return LimitProbabilities(over, not_over, slack, not_slack, *pts)
 
 
 def exceedance_probability(p: Process, level: float, exposure_s: float, upper: bool = True,

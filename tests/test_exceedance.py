@@ -289,3 +289,44 @@ def test_both_sides_and_shared_rates_are_the_separate_calls_to_the_bit():
         got = exceedance_probabilities(mean, m0, m1, m2, 0.0, 600.0, False, survival=survival, **rates)
         want = exceedance_probabilities(mean, m0, m1, m2, 0.0, 600.0, False, survival=survival)
         assert np.array_equal(got, want, equal_nan=True)
+
+
+def test_limit_and_slack_probabilities_are_the_separate_calls_to_the_bit():
+    """limit_and_slack_probabilities (the pipeline's one evaluation of a component's overload,
+    slack and point-in-time probabilities) gives what two_sided_exceedance_probabilities (the
+    band [-limit, limit]), exceedance_probabilities (below zero) and point_probabilities_both
+    (at limit, -limit and 0) give, bit for bit, over 40,000 random loads with the edge cases
+    among them: no fluctuation, m0 of 1e-300, a mean of 0 and -0, at the limit, NaN, a zero
+    limit, zero rates and exposures, a narrow-band process (q = 0); once with every element
+    fluctuating (the usual call, whose point-in-time values come from the exceedance's own
+    tails) and once with the rest."""
+    from moorwatch.model.exceedance import LimitProbabilities, limit_and_slack_probabilities, point_probabilities_both
+    from moorwatch.model.moments import rice_rate_hz, vanmarcke_q
+
+    rng = np.random.default_rng(11)
+    n = 40_000
+    mean, m0 = rng.normal(0, 1e4, n), np.abs(rng.normal(0, 1e7, n))
+    lim = np.abs(rng.normal(0, 1e4, n)) + rng.choice([0.0, 1.0, 1e-3], n)
+    m0[::7] = 0.0
+    m0[::19] = 1e-300
+    mean[::23], mean[::29] = 0.0, -0.0
+    mean[::31] = lim[::31]
+    lim[::41] = 0.0
+    mean[5], m0[6], lim[8], m0[9] = np.nan, np.nan, np.nan, -1.0
+    m2 = m0 * rng.uniform(0.1, 10.0, n)
+    m2[::37] = 0.0
+    m1 = np.sqrt(np.abs(m0 * m2)) * rng.uniform(0.0, 1.0, n)
+    m1[::43] = np.sqrt(np.abs(m0 * m2))[::43]  # q = 0
+    exposure = rng.choice([0.0, 1.0, 600.0, 3600.0], n)
+    for rows in (np.flatnonzero(m0 > 0), np.arange(n)):
+        mu, a0, a1, a2, lv, ex = mean[rows], m0[rows], m1[rows], m2[rows], lim[rows], exposure[rows]
+        got = limit_and_slack_probabilities(mu, a0, a1, a2, lv, ex)
+        rates = {"nu0_hz": rice_rate_hz(a0, a2), "q": vanmarcke_q(a0, a1, a2)}
+        assert all(np.array_equal(x, y, equal_nan=True)
+                   for x, y in zip(got, limit_and_slack_probabilities(mu, a0, a1, a2, lv, ex, **rates), strict=True))
+        over = two_sided_exceedance_probabilities(mu, a0, a1, a2, lv, -lv, ex, survival="both")
+        slack = exceedance_probabilities(mu, a0, a1, a2, 0.0, ex, False, survival="both")
+        (a_hi, a_lo, a_0), (b_hi, b_lo, b_0) = point_probabilities_both(mu, a0, np.array([lv, -lv, np.zeros_like(lv)]))
+        want = LimitProbabilities(*over, *slack, a_hi, b_hi, a_lo, b_lo, a_0, b_0)
+        for name, x, y in zip(LimitProbabilities._fields, got, want, strict=True):
+            assert np.array_equal(x, y, equal_nan=True), name

@@ -27,13 +27,8 @@ from moorwatch.model.alerts import AlertBank, AlertRule, Transition
 from moorwatch.model.analysis import LoadColumns, Method, analyze, load_columns, zero_by_symmetry
 from moorwatch.model.assembly import Structure
 from moorwatch.model.errors import AnalysisInputError
-from moorwatch.model.exceedance import (
-    exceedance_probabilities,
-    expected_maxima,
-    point_probabilities_both,
-    two_sided_exceedance_probabilities,
-)
-from moorwatch.model.moments import SpectralMoments, rice_rate_hz, vanmarcke_q
+from moorwatch.model.exceedance import expected_maxima, limit_and_slack_probabilities
+from moorwatch.model.moments import SpectralMoments
 from moorwatch.model.rules import ConditionRule, RuleSettings, inhibited, resolve_rules
 from moorwatch.model.table import ResponseTable
 from moorwatch.model.turbulence import PAPER_SCALES_M, WindState
@@ -434,28 +429,20 @@ def component_probabilities(static, moments: SpectralMoments, has, limits, line,
     not a line (slack). ``survival``: (those four, their four complements 1 - P), the
     complements computed so that they keep their digits where P is within a few eps of 1 (for
     the bands' probit transform), from the same evaluation."""
-    m0, m1, m2 = moments.m0, moments.m1, moments.m2
-    how = "both" if survival else False
-    # the two calls' rates from the same moments, once (element-wise: they broadcast as the moments do)
-    rates = {"nu0_hz": rice_rate_hz(m0, m2), "q": vanmarcke_q(m0, m1, m2)}
-    # overload: |load| beyond the limit, the band [-limit, limit] left at least once (two-sided)
-    over = two_sided_exceedance_probabilities(static, m0, m1, m2, limits, -limits, exposure, survival=how, **rates)
-    low = exceedance_probabilities(static, m0, m1, m2, 0.0, exposure, False, survival=how, **rates)  # tension < 0
-    p_over, c_over = over if survival else (over, None)
-    p_low, c_low = low if survival else (low, None)
-    # the point-in-time tails at the three levels (limit, -limit, 0), both sides in one call:
-    # element-wise, the numbers of one call per level and side
-    levels = np.array(np.broadcast_arrays(limits, -limits, np.zeros_like(static)))  # (3, n, o)
-    (above_hi, above_lo, c_now_slack), (below_hi, below_lo, now_slack) = point_probabilities_both(static, m0, levels)
-    now_over = np.where(has, above_hi + below_lo, np.nan)
-    probs = (np.where(has, p_over, np.nan), np.where(line, p_low, np.nan), now_over, np.where(line, now_slack, np.nan))
+    # every probability from one evaluation (limit_and_slack_probabilities: the numbers of the
+    # separate exceedance and point-in-time functions, to the bit): overload, |load| beyond the
+    # limit, the band [-limit, limit] left at least once (two-sided); slack, tension < 0
+    pr = limit_and_slack_probabilities(static, moments.m0, moments.m1, moments.m2, limits, exposure)
+    now_over = np.where(has, pr.above_limit + pr.below_minus_limit, np.nan)
+    probs = (np.where(has, pr.over, np.nan), np.where(line, pr.slack, np.nan), now_over,
+             np.where(line, pr.below_zero, np.nan))
     if not survival:
         return probs
     # within the limits now: the two one-sided tails taken from the far side of the mean
-    c_now_over = np.where(has, np.clip(np.where(static >= 0, below_hi - below_lo, above_lo - above_hi), 0.0, 1.0),
-                          np.nan)
-    return probs, (np.where(has, c_over, np.nan), np.where(line, c_low, np.nan), c_now_over,
-                   np.where(line, c_now_slack, np.nan))
+    c_now_over = np.where(has, np.clip(np.where(static >= 0, pr.below_limit - pr.below_minus_limit,
+                                                pr.above_minus_limit - pr.above_limit), 0.0, 1.0), np.nan)
+    return probs, (np.where(has, pr.not_over, np.nan), np.where(line, pr.not_slack, np.nan), c_now_over,
+                   np.where(line, pr.above_zero, np.nan))
 
 
 #: the Dryden lateral and vertical autocorrelations' integral of rho^2 in units of their
