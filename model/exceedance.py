@@ -169,7 +169,8 @@ def _single_barrier_rate(r, nu0, qe) -> tuple[NDArray[np.float64], NDArray[np.fl
     broadcast with ``nu0`` Hz and ``qe`` = q^b), nu0 exp(-r^2/2) (1 - exp(-2 x)) / (1 -
     exp(-r^2/2)) with x = sqrt(pi/2) q_e r, bounded by nu0 (fmin: at r -> 0+ the ratio is 0/0,
     nan, and the bound applies); and x. Element-wise: the one definition, for the one- and the
-    two-sided probabilities."""
+    two-sided probabilities (2 x is the double sqrt(2 pi) q_e r to the bit, sqrt(2 pi) being
+    exactly twice sqrt(pi/2) in floating point and scaling by 2 exact)."""
     half = 0.5 * r * r
     x = _SQRT_HALF_PI * qe * r
     return np.fmin(nu0 * np.exp(-half) * -np.expm1(-2.0 * x) / -np.expm1(-half), nu0), x
@@ -317,7 +318,7 @@ def limit_and_slack_probabilities(mean, m0, m1, m2, limit, exposure_s, *, nu0_hz
     survival="both")``, ``exceedance_probabilities(mean, m0, m1, m2, 0.0, exposure_s, False,
     survival="both")`` and ``point_probabilities_both(mean, m0, level)`` at the levels limit,
     -limit and 0 give, to the bit (tests/test_exceedance.py), with the three barriers' reduced
-    levels through each function once. Arrays broadcast together (``limit`` in the load's
+    levels through each function once. Arrays broadcast together (``limit`` >= 0 in the load's
     units, ``exposure_s`` s), element-wise only; ``nu0_hz``, ``q`` as
     :func:`exceedance_probabilities` takes them."""
     ex = _exposure_and_method(exposure_s, "vanmarcke")
