@@ -13,7 +13,14 @@ until it has nothing left), outside the timing, as serve's worker does in its id
 that drifts into new speeds (one site's does) then computes no table node inside an update.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_burst.py [--sites 200] [--bursts 35] [--stages]
-        [--mcap] [--baseline DIR [--rounds 3]]
+        [--mcap] [--idle-ms 0 [--idle-spin]] [--baseline DIR [--rounds 3]]
+
+``--idle-ms T``: this thread sleeps T ms before each burst (after the parse alone, before
+``handle_many``), as serve's worker waits between messages that come alone (staggered loggers:
+at 100 sites a message every 10 ms). A burst of one site then runs from the state an idle core
+leaves (caches refilled by other work, the core woken), as a site's own update does in serve;
+without it, bursts follow each other in a loop with the code and data hot. ``--idle-spin``: the
+thread waits those T ms in a busy loop instead of asleep (a worker that polls its queue).
 
 ``--mcap``: the worker writes the MCAP log as ``serve`` does too (its default sink: every record
 encoded by the worker and handed to the writer's child process, the scene of every site's
@@ -91,7 +98,18 @@ class _Clock:
         setattr(owner, name, timed)
 
 
-def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: bool) -> None:
+def idle(seconds: float, spin: bool) -> None:
+    """Wait ``seconds``: asleep, or (``spin``) in a busy loop on this thread."""
+    if not spin:
+        time.sleep(seconds)
+        return
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
+
+
+def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: bool, idle_s: float = 0.0,
+           spin: bool = False) -> None:
     """The per-stage profile of ``--stages`` (see the module docstring)."""
     import zenoh
 
@@ -136,6 +154,8 @@ def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: boo
     outputs: list[bytes] = []
     for k in range(first, first + bursts):
         items = burst(k)
+        if idle_s:
+            idle(idle_s, spin)
         if serve_gc:  # serve's regime (see the docstring)
             gc.disable()
         t0 = time.perf_counter()
@@ -192,6 +212,9 @@ def main() -> None:
     ap.add_argument("--mcap", action="store_true", help="with serve's MCAP log (and its scene) as a sink")
     ap.add_argument("--gc", choices=("serve", "default"), default="serve",
                     help="the garbage collector as moorwatch serve runs it (default), or left alone")
+    ap.add_argument("--idle-ms", type=float, default=0.0,
+                    help="sleep this long (ms) before each burst, as serve's worker is idle between lone messages")
+    ap.add_argument("--idle-spin", action="store_true", help="wait --idle-ms in a busy loop instead of asleep")
     ap.add_argument("--baseline", type=Path, help="another checkout (with its .venv) to run beside this code")
     ap.add_argument("--rounds", type=int, default=3, help="runs of each code, alternating (with --baseline)")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -201,12 +224,14 @@ def main() -> None:
         return
     from bench_model import run_worker  # the same fresh-process worker as the model benchmark
 
-    flags = ["--sites", str(args.sites), "--bursts", str(args.bursts), "--gc", args.gc, *(["--mcap"] * args.mcap)]
+    flags = ["--sites", str(args.sites), "--bursts", str(args.bursts), "--gc", args.gc, *(["--mcap"] * args.mcap),
+             "--idle-ms", str(args.idle_ms), *(["--idle-spin"] * args.idle_spin)]
     runs: dict[str, list[dict]] = {"this": [], "baseline": []}
     for _ in range(args.rounds):
         for name, root in (("this", None), ("baseline", args.baseline)):
             runs[name].append(run_worker(__file__, root, flags))
-    print(f"burst of {args.sites} sites, {args.bursts} bursts per run, {args.rounds} alternating runs of each "
+    how = f", {args.idle_ms:g} ms {'busy' if args.idle_spin else 'idle'} before each" if args.idle_ms else ""
+    print(f"burst of {args.sites} sites, {args.bursts} bursts per run{how}, {args.rounds} alternating runs of each "
           "code; CPU per site update (us), the best run's:")
     print(f"{'code':<9} {'median':>8} {'lowest':>8} {'parse alone':>12}")
     best = {}
@@ -267,6 +292,8 @@ def measure(args) -> None:
         for _, payload, _ in items:
             parse_wind(payload)
         floor.append(time.process_time() - t)
+        if args.idle_ms:
+            idle(1e-3 * args.idle_ms, args.idle_spin)
         t = time.process_time()
         mon.handle_many(items)
         whole.append(time.process_time() - t)
@@ -286,7 +313,8 @@ def measure(args) -> None:
 
 def report(args, mon, burst, fill: int, n: int, med: float, fl: float, whole: list[float], serve_gc: bool) -> None:
     """The figures of :func:`measure`, printed, then ``--stages``."""
-    print(f"burst of {n} sites, median of {args.bursts} (CPU):")
+    how = f", {args.idle_ms:g} ms {'busy' if args.idle_spin else 'idle'} before each" if args.idle_ms else ""
+    print(f"burst of {n} sites, median of {args.bursts}{how} (CPU):")
     print(f"  Monitor.handle_many   {1e3 * med:7.1f} ms   {1e6 * med / n:5.0f} us per site update "
           f"(the lowest burst {1e6 * min(whole) / n:.0f} us)")
     print(f"  parse_wind alone      {1e3 * fl:7.1f} ms   {1e6 * fl / n:5.0f} us per site update   "
@@ -295,7 +323,8 @@ def report(args, mon, burst, fill: int, n: int, med: float, fl: float, whole: li
         import tempfile
 
         with tempfile.TemporaryDirectory() as tmp:
-            stages(mon, burst, fill + args.bursts, args.bursts, n, Path(tmp), serve_gc)
+            stages(mon, burst, fill + args.bursts, args.bursts, n, Path(tmp), serve_gc, 1e-3 * args.idle_ms,
+                   args.idle_spin)
 
 
 if __name__ == "__main__":

@@ -12,10 +12,13 @@ empty, and every update's loads arrive). The baseline is raw Zenoh in the same r
 blocks from the same publishers to one plain subscriber. ``--relay`` adds a third row,
 benchmarks/relay.py: a process of the service's shape (a subscriber handing each message to a
 worker thread through a queue, a put of a loads message's size back through the router) that
-computes nothing, the floor of any service in Python on this path.
+computes nothing, the floor of any service in Python on this path. ``--relay-work-us`` adds a
+row per value: the relay spending that much of its worker's CPU on each message (holding the
+interpreter lock), the latency an update of that cost has on this path: the budget of an
+update under a latency target.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_service.py [--sites 25,50,100,200] [--seconds 20]
-        [--arrivals burst,staggered] [--relay] [--workers 1,2 [--replicas 1]]
+        [--arrivals burst,staggered] [--relay] [--relay-work-us 250,500] [--no-service] [--workers 1,2 [--replicas 1]]
 
 ``--workers``: run the service as a fleet, ``serve --workers N`` (N instance processes sharing the
 sites, ``--replicas`` holders per site; 1: each site computed once, the way to use N cores),
@@ -119,9 +122,20 @@ def pct(xs: list[float], p: float) -> float:
     return float(np.percentile(xs, p)) if xs else float("nan")
 
 
-def start_relay(endpoint: str) -> subprocess.Popen:
-    """benchmarks/relay.py in its own process: the service's shape with none of its work."""
-    proc = subprocess.Popen([sys.executable, str(ROOT / "benchmarks" / "relay.py"), endpoint], cwd=ROOT,
+def wait_for(done, timeout_s: float) -> None:
+    """Poll ``done()`` until it is true; RuntimeError after ``timeout_s``."""
+    end = time.monotonic() + timeout_s
+    while not done():
+        if time.monotonic() > end:
+            raise RuntimeError(f"not done after {timeout_s} s")
+        time.sleep(0.01)
+
+
+def start_relay(endpoint: str, work_us: float = 0.0) -> subprocess.Popen:
+    """benchmarks/relay.py in its own process: the service's shape with none of its work, or
+    with ``work_us`` of CPU per message."""
+    proc = subprocess.Popen([sys.executable, str(ROOT / "benchmarks" / "relay.py"), endpoint,
+                             "--work-us", str(work_us)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     line = proc.stdout.readline()
     if "relaying" not in line:
@@ -130,9 +144,9 @@ def start_relay(endpoint: str) -> subprocess.Popen:
 
 
 def run(n_sites: int, seconds: int, baseline: bool, stagger: bool = False, workers: int | None = None,
-        replicas: int = 1, relay: bool = False) -> dict:
-    """One run: raw Zenoh (``baseline``), the relay (``relay``: benchmarks/relay.py) or the
-    service (``workers``: as a fleet)."""
+        replicas: int = 1, relay: bool = False, work_us: float = 0.0) -> dict:
+    """One run: raw Zenoh (``baseline``), the relay (``relay``: benchmarks/relay.py, spending
+    ``work_us`` of CPU per message) or the service (``workers``: as a fleet)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     recs = records(n_sites, seconds)
     sites = sorted(recs)
@@ -165,7 +179,7 @@ def run(n_sites: int, seconds: int, baseline: bool, stagger: bool = False, worke
             zenoh.open(zenoh_config("client", [endpoint])) as tx, \
             zenoh.open(zenoh_config("client", [endpoint])) as rx, \
             tempfile.TemporaryDirectory() as tmp:
-        proc = (None if baseline else start_relay(endpoint) if relay
+        proc = (None if baseline else start_relay(endpoint, work_us) if relay
                 else start_service(Path(tmp), sites, endpoint, workers, replicas))
         service = proc is not None and not relay
         fleet = workers is not None
@@ -181,6 +195,8 @@ def run(n_sites: int, seconds: int, baseline: bool, stagger: bool = False, worke
                 for s in sites:
                     sent_at[(s, k)] = time.monotonic()
                     pubs[s].put(recs[s][k])
+                if relay and k % 5 == 4:  # the relay has no status: its outputs tell
+                    wait_for(lambda k=k: received[0] >= (k + 1) * n_sites, 60.0)
                 if service and k % 5 == 4:
                     wait_status(rx, lambda st, k=k: st["counts"]["received"] + st["counts"]["dropped"]
                                 >= (k + 1) * n_sites * (replicas if fleet else 1) and st["counts"]["backlog"] == 0,
@@ -228,17 +244,26 @@ def main() -> None:
     ap.add_argument("--relay", action="store_true", help="also run benchmarks/relay.py: a process with the "
                     "service's shape (subscriber, queue, worker thread, a put of a loads message's size) and "
                     "none of its work, the floor of any service in Python on this path")
+    ap.add_argument("--relay-work-us", default="", help="also run the relay spending each of these CPU times "
+                    "(us, comma-separated) on every message: the latency of an update of that cost")
+    ap.add_argument("--no-service", action="store_true", help="the floors only (raw Zenoh and the relays)")
     args = ap.parse_args()
+    works = [float(x) for x in args.relay_work_us.split(",") if x]
     counts = [int(x) for x in args.sites.split(",")]
     kinds: list[int | None] = [None] if not args.workers else [int(x) for x in args.workers.split(",")]
+    if args.no_service:
+        kinds = []
     print(f"{'':14} {'arrivals':>9} {'sites':>6} {'updates':>9} {'of':>7} {'backlog':>8} {'dropped':>8} "
           f"{'p50 ms':>8} {'p99 ms':>8}  sustained")
     for arrivals in args.arrivals.split(","):
         for n in counts:
-            for kind in ["raw", *(["relay"] if args.relay else []), *kinds]:
+            relays: list = [*([0.0] if args.relay else []), *works]
+            for kind in ["raw", *(("relay", w) for w in relays), *kinds]:
+                relay = isinstance(kind, tuple)
                 r = run(n, args.seconds, kind == "raw", arrivals == "staggered",
-                        None if kind in ("raw", "relay") else kind, args.replicas, kind == "relay")
-                name = ("raw zenoh" if kind == "raw" else "python relay" if kind == "relay"
+                        None if kind == "raw" or relay else kind, args.replicas, relay, kind[1] if relay else 0.0)
+                name = ("raw zenoh" if kind == "raw" else "python relay" if relay and not kind[1]
+                        else f"relay +{kind[1]:.0f} us" if relay
                         else "moorwatch" if kind is None
                         else f"{kind} worker{'s' if kind > 1 else ''}")
                 print(f"{name:14} {arrivals:>9} {r['sites']:6d} {r['received']:9d} {r['expected']:7d} "

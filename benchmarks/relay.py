@@ -8,7 +8,11 @@ blocking publisher. What it adds to raw Zenoh's latency (a second process, two m
 the router, the hand-off to a worker thread, a JSON decode and encode) is what any service in
 Python on this path adds before it computes anything.
 
-    .venv/bin/python benchmarks/relay.py ENDPOINT [--bytes 5700]
+``--work-us N``: the worker first spends N us of its own thread's CPU on each message, holding
+the interpreter lock as a service's arithmetic on small arrays does: the latency that an update
+of that cost would have on this path (bench_service.py ``--relay-work-us``).
+
+    .venv/bin/python benchmarks/relay.py ENDPOINT [--bytes 5700] [--work-us 0]
 
 Prints "relaying" once subscribed; stops on SIGTERM or SIGINT.
 """
@@ -21,6 +25,7 @@ import queue
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -34,7 +39,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("endpoint")
     ap.add_argument("--bytes", type=int, default=5700, help="size of each relayed message (a loads message's)")
+    ap.add_argument("--work-us", type=float, default=0.0,
+                    help="CPU time (us) the worker spends on each message before its put (default 0)")
     args = ap.parse_args()
+    work_ns = int(1e3 * args.work_us)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -52,6 +60,10 @@ def main() -> None:
                 key, payload = item
                 site = key.split("/")[1]
                 t = json.loads(payload)["samples"][0]["time_ns"]
+                if work_ns:  # the update's arithmetic: this thread's CPU, the interpreter lock held
+                    end = time.thread_time_ns() + work_ns
+                    while time.thread_time_ns() < end:
+                        pass
                 pub = pubs.get(site)
                 if pub is None:
                     pub = pubs[site] = session.declare_publisher(
