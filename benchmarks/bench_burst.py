@@ -108,6 +108,11 @@ def idle(seconds: float, spin: bool) -> None:
         pass
 
 
+def waits(args) -> str:
+    """The waits before each burst (``--idle-ms``, ``--idle-spin``) for a heading, or ''."""
+    return f", {args.idle_ms:g} ms {'busy' if args.idle_spin else 'idle'} before each" if args.idle_ms else ""
+
+
 def stages(mon, burst, first: int, bursts: int, n: int, tmp: Path, serve_gc: bool, idle_s: float = 0.0,
            spin: bool = False) -> None:
     """The per-stage profile of ``--stages`` (see the module docstring)."""
@@ -230,9 +235,8 @@ def main() -> None:
     for _ in range(args.rounds):
         for name, root in (("this", None), ("baseline", args.baseline)):
             runs[name].append(run_worker(__file__, root, flags))
-    how = f", {args.idle_ms:g} ms {'busy' if args.idle_spin else 'idle'} before each" if args.idle_ms else ""
-    print(f"burst of {args.sites} sites, {args.bursts} bursts per run{how}, {args.rounds} alternating runs of each "
-          "code; CPU per site update (us), the best run's:")
+    print(f"burst of {args.sites} sites, {args.bursts} bursts per run{waits(args)}, {args.rounds} alternating runs "
+          "of each code; CPU per site update (us), the best run's:")
     print(f"{'code':<9} {'median':>8} {'lowest':>8} {'parse alone':>12}")
     best = {}
     for name, rs in runs.items():
@@ -313,8 +317,7 @@ def measure(args) -> None:
 
 def report(args, mon, burst, fill: int, n: int, med: float, fl: float, whole: list[float], serve_gc: bool) -> None:
     """The figures of :func:`measure`, printed, then ``--stages``."""
-    how = f", {args.idle_ms:g} ms {'busy' if args.idle_spin else 'idle'} before each" if args.idle_ms else ""
-    print(f"burst of {n} sites, median of {args.bursts}{how} (CPU):")
+    print(f"burst of {n} sites, median of {args.bursts}{waits(args)} (CPU):")
     print(f"  Monitor.handle_many   {1e3 * med:7.1f} ms   {1e6 * med / n:5.0f} us per site update "
           f"(the lowest burst {1e6 * min(whole) / n:.0f} us)")
     print(f"  parse_wind alone      {1e3 * fl:7.1f} ms   {1e6 * fl / n:5.0f} us per site update   "
