@@ -156,7 +156,8 @@ def exceedance_probabilities(mean, m0, m1, m2, level, exposure_s, upper=True,
         t = -eta * ex
         p, q = _one_sided(scipy.special.ndtr(-r) if survival is not True else None, scipy.special.ndtr(r),
                           -np.expm1(t) if survival is not True else None, np.exp(t) if survival else None)
-    p, q = _one_sided_still(p, q, m0, dist)
+    if not (m0 > 0).all():  # no fluctuation somewhere: crossed only if already at or beyond the level
+        p, q = _still(p, q, m0, ~(dist > 0))
     return _pick(p, q, survival)
 
 
@@ -185,14 +186,13 @@ def _one_sided(below, above, grow, keep):
     return (None if grow is None else below + above * grow), (None if keep is None else above * keep)
 
 
-def _one_sided_still(p, q, m0, dist, live: bool | None = None):
-    """Where there is no fluctuation (m0 <= 0) the level is crossed only if already beyond it
-    (``dist`` <= 0: the level's distance on the side of the mean); ``live``: whether m0 > 0
-    everywhere, when the caller knows."""
-    if not ((m0 > 0).all() if live is None else live):
-        p = None if p is None else np.where(m0 > 0, p, np.where(dist > 0, 0.0, 1.0))
-        q = None if q is None else np.where(m0 > 0, q, np.where(dist > 0, 1.0, 0.0))
-    return p, q
+def _still(p, q, m0, beyond):
+    """(P, 1 - P), each where wanted (else None), with a constant load's where there is no
+    fluctuation (m0 <= 0): the level or band is crossed only if the load is already ``beyond``
+    it (bool, broadcasting with m0), P 1 there and 0 elsewhere."""
+    live = m0 > 0
+    return (None if p is None else np.where(live, p, np.where(beyond, 1.0, 0.0)),
+            None if q is None else np.where(live, q, np.where(beyond, 0.0, 1.0)))
 
 
 def _two_barrier_rate(r_u, r_l, x_u, x_l, single_u, single_l, nu0, q):
@@ -222,16 +222,6 @@ def _two_sided(r_u, r_l, tail_u, tail_l, cdf_u, cdf_l, grow, keep):
     if keep is not None:
         inside = np.where(r_u < 0, cdf_u - tail_l, np.where(r_l < 0, cdf_l - tail_u, 1.0 - outside))
         q = np.clip(inside, 0.0, 1.0) * keep
-    return p, q
-
-
-def _two_sided_still(p, q, m0, mean, hi, lo, live: bool | None = None):
-    """Where there is no fluctuation (m0 <= 0) the band is left only if the mean is outside it;
-    ``live`` as :func:`_one_sided_still` takes it."""
-    if not ((m0 > 0).all() if live is None else live):
-        inside_band = (mean < hi) & (mean > lo)
-        p = None if p is None else np.where(m0 > 0, p, np.where(inside_band, 0.0, 1.0))
-        q = None if q is None else np.where(m0 > 0, q, np.where(inside_band, 1.0, 0.0))
     return p, q
 
 
@@ -288,7 +278,8 @@ def two_sided_exceedance_probabilities(mean, m0, m1, m2, upper_level, lower_leve
         cdf_u, cdf_l = (scipy.special.ndtr(r_u), scipy.special.ndtr(r_l)) if survival else (None, None)
         p, q = _two_sided(r_u, r_l, tail_u, tail_l, cdf_u, cdf_l, -np.expm1(t) if survival is not True else None,
                           np.exp(t) if survival else None)
-    p, q = _two_sided_still(p, q, m0, mean, hi, lo)
+    if not (m0 > 0).all():  # no fluctuation somewhere: left only if already outside the band
+        p, q = _still(p, q, m0, ~((mean < hi) & (mean > lo)))
     return _pick(p, q, survival)
 
 
@@ -340,8 +331,9 @@ def limit_and_slack_probabilities(mean, m0, m1, m2, limit, exposure_s, *, nu0_hz
         p_band, q_band = _two_sided(r[0], r[1], below[0], below[1], above[0], above[1], grow[0], keep[0])
         p_floor, q_floor = _one_sided(below[2], above[2], grow[1], keep[1])
     live = bool((m0 > 0).all())
-    p_band, q_band = _two_sided_still(p_band, q_band, m0, mean, hi, lo, live)
-    p_floor, q_floor = _one_sided_still(p_floor, q_floor, m0, mean, live)
+    if not live:  # as the two functions take a constant load: beyond the band, at or below the floor
+        p_band, q_band = _still(p_band, q_band, m0, ~((mean < hi) & (mean > lo)))
+        p_floor, q_floor = _still(p_floor, q_floor, m0, ~(mean > 0))
     over, not_over, slack, not_slack = np.clip(np.array([p_band, q_band, p_floor, q_floor]), 0.0, 1.0)
     if live:
         # point_probabilities_both's r at a level is (level - mean)/sigma: r[0] at +limit, and at
