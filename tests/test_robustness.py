@@ -39,8 +39,8 @@ def test_router_restart_mid_stream(tmp_path):
                 zenoh.open(zenoh_config("client", [endpoint])) as tx:
             service = build_service(cfg, svc, [mem])
             time.sleep(0.5)
-            for b in blocks[:100]:
-                tx.put("moorwatch/site-a/wind", batch_payload(b))
+            for b in blocks[:100]:  # blocking, as a sensor's publisher is: a busy machine drops none of them
+                tx.put("moorwatch/site-a/wind", batch_payload(b), congestion_control=zenoh.CongestionControl.BLOCK)
             time.sleep(1.0)
             before = service.monitor.counts.accepted
             router.close()
